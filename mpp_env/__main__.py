@@ -1,0 +1,5 @@
+import sys
+
+from mpp_env.cli import main
+
+sys.exit(main())

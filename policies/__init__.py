@@ -1,0 +1,1 @@
+"""Driving policies: TensorDict actor/critic modules that read the MPPReplay observation."""

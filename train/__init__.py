@@ -1,0 +1,1 @@
+"""Trainers: predictor pretraining and TorchRL policy training scripts."""
