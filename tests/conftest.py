@@ -1,0 +1,24 @@
+"""Shared fixtures. Real data comes from $MPP_REAL_DATA (default ../shared/data/real); when it is
+missing the tests that need it fail, never skip, so a green run always means they ran."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+
+def real_data_root() -> Path:
+    return Path(os.environ.get("MPP_REAL_DATA", REPO_ROOT.parent / "shared" / "data" / "real"))
+
+
+@pytest.fixture(scope="session")
+def real_data() -> Path:
+    root = real_data_root()
+    if not root.is_dir():
+        pytest.fail(f"real data folder {root} is missing: set MPP_REAL_DATA (tests must not skip it)")
+    return root
