@@ -22,7 +22,7 @@ from typing import Any
 
 from mpp_env.data.scenario import Scenario
 
-FORMATS = ("womd", "av2", "scenarionet", "gpudrive", "nocturne", "interaction", "highway_env")
+FORMATS = ("womd", "av2", "scenarionet", "gpudrive", "nocturne", "interaction")
 
 
 class RecordError(ValueError):
