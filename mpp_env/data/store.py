@@ -8,8 +8,9 @@ Layout of a store folder:
 A shard is written to a temporary name, fsynced and renamed, and only then listed in the
 manifest, so a killed writer leaves every listed shard whole; a re-run adopts any finished shard
 the manifest missed, deletes temporaries, and skips scenario ids already stored.
-Format chosen by `benchmarks/store.py`: raw memory-mapped blobs read in ~0.1 ms a WOMD-sized
-scenario; Arrow IPC and npz were slower for random access (see that script's output).
+Format chosen by `benchmarks/store.py`: raw memory-mapped blobs read a WOMD-sized scenario in
+0.33 ms (median), against 0.56 ms for Arrow IPC record batches and 3.7 ms for npz files; the
+zlib codec trades 3.4 ms reads for a smaller store (used for the embedded dataset).
 """
 
 from __future__ import annotations
