@@ -35,6 +35,10 @@ class RecordError(ValueError):
         where = self.path if record is None else f"{self.path} record {record}"
         super().__init__(f"{where}: {reason}")
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Pickles across worker processes with its three fields intact.
+        return (RecordError, (self.path, self.record, self.reason))
+
     def to_dict(self) -> dict[str, Any]:
         return {"path": self.path, "record": self.record, "reason": self.reason}
 
