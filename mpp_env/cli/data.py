@@ -33,6 +33,30 @@ def register(sub: argparse._SubParsersAction) -> None:
     gen.add_argument("--codec", choices=["raw", "zlib"], default="raw", help="shard blob encoding")
     gen.set_defaults(func=run_generate)
 
+    conv = data_sub.add_parser(
+        "convert",
+        help="convert real logs (womd, av2, scenarionet, gpudrive, nocturne, interaction) into a store",
+        description="Reads INPUT files, folders or globs in N worker processes, validates every scenario and "
+        "writes a ScenarioStore. Resumes: a re-run converts only what is missing. Failures are printed on stderr "
+        "and listed in DIR/conversion_report.json. Exit status: 0 all converted, 1 some inputs failed, "
+        "2 with --strict (which stops at the first failure).",
+    )
+    from mpp_env.data.formats import FORMATS
+
+    conv.add_argument("--format", required=True, choices=FORMATS, dest="format", help="input format")
+    conv.add_argument("inputs", nargs="+", metavar="INPUT", help="files, folders or glob patterns")
+    conv.add_argument("--out", required=True, metavar="DIR", help="output store folder (created or resumed)")
+    conv.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores; 0: inline)")
+    conv.add_argument("--strict", action="store_true", help="stop at the first failure, exit status 2")
+    conv.add_argument("--no-progress", action="store_true", help="no progress bar")
+    conv.add_argument("--codec", choices=["raw", "zlib"], default="raw", help="shard blob encoding")
+    reader = conv.add_argument_group("reader options (passed to the reader only when given)")
+    reader.add_argument("--map", dest="map_path", metavar="FILE.osm", help="interaction: the scene's Lanelet2 map")
+    reader.add_argument("--history-steps", type=int, help="interaction: observed steps before the current one")
+    reader.add_argument("--future-steps", type=int, help="interaction: steps after the current one")
+    reader.add_argument("--stride", type=int, help="interaction: steps between window starts")
+    conv.set_defaults(func=run_convert)
+
 
 def scenario_summary(sc: Any) -> dict[str, Any]:
     """The per-scenario entry of `mpp data info --json`."""
@@ -76,10 +100,50 @@ def run_info(args: argparse.Namespace) -> int:
 
 
 def run_generate(args: argparse.Namespace) -> int:
+    from mpp_env.data.store import StoreError
     from mpp_env.data.synthetic import generate_dataset
 
     kinds = [k.strip() for k in args.kinds.split(",") if k.strip()]
-    generate_dataset(
-        num_scenes=args.scenes, out=args.out, seed=args.seed, kinds=kinds, workers=args.workers, codec=args.codec
-    )
+    try:
+        store = generate_dataset(
+            num_scenes=args.scenes, out=args.out, seed=args.seed, kinds=kinds, workers=args.workers, codec=args.codec
+        )
+    except (StoreError, ValueError) as e:
+        print(f"mpp data generate: {e}", file=sys.stderr)
+        return 2
+    print(f"mpp data generate: {len(store)} scenarios in {store.path}")
     return 0
+
+
+def run_convert(args: argparse.Namespace) -> int:
+    from mpp_env.data.convert import convert
+    from mpp_env.data.store import StoreError
+
+    given = {
+        "map": args.map_path,
+        "history_steps": args.history_steps,
+        "future_steps": args.future_steps,
+        "stride": args.stride,
+    }
+    options = {k: v for k, v in given.items() if v is not None}
+    try:
+        result = convert(
+            args.format,
+            args.inputs,
+            args.out,
+            workers=args.workers,
+            strict=args.strict,
+            progress=not args.no_progress,
+            codec=args.codec,
+            **options,
+        )
+    except StoreError as e:  # the output folder is not a store (nothing was converted)
+        print(f"mpp data convert: {e}", file=sys.stderr)
+        return 2
+    status = "stopped at the first failure" if result.stopped_early else "done"
+    print(
+        f"mpp data convert: {status}: {result.converted} scenarios written, {result.skipped} already stored, "
+        f"{result.units_read} of {result.units} units read ({result.units_skipped} already converted), "
+        f"{len(result.errors)} failures in {result.seconds:.1f} s -> {result.out}"
+    )
+    return result.exit_code

@@ -1,0 +1,375 @@
+"""Parallel, resumable conversion of real logs into a ScenarioStore (`mpp data convert`).
+
+Worker processes (spawn-safe) read units with a format module (see `mpp_env.data.formats`) and send
+Scenarios or RecordErrors back; the main process validates each scenario and writes it. Resuming:
+`DIR/conversion_state.json` records, for every unit whose scenarios are durable in the store, its
+size/mtime signature and scenario ids, and is replaced atomically after each shard, so a re-run reads
+only units that are missing or changed (and still skips any scenario id the store already holds).
+Every failure is printed on stderr (file, record, reason) and listed in `DIR/conversion_report.json`.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import queue
+import sys
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+from mpp_env.data.formats import RecordError, expand_inputs, format_module
+from mpp_env.data.scenario import Scenario, ScenarioError
+from mpp_env.data.store import ScenarioStoreWriter
+
+STATE_FILE = "conversion_state.json"
+REPORT_FILE = "conversion_report.json"
+STATE_VERSION = 1
+STATE_INTERVAL_S = 5.0
+
+
+@dataclass
+class ConversionResult:
+    """What a conversion did: counts of this run, every known failure, and the exit status it implies."""
+
+    out: Path
+    format: str
+    units: int = 0
+    units_read: int = 0
+    units_skipped: int = 0
+    converted: int = 0
+    skipped: int = 0
+    errors: list[dict[str, Any]] = field(default_factory=list)
+    strict: bool = False
+    stopped_early: bool = False
+    seconds: float = 0.0
+
+    @property
+    def exit_code(self) -> int:
+        """0 when everything converted, 1 when some inputs failed, 2 for a failure under --strict."""
+        if not self.errors:
+            return 0
+        return 2 if self.strict else 1
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "out": str(self.out),
+            "format": self.format,
+            "units": self.units,
+            "units_read": self.units_read,
+            "units_skipped": self.units_skipped,
+            "converted": self.converted,
+            "skipped": self.skipped,
+            "errors": self.errors,
+            "strict": self.strict,
+            "stopped_early": self.stopped_early,
+            "seconds": round(self.seconds, 3),
+            "exit_code": self.exit_code,
+        }
+
+
+def _atomic_write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, separators=(",", ":"))
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def unit_signature(unit: Path) -> list[Any]:
+    """Size and mtime of a unit (a file, or every file of a folder): a changed input is converted again."""
+    if unit.is_dir():
+        files = sorted(p for p in unit.rglob("*") if p.is_file())
+        return [[str(p.relative_to(unit)), p.stat().st_size, p.stat().st_mtime_ns] for p in files]
+    st = unit.stat()
+    return [st.st_size, st.st_mtime_ns]
+
+
+def _resolve_module(fmt: str | ModuleType) -> ModuleType:
+    return fmt if isinstance(fmt, ModuleType) else format_module(fmt)
+
+
+def _discover(module: ModuleType, inputs: Iterable[str | Path], errors: list[dict[str, Any]]) -> list[Path]:
+    """Units under the inputs, deduplicated in order; an input that does not exist is an error."""
+    units: dict[str, Path] = {}
+    for item in inputs:
+        try:
+            paths = expand_inputs([item])
+        except FileNotFoundError as e:
+            errors.append(RecordError(item, None, f"input not found ({e})").to_dict())
+            continue
+        for path in paths:
+            for unit in module.discover(path):
+                units.setdefault(str(Path(unit).resolve()), Path(unit))
+    return list(units.values())
+
+
+def _read_items(module: ModuleType, unit: Path, options: dict[str, Any]) -> Iterator[tuple[str, int, Any]]:
+    """(kind, ordinal, payload) for every item of a unit; reader failures become error items."""
+    ordinal = 0
+    try:
+        for item in module.read_unit(unit, **options):
+            if isinstance(item, RecordError):
+                yield "error", ordinal, item.to_dict()
+            else:
+                yield "scenario", ordinal, item
+            ordinal += 1
+    except RecordError as e:
+        yield "error", ordinal, e.to_dict()
+    except Exception as e:  # a reader bug must not take the whole conversion down
+        yield "error", ordinal, RecordError(unit, ordinal, f"reader failed: {type(e).__name__}: {e}").to_dict()
+
+
+def _worker(module_name: str, options: dict[str, Any], tasks: Any, results: Any) -> None:
+    """Worker process: read the units named on `tasks`, put their items on `results`."""
+    import importlib
+
+    module = importlib.import_module(module_name)
+    while True:
+        task = tasks.get()
+        if task is None:
+            results.put(("exit", -1, -1, os.getpid()))
+            return
+        index, unit = task
+        results.put(("start", index, -1, os.getpid()))
+        for kind, ordinal, payload in _read_items(module, Path(unit), options):
+            results.put((kind, index, ordinal, payload))
+        results.put(("done", index, -1, None))
+
+
+class _Converter:
+    """The main process's side: validate, write, keep the resume state and the report."""
+
+    def __init__(
+        self,
+        module: ModuleType,
+        units: list[Path],
+        out: Path,
+        result: ConversionResult,
+        shard_size: int,
+        codec: str,
+        progress: bool,
+    ):
+        from tqdm import tqdm
+
+        self.module = module
+        self.units = units
+        self.out = out
+        self.result = result
+        self.shard_size = shard_size
+        self.writer = ScenarioStoreWriter(
+            out, shard_size=1 << 62, codec=codec, validate=False, info={"converted_from": module.NAME}
+        )
+        self.state_path = out / STATE_FILE
+        self.state = self._load_state()
+        self.unit_ids: dict[int, list[str]] = {}
+        self.unit_errors: dict[int, list[dict[str, Any]]] = {}
+        self.finished: list[int] = []  # units fully read whose scenarios may still be pending
+        self.pending = 0
+        self.state_written = time.monotonic()
+        self.bar = tqdm(
+            total=len(units),
+            unit="unit",
+            desc=f"convert {module.NAME}",
+            disable=not progress,
+            file=sys.stderr,
+            dynamic_ncols=True,
+        )
+
+    def _load_state(self) -> dict[str, Any]:
+        try:
+            state = json.loads(self.state_path.read_text())
+            if state.get("version") == STATE_VERSION and isinstance(state.get("units"), dict):
+                return state
+        except (OSError, json.JSONDecodeError):
+            pass
+        return {"version": STATE_VERSION, "format": self.module.NAME, "units": {}}
+
+    def already_done(self) -> list[int]:
+        """Indices of units recorded as converted, unchanged, and whose ids are all in the store."""
+        done = []
+        for i, unit in enumerate(self.units):
+            entry = self.state["units"].get(str(unit.resolve()))
+            if entry is None or entry.get("signature") != unit_signature(unit):
+                continue
+            if all(sid in self.writer for sid in entry.get("ids", [])):
+                done.append(i)
+                self.result.errors.extend(entry.get("errors", []))
+        self.bar.update(len(done))
+        return done
+
+    def error(self, index: int, err: dict[str, Any]) -> bool:
+        """Report a failure on stderr and in the report; always False (nothing was converted)."""
+        self.unit_errors.setdefault(index, []).append(err)
+        self.result.errors.append(err)
+        where = err["path"] if err.get("record") is None else f"{err['path']} record {err['record']}"
+        self.bar.write(f"mpp data convert: {where}: {err['reason']}", file=sys.stderr)
+        return False
+
+    def scenario(self, index: int, ordinal: int, sc: Scenario) -> bool:
+        """Validate and queue one scenario; False when it failed validation."""
+        try:
+            sc.validate()
+        except ScenarioError as e:
+            self.error(index, RecordError(self.units[index], ordinal, f"invalid scenario: {e}").to_dict())
+            return False
+        self.unit_ids.setdefault(index, []).append(sc.scenario_id)
+        if self.writer.add(sc):
+            self.result.converted += 1
+            self.pending += 1
+            if self.pending >= self.shard_size:
+                self.flush()
+        else:
+            self.result.skipped += 1
+        self.bar.set_postfix(converted=self.result.converted, errors=len(self.result.errors), refresh=False)
+        return True
+
+    def unit_done(self, index: int) -> None:
+        self.finished.append(index)
+        self.result.units_read += 1
+        self.bar.update(1)
+
+    def flush(self, force: bool = False) -> None:
+        """Write the pending shard, then record the units whose scenarios are now all durable.
+
+        The state file is rewritten at most every STATE_INTERVAL_S (and at the end): a unit finished
+        but not yet recorded is only read again on resume, its stored ids skipped.
+        """
+        self.writer.flush()
+        self.pending = 0
+        if not self.finished or (not force and time.monotonic() - self.state_written < STATE_INTERVAL_S):
+            return
+        for index in self.finished:
+            unit = self.units[index]
+            self.state["units"][str(unit.resolve())] = {
+                "signature": unit_signature(unit),
+                "ids": self.unit_ids.get(index, []),
+                "errors": self.unit_errors.get(index, []),
+            }
+        self.finished = []
+        _atomic_write_json(self.state_path, self.state)
+        self.state_written = time.monotonic()
+
+    def close(self) -> None:
+        self.flush(force=True)
+        self.bar.close()
+
+
+def convert(
+    fmt: str | ModuleType,
+    inputs: Iterable[str | Path],
+    out: str | Path,
+    workers: int | None = None,
+    strict: bool = False,
+    progress: bool = True,
+    shard_size: int = 64,
+    codec: str = "raw",
+    **options: Any,
+) -> ConversionResult:
+    """Convert every unit of `inputs` in format `fmt` (a name or a reader module) into the store `out`.
+
+    `workers` processes read units (None: one per core; 0: read in this process). `strict` stops at the
+    first failure. `options` go to the reader's `read_unit`. The result carries `exit_code`.
+    """
+    start = time.perf_counter()
+    module = _resolve_module(fmt)
+    out = Path(out)
+    result = ConversionResult(out=out, format=module.NAME, strict=strict)
+    discovery_errors: list[dict[str, Any]] = []
+    units = _discover(module, inputs, discovery_errors)
+    result.units = len(units)
+    conv = _Converter(module, units, out, result, shard_size, codec, progress)
+    for err in discovery_errors:
+        conv.error(-1, err)
+    done = set(conv.already_done())
+    result.units_skipped = len(done)
+    todo = [i for i in range(len(units)) if i not in done]
+    try:
+        if not (strict and result.errors):
+            if workers is None:
+                workers = os.cpu_count() or 1
+            if workers <= 0 or not todo:
+                _run_inline(conv, module, todo, options, strict)
+            else:
+                _run_parallel(conv, module, todo, options, strict, min(workers, len(todo)))
+    finally:
+        conv.close()
+        result.seconds = time.perf_counter() - start
+        _atomic_write_json(out / REPORT_FILE, result.to_dict())
+    return result
+
+
+def _run_inline(conv: _Converter, module: ModuleType, todo: list[int], options: dict[str, Any], strict: bool) -> None:
+    for index in todo:
+        for kind, ordinal, payload in _read_items(module, conv.units[index], options):
+            ok = conv.scenario(index, ordinal, payload) if kind == "scenario" else conv.error(index, payload)
+            if strict and not ok:
+                conv.result.stopped_early = True
+                return
+        conv.unit_done(index)
+
+
+def _run_parallel(
+    conv: _Converter, module: ModuleType, todo: list[int], options: dict[str, Any], strict: bool, workers: int
+) -> None:
+    ctx = mp.get_context("spawn")
+    tasks = ctx.Queue()
+    results = ctx.Queue(maxsize=4 * workers)  # back-pressure: workers wait while the writer catches up
+    for index in todo:
+        tasks.put((index, str(conv.units[index])))
+    for _ in range(workers):
+        tasks.put(None)
+    procs = [
+        ctx.Process(target=_worker, args=(module.__name__, options, tasks, results), daemon=True)
+        for _ in range(workers)
+    ]
+    for p in procs:
+        p.start()
+    current: dict[int, int] = {}  # worker pid -> unit index it is reading
+    alive = workers
+    try:
+        while alive:
+            try:
+                kind, index, ordinal, payload = results.get(timeout=1.0)
+            except queue.Empty:
+                alive -= _reap_dead(conv, procs, current)
+                continue
+            if kind == "exit":
+                alive -= 1
+            elif kind == "start":
+                current[payload] = index
+            elif kind == "done":
+                current = {pid: i for pid, i in current.items() if i != index}
+                conv.unit_done(index)
+            else:
+                ok = conv.scenario(index, ordinal, payload) if kind == "scenario" else conv.error(index, payload)
+                if strict and not ok:
+                    conv.result.stopped_early = True
+                    return
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+        for p in procs:
+            p.join(timeout=5)
+        tasks.cancel_join_thread()
+        results.cancel_join_thread()
+
+
+def _reap_dead(conv: _Converter, procs: list[Any], current: dict[int, int]) -> int:
+    """Workers that died without saying goodbye: report their unit as failed; return how many."""
+    dead = 0
+    for p in procs:
+        if p.exitcode is not None and p.exitcode != 0 and not getattr(p, "_reaped", False):
+            p._reaped = True  # type: ignore[attr-defined]
+            dead += 1
+            index = current.pop(p.pid, None)
+            if index is not None:
+                reason = f"worker process died (exit code {p.exitcode}) while reading this unit"
+                conv.error(index, RecordError(conv.units[index], None, reason).to_dict())
+    return dead
