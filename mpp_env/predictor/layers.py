@@ -1,0 +1,172 @@
+"""Set functions of MultiPath++: the context-gating (CG) block, MCG_N stacks, and ablation alternatives.
+
+Every set function maps (elements [B, N, D], mask [B, N], context [B, C]) to
+(elements' [B, N, D], pooled context' [B, D]), is permutation-equivariant in the elements and
+invariant in the pooled output, and ignores masked elements.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+__all__ = ["MLP", "CGBlock", "MCG", "MaxPoolSet", "DeepSet", "TransformerSet", "make_set_function", "masked_pool"]
+
+
+class MLP(nn.Sequential):
+    """(Linear, [LayerNorm], ReLU) x hidden -> Linear; `hidden=0` is a single Linear (+ReLU if `final_act`)."""
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: int = 1, width: int | None = None, final_act: bool = False,
+                 layer_norm: bool = True):
+        width = width or out_dim
+        layers: list[nn.Module] = []
+        dim = in_dim
+        for _ in range(hidden):
+            layers += [nn.Linear(dim, width)] + ([nn.LayerNorm(width)] if layer_norm else []) + [nn.ReLU()]
+            dim = width
+        layers.append(nn.Linear(dim, out_dim))
+        if final_act:
+            layers.append(nn.ReLU())
+        super().__init__(*layers)
+
+
+def masked_pool(x: torch.Tensor, mask: torch.Tensor | None, mode: str = "max") -> torch.Tensor:
+    """Pool [B, N, D] over N ignoring masked elements; all-masked sets pool to zeros."""
+    if mask is None or bool(mask.all()):
+        return x.amax(1) if mode == "max" else x.mean(1)
+    m = mask.unsqueeze(-1)
+    if mode == "max":
+        pooled = x.masked_fill(~m, torch.finfo(x.dtype).min).amax(1)
+        return torch.where(mask.any(1, keepdim=True), pooled, torch.zeros_like(pooled))
+    total = (x * m).sum(1)
+    return total / m.sum(1).clamp(min=1)
+
+
+class CGBlock(nn.Module):
+    """Context gating: s'_i = MLP(s_i) * MLP(c), c' = pool_i(s'_i)."""
+
+    def __init__(self, dim: int, context_dim: int | None = None, hidden: int = 1, pool: str = "max",
+                 layer_norm: bool = True):
+        super().__init__()
+        self.element_mlp = MLP(dim, dim, hidden, layer_norm=layer_norm)
+        self.context_mlp = MLP(context_dim or dim, dim, hidden, layer_norm=layer_norm)
+        self.pool = pool
+
+    def forward(
+        self, s: torch.Tensor, mask: torch.Tensor | None, c: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        if c is None:  # no context: the paper's all-ones context
+            c = s.new_ones(s.shape[0], self.context_mlp[0].in_features)
+        gated = self.element_mlp(s) * self.context_mlp(c).unsqueeze(1)
+        if mask is not None and not bool(mask.all()):
+            gated = gated * mask.unsqueeze(-1)
+        else:
+            mask = None
+        return gated, masked_pool(gated, mask, self.pool)
+
+
+class MCG(nn.Module):
+    """MCG_N: N CG blocks, each fed the running average of all previous outputs (the paper's skips)."""
+
+    def __init__(self, dim: int, context_dim: int | None = None, num_blocks: int = 3, hidden: int = 1,
+                 pool: str = "max", layer_norm: bool = True):
+        super().__init__()
+        context_dim = context_dim or dim
+        # The first block sees the given context; later ones the running average of pooled outputs (width dim).
+        self.blocks = nn.ModuleList(
+            [CGBlock(dim, context_dim if i == 0 else dim, hidden, pool, layer_norm) for i in range(num_blocks)]
+        )
+        self.context_proj = nn.Linear(context_dim, dim) if context_dim != dim else nn.Identity()
+
+    def forward(
+        self, s: torch.Tensor, mask: torch.Tensor | None, c: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        if c is None:
+            c = s.new_ones(s.shape[0], self.blocks[0].context_mlp[0].in_features)
+        if mask is not None and bool(mask.all()):
+            mask = None  # nothing to mask: skip the masking work in every block
+        s_sum, c_sum = s, self.context_proj(c)
+        s_avg, c_avg, c_in = s, c_sum, c
+        for k, block in enumerate(self.blocks):
+            s_new, c_new = block(s_avg, mask, c_in)
+            s_sum = s_sum + s_new
+            c_sum = c_sum + c_new
+            s_avg, c_avg = s_sum * (1.0 / (k + 2)), c_sum * (1.0 / (k + 2))
+            c_in = c_avg
+        return s_avg, c_avg
+
+
+class MaxPoolSet(nn.Module):
+    """Ablation: MLP([s_i, c]) then max pooling (PointNet style)."""
+
+    def __init__(self, dim: int, context_dim: int | None = None, num_blocks: int = 3, hidden: int = 1,
+                 pool: str = "max", layer_norm: bool = True):
+        super().__init__()
+        self.mlp = MLP(dim + (context_dim or dim), dim, max(num_blocks - 1, 0) + hidden, width=dim,
+                       layer_norm=layer_norm)
+        self.context_dim = context_dim or dim
+
+    def forward(self, s, mask, c):
+        if c is None:
+            c = s.new_ones(s.shape[0], self.context_dim)
+        out = self.mlp(torch.cat([s, c.unsqueeze(1).expand(-1, s.shape[1], -1)], -1))
+        if mask is not None:
+            out = out * mask.unsqueeze(-1)
+        return out, masked_pool(out, mask, "max")
+
+
+class DeepSet(nn.Module):
+    """Ablation: rho([sum_i phi(s_i), c]) (Zaheer et al.); elements pass through phi."""
+
+    def __init__(self, dim: int, context_dim: int | None = None, num_blocks: int = 3, hidden: int = 1,
+                 pool: str = "max", layer_norm: bool = True):
+        super().__init__()
+        self.context_dim = context_dim or dim
+        self.phi = MLP(dim, dim, max(num_blocks - 1, 0) + hidden, width=dim, final_act=True, layer_norm=layer_norm)
+        self.rho = MLP(dim + self.context_dim, dim, hidden, width=dim, layer_norm=layer_norm)
+
+    def forward(self, s, mask, c):
+        if c is None:
+            c = s.new_ones(s.shape[0], self.context_dim)
+        phi = self.phi(s)
+        if mask is not None:
+            phi = phi * mask.unsqueeze(-1)
+        pooled = self.rho(torch.cat([phi.sum(1), c], -1))
+        return phi, pooled
+
+
+class TransformerSet(nn.Module):
+    """Ablation: self-attention over the elements plus one context token; pooled = the context token."""
+
+    def __init__(self, dim: int, context_dim: int | None = None, num_blocks: int = 3, hidden: int = 1,
+                 pool: str = "max", layer_norm: bool = True):
+        super().__init__()
+        self.context_dim = context_dim or dim
+        self.context_in = nn.Linear(self.context_dim, dim)
+        heads = 4 if dim % 4 == 0 else 1
+        layer = nn.TransformerEncoderLayer(dim, heads, dim_feedforward=2 * dim, dropout=0.0, batch_first=True)
+        self.encoder = nn.TransformerEncoder(layer, num_blocks, enable_nested_tensor=False)
+
+    def forward(self, s, mask, c):
+        if c is None:
+            c = s.new_ones(s.shape[0], self.context_dim)
+        tokens = torch.cat([self.context_in(c).unsqueeze(1), s], 1)
+        pad = None
+        if mask is not None:
+            pad = torch.cat([mask.new_zeros(mask.shape[0], 1), ~mask], 1)  # the context token is always present
+        out = self.encoder(tokens, src_key_padding_mask=pad)
+        elems = out[:, 1:]
+        if mask is not None:
+            elems = elems * mask.unsqueeze(-1)
+        return elems, out[:, 0]
+
+
+SET_FUNCTION_CLASSES = {"mcg": MCG, "maxpool": MaxPoolSet, "deepset": DeepSet, "transformer": TransformerSet}
+
+
+def make_set_function(kind: str, dim: int, context_dim: int | None, num_blocks: int, hidden: int = 1,
+                      pool: str = "max", layer_norm: bool = True) -> nn.Module:
+    """A set function by config name ("mcg", "maxpool", "deepset", "transformer")."""
+    if kind not in SET_FUNCTION_CLASSES:
+        raise ValueError(f"unknown set function {kind!r}; known: {sorted(SET_FUNCTION_CLASSES)}")
+    return SET_FUNCTION_CLASSES[kind](dim, context_dim, max(num_blocks, 1), hidden, pool, layer_norm)
