@@ -1,0 +1,153 @@
+"""MPPVectorEnv: `num_envs` MPPReplay scenes stepped together in array operations (one SceneBatch),
+one predictor call per step for every agent of every scene that needs a forecast, and gymnasium's
+next-step autoreset (the step after an episode ends resets that scene to the next scenario)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from mpp_env.envs.batch import SceneBatch, choose_controlled
+from mpp_env.envs.config import REWARD_TERMS, EnvConfig, ScenarioSource
+from mpp_env.envs.observation import build_observation, observation_space
+from mpp_env.envs.prediction import make_forecaster
+from mpp_env.envs.rendering import render_scene
+
+
+def _first_agent(tree: Any) -> Any:
+    """[B,A,...] -> [B,...] (the single controlled slot)."""
+    if isinstance(tree, dict):
+        return {k: _first_agent(v) for k, v in tree.items()}
+    return tree[:, 0]
+
+
+class MPPVectorEnv(VectorEnv):
+    """A batched MPPReplay: the same options (see MPPReplay), `num_envs` scenes, arrays [num_envs, ...].
+
+    `reset(options={"scenarios": [id, ...]})` names one scenario per scene. `info` holds flat arrays per scene:
+    `scenario_index` (into the data source's `ids`), `step`, `expert_action [num_envs, A]`, `term_<name>`
+    (reward terms) and `metric_<name>` (the episode metrics so far).
+    `autoreset_mode`: SAME_STEP (default; what TorchRL's GymWrapper needs: a finished scene is reset
+    within the step, its last observation and info in `info["final_obs"]` / `info["final_info"]`),
+    NEXT_STEP (gymnasium's default) or DISABLED (reset finished scenes with
+    `reset(options={"reset_mask": mask})`).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10, "autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(self, num_envs: int, data: Any = "default", predictor: Any = "default", render_mode: str | None = None,
+                 autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP, **options: Any):
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        observation = options.pop("observation", None)
+        reward = options.pop("reward", None)
+        self.cfg = EnvConfig(data=data, predictor=predictor, observation=dict(observation or {}),
+                             reward=dict(reward or {}), render_mode=render_mode, **options)
+        self.num_envs = num_envs
+        self.render_mode = render_mode
+        self.autoreset_mode = AutoresetMode(autoreset_mode)
+        self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode}
+        self.source = ScenarioSource(data)
+        self.forecaster = make_forecaster(self.cfg, predictor)
+        self.engine = SceneBatch(self.cfg, num_envs, 1, self.forecaster)
+        self.with_prediction = self.forecaster is not None and self.cfg.part("prediction")
+        self.single_observation_space = observation_space(self.cfg, self.forecaster.dims if self.with_prediction
+                                                          else None)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.single_action_space = spaces.Box(-1.0, 1.0, (self.engine.action_dim,), np.float32)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self._rng = np.random.default_rng()
+        self._needs_reset = np.zeros(num_envs, bool)
+
+    def _draw(self, count: int) -> list:
+        return [self.source[int(i)] for i in self._rng.integers(len(self.source), size=count)]
+
+    def _load(self, slots: list[int], scenarios: list) -> None:
+        ctrl = [choose_controlled(sc, self.cfg.agent, self._rng) for sc in scenarios]
+        self.engine.load(slots, scenarios, ctrl)
+
+    def _observation(self) -> dict[str, Any]:
+        return _first_agent(build_observation(self.engine, self.with_prediction))
+
+    def _info(self, out: dict[str, Any] | None) -> dict[str, Any]:
+        """Flat per-scene info arrays (flat so that TorchRL can read them): metric_<name>, term_<name>, ..."""
+        e = self.engine
+        info: dict[str, Any] = {
+            # Scenario ids as their index in the data source: numeric, so TorchRL can stack infos.
+            "scenario_index": np.array([self.source.index_of(sc.scenario_id) for sc in e.scenarios]),
+            "step": e.state.step.copy(),
+            "expert_action": e.expert_action()[:, 0],
+        }
+        info.update({f"metric_{k}": v[:, 0] for k, v in e.metrics.result().items()})
+        terms = out["terms"] if out is not None else {k: np.zeros((self.num_envs, 1)) for k in REWARD_TERMS}
+        info.update({f"term_{k}": v[:, 0] for k, v in terms.items()})
+        return info
+
+    def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
+        if isinstance(seed, list | tuple):
+            seed = seed[0] if seed else None
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        options = options or {}
+        mask = options.get("reset_mask")
+        if mask is not None and self.engine.state is not None:
+            slots = [int(i) for i in np.nonzero(np.asarray(mask, bool))[0]]
+            if slots:
+                self._load(slots, self._draw(len(slots)))
+                self._needs_reset[slots] = False
+            return self._observation(), self._info(None)
+        ids = options.get("scenarios")
+        scenarios = [self.source.get(i) for i in ids] if ids is not None else self._draw(self.num_envs)
+        if len(scenarios) != self.num_envs:
+            raise ValueError(f"options['scenarios'] names {len(scenarios)} scenarios for {self.num_envs} envs")
+        self._load(list(range(self.num_envs)), scenarios)
+        self._needs_reset[:] = False
+        return self._observation(), self._info(None)
+
+    def step(self, actions: np.ndarray):
+        if self.engine.state is None:
+            raise RuntimeError("call reset() before step()")
+        actions = np.asarray(actions, np.float64).reshape(self.num_envs, 1, -1)
+        next_step = self.autoreset_mode == AutoresetMode.NEXT_STEP
+        stepped = ~self._needs_reset if next_step else ~self.engine.state.done
+        out = self.engine.step(actions, stepped)
+        if next_step:
+            resets = np.nonzero(self._needs_reset)[0]
+            if resets.size:
+                self._load(list(resets), self._draw(resets.size))
+        reward = np.where(stepped, out["reward"][:, 0], 0.0)
+        terminated = out["terminated"][:, 0] & stepped
+        truncated = out["truncated"][:, 0] & stepped
+        done = terminated | truncated
+        self._needs_reset = done.copy()
+        obs = self._observation()
+        info = self._info(out)
+        if self.autoreset_mode == AutoresetMode.SAME_STEP and done.any():
+            # gymnasium's layout: per-scene final observations (None where not done), final infos.
+            final_obs = np.empty(self.num_envs, dtype=object)
+            for b in np.nonzero(done)[0]:
+                final_obs[b] = {k: (v[b] if not isinstance(v, dict) else {kk: vv[b] for kk, vv in v.items()})
+                                for k, v in obs.items()}
+            final_info = dict(info)
+            slots = list(np.nonzero(done)[0])
+            self._load(slots, self._draw(len(slots)))
+            self._needs_reset[:] = False
+            obs = self._observation()
+            info = {**self._info(None), **{k: v for k, v in info.items() if k.startswith("term_")}}
+            info.update(final_obs=final_obs, _final_obs=done.copy(), final_info=final_info,
+                        _final_info=done.copy())
+        return obs, reward, terminated, truncated, info
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        if self.render_mode != "rgb_array":
+            return None
+        return tuple(render_scene(self.engine, b) for b in range(self.num_envs))
+
+
+def make_vec(num_envs: int = 16, **kwargs: Any) -> MPPVectorEnv:
+    """A batched MPPReplay with `num_envs` scenes (keyword arguments as for MPPReplay)."""
+    return MPPVectorEnv(num_envs, **kwargs)

@@ -1,0 +1,216 @@
+"""Closed-loop driving metrics over batched numpy arrays: collision, offroad, progress, log divergence,
+kinematic infeasibility, jerk and goal reached, per step and accumulated per episode.
+
+Shapes: the controlled agents are `[B, A]` (scenes x controlled slots), the other agents `[B, N]`,
+map segments gathered per controlled agent `[B, A, C]`. Every function is pure except
+`EpisodeMetrics`, which accumulates the per-step values of an episode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+# ---- geometry ------------------------------------------------------------------------------
+def box_corners(xy: np.ndarray, heading: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """Corners [..., 4, 2] of oriented boxes: centre `xy [...,2]`, `heading [...]`, `size [...,2]` (length, width)."""
+    c, s = np.cos(heading)[..., None], np.sin(heading)[..., None]
+    half_l, half_w = 0.5 * size[..., 0:1], 0.5 * size[..., 1:2]
+    sign_l = np.array([1.0, 1.0, -1.0, -1.0])
+    sign_w = np.array([1.0, -1.0, -1.0, 1.0])
+    lx, ly = sign_l * half_l, sign_w * half_w
+    return np.stack([xy[..., 0:1] + c * lx - s * ly, xy[..., 1:2] + s * lx + c * ly], -1)
+
+
+def boxes_overlap(
+    xy_a: np.ndarray, heading_a: np.ndarray, size_a: np.ndarray,
+    xy_b: np.ndarray, heading_b: np.ndarray, size_b: np.ndarray,
+) -> np.ndarray:
+    """Separating-axis test of two sets of oriented boxes (broadcast against each other) -> bool [...]."""
+    ca, cb = box_corners(xy_a, heading_a, size_a), box_corners(xy_b, heading_b, size_b)
+    ha, hb = np.broadcast_arrays(heading_a, heading_b)
+    # The four candidate axes: each box's heading and its normal.
+    angles = np.stack([ha, ha + np.pi / 2, hb, hb + np.pi / 2], -1)
+    ax, ay = np.cos(angles)[..., :, None], np.sin(angles)[..., :, None]  # [..., 4, 1]
+    proj_a = ax * ca[..., None, :, 0] + ay * ca[..., None, :, 1]  # [..., 4 axes, 4 corners]
+    proj_b = ax * cb[..., None, :, 0] + ay * cb[..., None, :, 1]
+    separated = (proj_a.max(-1) < proj_b.min(-1)) | (proj_b.max(-1) < proj_a.min(-1))
+    return ~separated.any(-1)
+
+
+def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance [...] from points to segments a-b (broadcast) and the fraction t [...] of the closest point."""
+    abx, aby = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    apx, apy = p[..., 0] - a[..., 0], p[..., 1] - a[..., 1]
+    t = np.clip((apx * abx + apy * aby) / np.maximum(abx * abx + aby * aby, 1e-12), 0.0, 1.0)
+    return np.sqrt((apx - t * abx) ** 2 + (apy - t * aby) ** 2), t
+
+
+def segments_intersect(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Whether segment p0-p1 properly crosses segment a-b (broadcast) -> bool [...]."""
+
+    def cross(o: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        return (u[..., 0] - o[..., 0]) * (v[..., 1] - o[..., 1]) - (u[..., 1] - o[..., 1]) * (v[..., 0] - o[..., 0])
+
+    d1, d2 = cross(a, b, p0), cross(a, b, p1)
+    d3, d4 = cross(p0, p1, a), cross(p0, p1, b)
+    return (d1 * d2 < 0) & (d3 * d4 < 0)
+
+
+# ---- per-step metrics -----------------------------------------------------------------------
+def collisions(
+    xy: np.ndarray, heading: np.ndarray, size: np.ndarray, index: np.ndarray,
+    all_xy: np.ndarray, all_heading: np.ndarray, all_size: np.ndarray, all_valid: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Controlled boxes `[B,A]` against every valid agent `[B,N]` (itself excluded by `index [B,A]`).
+
+    Returns (collided [B,A] bool, overlapping [B,A,N] bool).
+    """
+    n = all_xy.shape[1]
+    others = all_valid[:, None, :] & (np.arange(n)[None, None, :] != index[..., None])
+    # Only pairs whose bounding circles touch can overlap: the separating-axis test runs on those alone.
+    dx = xy[:, :, None, 0] - all_xy[:, None, :, 0]
+    dy = xy[:, :, None, 1] - all_xy[:, None, :, 1]
+    reach = 0.5 * (np.hypot(size[..., 0], size[..., 1])[:, :, None] + np.hypot(all_size[..., 0],
+                                                                              all_size[..., 1])[:, None, :])
+    bi, ai, ni = np.nonzero(others & (dx * dx + dy * dy <= reach * reach))
+    overlap = np.zeros(others.shape, bool)
+    if bi.size:
+        overlap[bi, ai, ni] = boxes_overlap(xy[bi, ai], heading[bi, ai], size[bi, ai], all_xy[bi, ni],
+                                            all_heading[bi, ni], all_size[bi, ni])
+    return overlap.any(-1), overlap
+
+
+def offroad(
+    xy: np.ndarray, prev_xy: np.ndarray, lane_a: np.ndarray, lane_b: np.ndarray, lane_mask: np.ndarray,
+    edge_a: np.ndarray, edge_b: np.ndarray, edge_mask: np.ndarray, max_lane_distance: float = 3.0,
+    edge_lane_distance: float = 1.5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Offroad [B,A]: farther than `max_lane_distance` from every lane centre, or crossing a road edge
+    while more than `edge_lane_distance` from a lane centre (edges drawn across lanes where roads
+    join, as at roundabout entries, are crossed legitimately close to a lane centre).
+
+    Lane and edge segments are those near each agent, `[B,A,C,2]` with masks `[B,A,C]`. Scenes with
+    no lane centre nearby judge by the road edges alone. Returns (offroad, lane distance [B,A]).
+    """
+    d, _ = point_segment_distance(xy[:, :, None], lane_a, lane_b)
+    d = np.where(lane_mask, d, np.inf)
+    lane_dist = d.min(-1) if d.shape[-1] else np.full(xy.shape[:2], np.inf)
+    has_lanes = lane_mask.any(-1)
+    far = has_lanes & (lane_dist > max_lane_distance)
+    crossed = (segments_intersect(prev_xy[:, :, None], xy[:, :, None], edge_a, edge_b) & edge_mask).any(-1)
+    crossed &= ~has_lanes | (lane_dist > edge_lane_distance)
+    return far | crossed, np.where(has_lanes, lane_dist, 0.0)
+
+
+def route_progress(xy: np.ndarray, route_xy: np.ndarray, route_s: np.ndarray, route_count: np.ndarray) -> np.ndarray:
+    """Arc length [B,A] of the projection of `xy` onto the logged route `route_xy [B,A,T,2]` (s `[B,A,T]`)."""
+    a, b = route_xy[:, :, :-1], route_xy[:, :, 1:]
+    d, t = point_segment_distance(xy[:, :, None], a, b)
+    seg_ok = np.arange(a.shape[2])[None, None] < np.maximum(route_count - 1, 1)[..., None]
+    d = np.where(seg_ok, d, np.inf)
+    i = np.argmin(d, -1)
+    s0 = np.take_along_axis(route_s[:, :, :-1], i[..., None], -1)[..., 0]
+    s1 = np.take_along_axis(route_s[:, :, 1:], i[..., None], -1)[..., 0]
+    frac = np.take_along_axis(t, i[..., None], -1)[..., 0]
+    return s0 + frac * (s1 - s0)
+
+
+def log_divergence(xy: np.ndarray, log_xy: np.ndarray, log_valid: np.ndarray) -> np.ndarray:
+    """Distance [B,A] to the logged position at the same step (0 where the log is invalid)."""
+    return np.where(log_valid, np.linalg.norm(xy - log_xy, axis=-1), 0.0)
+
+
+@dataclass(frozen=True)
+class KinematicLimits:
+    """Physical limits beyond which a trajectory is infeasible (defaults: the bicycle model's, 5% slack)."""
+
+    max_accel: float = 6.0
+    max_curvature: float = 0.3
+    slack: float = 1.05
+    min_distance: float = 0.05  # m per step below which curvature is not judged (noise)
+
+
+def kinematics(
+    xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, dt: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Acceleration, curvature and jerk [B,A] at the last of four steps `xy [B,A,4,2]`, `heading/speed [B,A,4]`."""
+    dt = dt.reshape((-1,) + (1,) * (speed.ndim - 2))
+    accel = np.diff(speed, axis=-1) / dt[..., None]  # [B,A,3]
+    jerk = (accel[..., -1] - accel[..., -2]) / dt
+    dist = np.linalg.norm(xy[..., -1, :] - xy[..., -2, :], axis=-1)
+    dyaw = (heading[..., -1] - heading[..., -2] + np.pi) % (2 * np.pi) - np.pi
+    curvature = np.where(dist > 1e-6, dyaw / np.maximum(dist, 1e-6), 0.0)
+    return accel[..., -1], curvature, jerk
+
+
+def infeasible(accel: np.ndarray, curvature: np.ndarray, step_distance: np.ndarray,
+               limits: KinematicLimits = KinematicLimits()) -> np.ndarray:
+    """Acceleration or curvature beyond the limits [B,A] bool."""
+    over_accel = np.abs(accel) > limits.max_accel * limits.slack
+    over_curv = (np.abs(curvature) > limits.max_curvature * limits.slack) & (step_distance > limits.min_distance)
+    return over_accel | over_curv
+
+
+def goal_reached(xy: np.ndarray, goal_xy: np.ndarray, radius: float = 2.0) -> np.ndarray:
+    """Within `radius` metres of the goal (the final logged position) [B,A] bool."""
+    return np.linalg.norm(xy - goal_xy, axis=-1) < radius
+
+
+# ---- episodes -------------------------------------------------------------------------------
+EPISODE_KEYS = (
+    "collision", "offroad", "goal_reached", "progress", "progress_ratio", "log_divergence",
+    "max_log_divergence", "infeasible_rate", "mean_abs_jerk", "steps",
+)
+
+
+class EpisodeMetrics:
+    """Accumulates per-step metrics of `[B, A]` controlled agents into episode metrics."""
+
+    def __init__(self, shape: tuple[int, ...]):
+        self.shape = shape
+        self._sums = {k: np.zeros(shape) for k in ("divergence", "infeasible", "jerk", "steps")}
+        self._any = {k: np.zeros(shape, bool) for k in ("collision", "offroad", "goal_reached")}
+        self._max_div = np.zeros(shape)
+        self._progress = np.zeros(shape)
+        self._route_length = np.ones(shape)
+
+    def reset(self, where: np.ndarray | slice = slice(None), route_length: np.ndarray | None = None) -> None:
+        """Clear the entries `where` (a [B] or [B,A] mask or slice) for a new episode."""
+        for arr in (*self._sums.values(), self._max_div, self._progress):
+            arr[where] = 0.0
+        for arr in self._any.values():
+            arr[where] = False
+        if route_length is not None:
+            self._route_length[where] = np.maximum(route_length[where] if np.ndim(route_length) else route_length, 1e-3)
+
+    def update(self, step: dict[str, np.ndarray], active: np.ndarray) -> None:
+        """Add one step's metrics (`collision, offroad, goal_reached, progress, log_divergence,
+        infeasible, jerk`: [B,A]) for the `active` [B,A] entries."""
+        for key in self._any:
+            self._any[key] |= step[key] & active
+        self._sums["divergence"] += np.where(active, step["log_divergence"], 0.0)
+        self._sums["infeasible"] += np.where(active, step["infeasible"], 0.0)
+        self._sums["jerk"] += np.where(active, np.abs(step["jerk"]), 0.0)
+        self._sums["steps"] += active
+        self._max_div = np.where(active, np.maximum(self._max_div, step["log_divergence"]), self._max_div)
+        self._progress = np.where(active, step["progress"], self._progress)
+
+    def result(self) -> dict[str, np.ndarray]:
+        """The episode metrics so far, each [B,A]."""
+        steps = np.maximum(self._sums["steps"], 1)
+        return {
+            "collision": self._any["collision"].copy(),
+            "offroad": self._any["offroad"].copy(),
+            "goal_reached": self._any["goal_reached"].copy(),
+            "progress": self._progress.copy(),
+            # A route shorter than half a metre (a parked vehicle's log) counts as complete.
+            "progress_ratio": np.where(self._route_length > 0.5, self._progress / self._route_length, 1.0),
+            "log_divergence": self._sums["divergence"] / steps,
+            "max_log_divergence": self._max_div.copy(),
+            "infeasible_rate": self._sums["infeasible"] / steps,
+            "mean_abs_jerk": self._sums["jerk"] / steps,
+            "steps": self._sums["steps"].astype(np.int64),
+        }

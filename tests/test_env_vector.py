@@ -1,0 +1,119 @@
+"""The batched vector env: matches single envs step for step, autoresets, one predictor call per step."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import mpp_env
+from mpp_env.data.random_scenario import random_scenario
+from mpp_env.envs.replay import MPPReplay
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """The predictor's small batches run far faster single-threaded on a shared CPU."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    # Different sizes, so the batch pads and re-pads on autoreset.
+    return [random_scenario(i, num_tracks=8 + 4 * i, num_steps=30 + 5 * i, num_map_points=300 + 200 * i,
+                            num_polylines=20) for i in range(4)]
+
+
+def test_vector_matches_single_envs(scenes):
+    ids = [s.scenario_id for s in scenes[:3]]
+    vec = mpp_env.make_vec(3, data=scenes, predictor=None, terminate_on=())
+    obs, info = vec.reset(seed=0, options={"scenarios": ids})
+    singles = [MPPReplay(data=scenes, predictor=None, terminate_on=()) for _ in ids]
+    sobs = [env.reset(options={"scenario": i})[0] for env, i in zip(singles, ids)]
+    rng = np.random.default_rng(0)
+    for _ in range(19):  # the shortest episode has 19 steps
+        for k in obs:
+            np.testing.assert_allclose(obs[k], np.stack([o[k] for o in sobs]), atol=1e-5, err_msg=k)
+        actions = rng.uniform(-1, 1, (3, 2)).astype(np.float32)
+        obs, reward, term, trunc, info = vec.step(actions)
+        outs = [env.step(a) for env, a in zip(singles, actions)]
+        sobs = [o[0] for o in outs]
+        np.testing.assert_allclose(reward, [o[1] for o in outs], atol=1e-6)
+        assert vec.observation_space.contains(obs)
+
+
+def test_autoreset_next_step(scenes):
+    vec = mpp_env.make_vec(4, data=scenes, predictor=None, autoreset_mode="NextStep")
+    obs, info = vec.reset(seed=3)
+    done_seen = np.zeros(4, bool)
+    episodes = 0
+    for _ in range(120):
+        obs, reward, term, trunc, info = vec.step(vec.action_space.sample())
+        assert np.isfinite(reward).all() and vec.observation_space.contains(obs)
+        # The step after an episode ends is a reset: zero reward, not done, a fresh episode.
+        assert (reward[done_seen] == 0).all() and not (term | trunc)[done_seen].any()
+        assert (info["metric_steps"][done_seen] == 0).all()
+        done_seen = term | trunc
+        episodes += done_seen.sum()
+    assert episodes > 4
+
+
+def test_autoreset_same_step_and_seeding(scenes):
+    vec = mpp_env.make_vec(4, data=scenes, predictor=None)
+    obs, info = vec.reset(seed=3)
+    episodes = 0
+    for _ in range(120):
+        obs, reward, term, trunc, info = vec.step(vec.action_space.sample())
+        done = term | trunc
+        assert np.isfinite(reward).all() and vec.observation_space.contains(obs)
+        if done.any():
+            episodes += done.sum()
+            assert (info["_final_obs"] == done).all() and (info["metric_steps"][done] == 0).all()
+            assert info["final_info"]["metric_steps"][done].min() > 0
+            b = int(np.nonzero(done)[0][0])
+            assert vec.single_observation_space.contains(info["final_obs"][b])
+    assert episodes > 4
+    a = mpp_env.make_vec(2, data=scenes, predictor=None)
+    b = mpp_env.make_vec(2, data=scenes, predictor=None)
+    oa, _ = a.reset(seed=5)
+    ob, _ = b.reset(seed=5)
+    for i in range(50):
+        act = np.random.default_rng(i).uniform(-1, 1, (2, 2))
+        ra, rb = a.step(act), b.step(act)
+        for k in oa:
+            assert np.array_equal(ra[0][k], rb[0][k])
+        assert np.array_equal(ra[1], rb[1])
+
+
+def test_autoreset_disabled_resets_by_mask(scenes):
+    vec = mpp_env.make_vec(2, data=scenes, predictor=None, autoreset_mode="Disabled", terminate_on=())
+    vec.reset(seed=0)
+    for _ in range(60):
+        obs, reward, term, trunc, info = vec.step(vec.action_space.sample())
+        if (term | trunc).any():
+            break
+    done = term | trunc
+    obs, info = vec.reset(options={"reset_mask": done})
+    assert (info["metric_steps"][done] == 0).all() and (info["metric_steps"][~done] > 0).all()
+
+
+def test_one_predictor_call_per_step_for_all_scenes(scenes):
+    from mpp_env.predictor import MultiPathPP, PredictorConfig
+
+    cfg = dataclasses.replace(PredictorConfig.preset("small"), num_heads=1, num_anchors=6, aggregation="topk",
+                              horizon=10)
+    vec = mpp_env.make_vec(4, data=scenes, predictor=MultiPathPP(cfg), forecast_horizon=10, max_agents=4,
+                           terminate_on=())
+    obs, info = vec.reset(seed=0)
+    calls, rows = vec.forecaster.calls, vec.forecaster.rows
+    obs, *_ = vec.step(info["expert_action"])
+    assert vec.forecaster.calls == calls + 1
+    assert vec.forecaster.rows - rows > 4  # the K nearest of every scene and the egos, in one batch
+    assert obs["prediction"]["means"].shape[:3] == (4, 4, cfg.num_modes)
+    assert vec.observation_space.contains(obs)
