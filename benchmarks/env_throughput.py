@@ -49,7 +49,8 @@ def default_scenes(count: int) -> tuple[list, str]:
 
     if (DEFAULT_DATASET_DIR / "store.json").exists() and len(ScenarioStore("default")):
         store = ScenarioStore("default")
-        return [store[i] for i in range(min(len(store), 64))], f"default ({len(store)} scenes)"
+        count = min(len(store), 64)
+        return [store[i] for i in range(count)], f"default store, its first {count} of {len(store)} scenes"
     from mpp_env.data.synthetic import KINDS, simulate_scene
 
     return [simulate_scene(KINDS[i % len(KINDS)], i) for i in range(count)], f"synthetic ({count} recorded now)"
@@ -61,15 +62,19 @@ def womd_sized(count: int) -> list:
     return [random_scenario(i, num_tracks=100, num_map_points=30000) for i in range(count)]
 
 
-def measure(num_envs: int, scenes: list, options: dict, seconds: float) -> tuple[float, float, int]:
-    """(vector steps/s, scene steps/s, resets) of make_vec(num_envs) over `seconds` of random actions."""
+def measure(num_envs: int, scenes: list, options: dict, seconds: float, warmup: float) -> tuple[float, float, int]:
+    """(vector steps/s, scene steps/s, resets) of make_vec(num_envs) over `seconds` of random actions
+    (autoreset included), after `warmup` seconds that fill the per-scenario caches."""
     import mpp_env
 
     env = mpp_env.make_vec(num_envs, data=scenes, **options)
     env.reset(seed=0)
     env.action_space.seed(0)
-    for _ in range(3):  # warm up caches (map segments, road encodings)
+    start = time.perf_counter()
+    for i in range(1_000_000):  # warm up caches (prepared scenes, maps, first-step forecasts, road encodings)
         env.step(env.action_space.sample())
+        if i >= 3 and time.perf_counter() - start > warmup:
+            break
     steps, resets, start = 0, 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         _, _, term, trunc, _ = env.step(env.action_space.sample())
@@ -85,6 +90,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest here)")
     parser.add_argument("--predictor", default="default", help="'default' checkpoint, a path, or 'random' init")
     parser.add_argument("--batches", default="1,16")
+    parser.add_argument("--warmup", type=float, default=3.0, help="seconds of warm-up per row (caches fill)")
     args = parser.parse_args()
 
     import torch
@@ -115,11 +121,24 @@ def main() -> None:
         dt = float(np.mean([s.dt for s in scenes]))
         for b in (int(x) for x in args.batches.split(",")):
             for mode, kwargs in modes.items():
-                vec_rate, scene_rate, resets = measure(b, scenes, kwargs, args.seconds)
+                vec_rate, scene_rate, resets = measure(b, scenes, kwargs, args.seconds, args.warmup)
                 sim = scene_rate * dt
                 print(f"{dname_:<11} {b:>6} {mode:<12} {vec_rate:>11.1f} {scene_rate:>13.1f} {sim:>9.1f} "
                       f"{sim / hw_sim:>8.1f}x {resets:>6} {peak_rss_mb():>8.0f}", flush=True)
-    print("\ntargets at 16 scenes: off >= 50x, every step >= 2x, every 5 >= 6x highway-fast-v0's simulated s/s")
+    # Steady state without terminations (episodes still truncate at the end of each log): the step
+    # cost alone, without the resets that random actions cause about once per vector step.
+    print("\nsteady state, no termination (terminate_on=(); random actions; NOT the target measurement):")
+    dt = float(np.mean([s.dt for s in datasets["default"]]))
+    for mode, kwargs in modes.items():
+        vec_rate, scene_rate, resets = measure(16, datasets["default"], {**kwargs, "terminate_on": ()}, args.seconds,
+                                               args.warmup)
+        sim = scene_rate * dt
+        print(f"{'default':<11} {16:>6} {mode:<12} {vec_rate:>11.1f} {scene_rate:>13.1f} {sim:>9.1f} "
+              f"{sim / hw_sim:>8.1f}x {resets:>6} {peak_rss_mb():>8.0f}", flush=True)
+    hw_steps_end, hw_sim_end = highway_fast(args.seconds)
+    print(f"\nhighway-fast-v0 again at the end: {hw_sim_end:.1f} simulated s/s (the machine's load drifts; the "
+          f"'x highway' column uses the first measurement, {hw_sim:.1f})")
+    print("targets at 16 scenes: off >= 50x, every step >= 2x, every 5 >= 6x highway-fast-v0's simulated s/s")
 
 
 if __name__ == "__main__":

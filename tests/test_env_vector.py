@@ -117,3 +117,56 @@ def test_one_predictor_call_per_step_for_all_scenes(scenes):
     assert vec.forecaster.rows - rows > 4  # the K nearest of every scene and the egos, in one batch
     assert obs["prediction"]["means"].shape[:3] == (4, 4, cfg.num_modes)
     assert vec.observation_space.contains(obs)
+
+
+def test_cached_first_observations_and_forecasts_equal_built_ones(scenes):
+    """Autoresets splice cached first observations / forecasts in: identical to building them again."""
+    from mpp_env.predictor import MultiPathPP, PredictorConfig
+
+    cfg = dataclasses.replace(PredictorConfig.preset("small"), num_heads=1, num_anchors=6, aggregation="topk",
+                              horizon=10)
+    model = MultiPathPP(cfg).eval()
+    envs = [mpp_env.make_vec(3, data=scenes, predictor=model, forecast_horizon=10, forecast_every=3, max_agents=4)
+            for _ in range(2)]
+    envs[1].reset_obs_size = 0
+    envs[1].forecaster.reset_cache_size = 0
+    for env in envs:  # road encodings reused across steps are an approximation: recompute them every refresh
+        env.forecaster.road_refresh = 1
+    outs = [env.reset(seed=3) for env in envs]
+    rng = np.random.default_rng(0)
+    resets = 0
+    for _ in range(40):
+        action = rng.uniform(-1, 1, envs[0].action_space.shape)  # random actions: frequent resets
+        outs = [env.step(action) for env in envs]
+        (obs_a, r_a, term_a, trunc_a, info_a), (obs_b, r_b, term_b, trunc_b, info_b) = outs
+        resets += int((term_a | trunc_a).sum())
+        assert (term_a == term_b).all() and np.allclose(r_a, r_b)
+        for key in ("ego", "agents", "road", "route", "traffic_lights"):
+            np.testing.assert_allclose(obs_a[key], obs_b[key], atol=1e-5, err_msg=key)
+        for key, value in obs_a["prediction"].items():
+            np.testing.assert_allclose(value, obs_b["prediction"][key], atol=1e-4, err_msg=key)
+        np.testing.assert_allclose(info_a["expert_action"], info_b["expert_action"], atol=1e-6)
+        assert (info_a["metric_steps"] == info_b["metric_steps"]).all()
+    assert resets > 5 and envs[0].reset_obs_hits > 0 and envs[0].forecaster.reset_hits > 0
+    assert envs[1].reset_obs_hits == 0 and envs[1].forecaster.reset_hits == 0
+
+
+def test_first_step_forecast_cache_follows_the_weights(scenes):
+    import torch
+
+    from mpp_env.predictor import MultiPathPP, PredictorConfig
+
+    cfg = dataclasses.replace(PredictorConfig.preset("small"), num_heads=1, num_anchors=6, aggregation="topk",
+                              horizon=10)
+    model = MultiPathPP(cfg).eval()
+    vec = mpp_env.make_vec(2, data=scenes, predictor=model, forecast_horizon=10, max_agents=4)
+    first, _ = vec.reset(seed=1)
+    again, _ = vec.reset(seed=1)
+    assert vec.forecaster.reset_hits == 2
+    np.testing.assert_array_equal(first["prediction"]["means"], again["prediction"]["means"])
+    with torch.no_grad():  # a training step changes the weights in place: cached forecasts are stale
+        for p in model.parameters():
+            p.mul_(1.5)
+    changed, _ = vec.reset(seed=1)
+    assert vec.forecaster.reset_hits == 2
+    assert not np.allclose(changed["prediction"]["means"], first["prediction"]["means"])

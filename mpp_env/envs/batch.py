@@ -16,11 +16,14 @@ from mpp_env.envs.config import EnvConfig
 from mpp_env.envs.road import SceneMap, put_padded, scene_map
 from mpp_env.metrics import closed_loop as cl
 from mpp_env.sim import agents as sim_agents
+from mpp_env.sim.arrays import gather
 from mpp_env.sim.dynamics import AgentPose, expert_action, make_dynamics
 from mpp_env.sim.state import SimState, advance, put_scene, single_scene, stack_scenes
 
-_MAP_CACHE_SIZE = 64  # scene maps kept (a WOMD-sized map is ~1.5 MB)
-_PREPARED_CACHE_SIZE = 64
+# Per-scenario caches: 256 holds the whole default dataset (240 scenes, about 0.5 MB each prepared);
+# a WOMD-sized map is ~1.5 MB.
+_MAP_CACHE_SIZE = 256
+_PREPARED_CACHE_SIZE = 256
 TIE_BREAK = 1e-9  # metres per index: breaks exact distance ties deterministically
 
 
@@ -105,6 +108,7 @@ class SceneBatch:
         self.scenarios: list[Scenario | None] = [None] * num_scenes
         self._maps: dict[str, SceneMap] = {}
         self._prepared: dict[tuple, tuple] = {}
+        self._starts: dict[tuple, tuple] = {}  # first-step road candidates and route start per prepared key
         b, a = num_scenes, num_controlled
         self.ctrl = np.full((b, a), -1, np.int64)
         self.ctrl_mask = np.zeros((b, a), bool)
@@ -133,6 +137,11 @@ class SceneBatch:
         self.paths: sim_agents.LoggedPaths | None = None
         self.idm_s = self.idm_speed = None
         self._now: dict[str, np.ndarray] = {}
+        self.tick = 0  # steps since every slot was last loaded: the clock batched forecast refreshes follow
+        self.loads = 0  # load() calls so far
+        # Observed acceleration / yaw rate are zero at an episode's first step unless the loaded history is
+        # the scene's real past (a live simulation reloaded each step).
+        self.kinematics_from_history = False
 
     def now(self, name: str) -> np.ndarray:
         """State field `name` at each scene's current step [B,N,...], cached until the state changes."""
@@ -151,10 +160,15 @@ class SceneBatch:
             m = self._maps[key] = scene_map(sc)
         return m
 
-    def _prepare(self, sc: Scenario, ctrl: np.ndarray) -> tuple[dict[str, np.ndarray], tuple[np.ndarray, ...]]:
-        """The scene's SimState fields and logged paths / IDM start (cached: resets reuse them)."""
-        key = (sc.scenario_id, sc.num_tracks, sc.num_steps, tuple(int(c) for c in ctrl))
-        hit = self._prepared.get(key)
+    @staticmethod
+    def _prepared_key(sc: Scenario, ctrl: np.ndarray) -> tuple:
+        return (sc.scenario_id, sc.num_tracks, sc.num_steps, tuple(int(c) for c in ctrl))
+
+    def _prepare(self, sc: Scenario, ctrl: np.ndarray, cacheable: bool = True
+                 ) -> tuple[dict[str, np.ndarray], tuple[np.ndarray, ...]]:
+        """The scene's SimState fields and logged paths / IDM start (cached unless not `cacheable`)."""
+        key = self._prepared_key(sc, ctrl)
+        hit = self._prepared.get(key) if cacheable else None
         if hit is not None:
             return hit
         mask = np.zeros(sc.num_tracks, bool)
@@ -165,16 +179,26 @@ class SceneBatch:
         paths = sim_agents.logged_paths(one)
         s0, v0 = sim_agents.idm_start(one, paths)
         hit = (single, (paths.xy[0], paths.s[0], paths.count[0], paths.desired_speed[0], s0[0], v0[0]))
+        if not cacheable:
+            return hit
         if len(self._prepared) >= _PREPARED_CACHE_SIZE:
             self._prepared.pop(next(iter(self._prepared)))
         self._prepared[key] = hit
         return hit
 
-    def load(self, slots: list[int], scenarios: list[Scenario], controlled: list[np.ndarray]) -> None:
-        """Put scenarios into slots, each with its controlled track indices (at most A)."""
+    def load(self, slots: list[int], scenarios: list[Scenario], controlled: list[np.ndarray],
+             cacheable: bool = True, new_episode: bool = True) -> None:
+        """Put scenarios into slots, each with its controlled track indices (at most A).
+
+        `cacheable=False` for scenes whose content changes under the same scenario id (a live simulation
+        reloaded each step: only its map is cached); `new_episode=False` keeps the forecaster's per-agent
+        road encodings of those slots (the same agents, a step later)."""
         self._now = {}
+        self.loads += 1
+        if len(set(slots)) == self.B:
+            self.tick = 0
         controlled = [np.asarray(c, np.int64)[: self.A] for c in controlled]
-        prepared = [self._prepare(sc, ctrl) for sc, ctrl in zip(scenarios, controlled)]
+        prepared = [self._prepare(sc, ctrl, cacheable) for sc, ctrl in zip(scenarios, controlled)]
         if self.state is None:
             if sorted(slots) != list(range(self.B)):
                 raise ValueError("the first load must fill every slot")
@@ -188,14 +212,30 @@ class SceneBatch:
         self._load_paths(slots, [p[1] for p in prepared])
         for b, sc, ctrl in zip(slots, scenarios, controlled):
             self._load_slot(b, sc, ctrl)
-        self._refresh_candidates(force_rows=np.asarray(slots))
         rows = np.asarray(slots)
-        self.route_s0[rows] = self._progress_at(rows)
+        # The nearest-segment candidates and route start at the first step are fixed per scene: cached.
+        keys = [self._prepared_key(sc, ctrl) for sc, ctrl in zip(scenarios, controlled)]
+        starts = [self._starts.get(k) if cacheable else None for k in keys]
+        miss = np.array([s is None for s in starts])
+        if miss.any():
+            self._refresh_candidates(force_rows=rows[miss])
+            self.route_s0[rows[miss]] = self._progress_at(rows[miss])
+        for b, k, start in zip(rows, keys, starts):
+            if start is None:
+                if cacheable:
+                    if len(self._starts) >= _PREPARED_CACHE_SIZE:
+                        self._starts.pop(next(iter(self._starts)))
+                    self._starts[k] = (self.cand[b].copy(), self.cand_mask[b].copy(), self.cand_center[b].copy(),
+                                       self.cand_reach[b].copy(), self.route_s0[b].copy())
+            else:
+                (self.cand[b], self.cand_mask[b], self.cand_center[b], self.cand_reach[b],
+                 self.route_s0[b]) = start
+        self._now.pop("candidates", None)
         self.route_len[rows] = np.maximum(self._route_total[rows] - self.route_s0[rows], 1e-3)
         self.progress[rows] = self.route_s0[rows]
         self.metrics.reset(rows, self.route_len)
         if self.predictor is not None:
-            self.predictor.reset_slots(self, slots)
+            self.predictor.reset_slots(self, slots, cacheable, new_episode)
 
     def _load_paths(self, slots: list[int], paths: list[tuple[np.ndarray, ...]]) -> None:
         """Logged paths (for routes and IDM) and IDM state of the loaded slots, kept at the state's padding."""
@@ -241,7 +281,7 @@ class SceneBatch:
         valid = take(st.log_valid[b : b + 1], idx)[0]  # [A,T]
         last = np.where(valid.any(-1), st.num_steps - 1 - np.argmax(valid[:, ::-1], -1), 0)
         self.goal_xy[b] = take(st.log_xy[b : b + 1], idx)[0][np.arange(self.A), last]
-        s_total = np.take_along_axis(take(self.paths.s[b : b + 1], idx)[0],
+        s_total = gather(take(self.paths.s[b : b + 1], idx)[0],
                                      np.maximum(take(self.paths.count[b : b + 1], idx)[0] - 1, 0)[:, None], -1)[:, 0]
         self._route_total[b] = s_total
         self.goal_given[b] = False
@@ -283,7 +323,7 @@ class SceneBatch:
         p = min(self.cfg.max_road_segments, s_count)
         if s_count > c:
             pick = np.argpartition(d, c - 1, axis=1)[:, :c]
-            dp = np.take_along_axis(d, pick, 1)
+            dp = gather(d, pick, 1)
             r_p = np.partition(dp, p - 1, axis=1)[:, p - 1]
             mask = np.isfinite(dp)
             r_c = np.where(mask, dp, -np.inf).max(1)
@@ -293,7 +333,7 @@ class SceneBatch:
             reach = np.where(mask.all(1), 0.5 * np.maximum(gap, 0.0), np.inf)
         else:
             pick = np.broadcast_to(np.arange(s_count), (rows_b.size, s_count))
-            mask = np.isfinite(np.take_along_axis(d, pick, 1))
+            mask = np.isfinite(gather(d, pick, 1))
             pick = np.pad(pick, ((0, 0), (0, c - s_count)))
             mask = np.pad(mask, ((0, 0), (0, c - s_count)))
             reach = np.full(rows_b.size, np.inf)
@@ -360,6 +400,7 @@ class SceneBatch:
         valid[bi, ci] = self.active[bi, ai]
         prev_xy = cx
         advance(st, xy, heading, speed, valid, scenes)
+        self.tick += 1
         self._now = {}
         return self._evaluate(prev_xy, scenes)
 
@@ -383,7 +424,7 @@ class SceneBatch:
         divergence = cl.log_divergence(xy, log_xy, log_valid)
         # The last four simulated steps of each controlled agent, for acceleration, curvature and jerk.
         t_idx = np.clip(st.step[:, None] + np.arange(-3, 1)[None], 0, st.num_steps - 1)  # [B,4]
-        hist = lambda arr: take(np.take_along_axis(arr, t_idx[:, None, :, None] if arr.ndim == 4 else  # noqa: E731
+        hist = lambda arr: take(gather(arr, t_idx[:, None, :, None] if arr.ndim == 4 else  # noqa: E731
                                                    t_idx[:, None, :], 2), self.ctrl)
         accel, curvature, jerk = cl.kinematics(hist(st.xy), hist(st.heading), hist(st.speed), st.dt)
         step_dist = np.linalg.norm(xy - prev_xy, axis=-1)

@@ -32,6 +32,7 @@ from mpp_env.envs.batch import TIE_BREAK, SceneBatch, rotate_vectors, take, to_f
 from mpp_env.envs.config import EnvConfig
 from mpp_env.metrics.closed_loop import point_segment_distance
 from mpp_env.sim.agents import LoggedPaths, path_position
+from mpp_env.sim.arrays import gather
 
 OBS_LIMIT = 1.0e4
 EGO_DIM = 12
@@ -74,7 +75,7 @@ def observation_space(cfg: EnvConfig, prediction_dims: tuple[int, int, int] | No
 
 def _finite(x: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     """float32 copy with NaN -> 0, values clipped to +-OBS_LIMIT (inf included), masked rows zero."""
-    x = np.clip(x, -OBS_LIMIT, OBS_LIMIT)
+    x = np.minimum(np.maximum(x, -OBS_LIMIT), OBS_LIMIT)  # NaN stays NaN (then zeroed below)
     keep = ~np.isnan(x)
     if mask is not None:
         keep &= mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim))
@@ -92,9 +93,9 @@ def nearest_agents(engine: SceneBatch, k: int) -> tuple[np.ndarray, np.ndarray]:
     d = np.where(ok, d + TIE_BREAK * np.arange(n), np.inf)
     kk = min(k, n)
     pick = np.argpartition(d, kk - 1, axis=-1)[..., :kk] if kk < n else np.broadcast_to(np.arange(n), d.shape)
-    order = np.argsort(np.take_along_axis(d, pick, -1), axis=-1, kind="stable")
-    pick = np.take_along_axis(pick, order, -1)
-    mask = np.isfinite(np.take_along_axis(d, pick, -1)) & engine.active[..., None]
+    order = np.argsort(gather(d, pick, -1), axis=-1, kind="stable")
+    pick = gather(pick, order, -1)
+    mask = np.isfinite(gather(d, pick, -1)) & engine.active[..., None]
     if kk < k:
         pick = np.pad(pick, ((0, 0), (0, 0), (0, k - kk)))
         mask = np.pad(mask, ((0, 0), (0, 0), (0, k - kk)))
@@ -120,7 +121,8 @@ def build_observation(engine: SceneBatch, with_prediction: bool) -> dict[str, An
         prev_speed = take(st.at("speed", -1), engine.ctrl)
         prev_heading = take(st.at("heading", -1), engine.ctrl)
         dt = st.dt[:, None]
-        first = (st.step == st.start_step)[:, None]
+        first = (st.step == st.start_step)[:, None] & ~engine.kinematics_from_history
+        first = first | ~take(st.at("valid", -1), engine.ctrl)
         accel = np.where(first, 0.0, (speed - prev_speed) / dt)
         yaw_rate = np.where(first, 0.0, np.angle(np.exp(1j * (heading - prev_heading))) / dt)
         size = take(st.size, engine.ctrl)
@@ -152,14 +154,14 @@ def build_observation(engine: SceneBatch, with_prediction: bool) -> dict[str, An
         p = cfg.max_road_segments
         c = d.shape[-1]
         pick = np.argpartition(d, p - 1, axis=-1)[..., :p] if p < c else np.broadcast_to(np.arange(c), d.shape)
-        pick = np.take_along_axis(pick, np.argsort(np.take_along_axis(d, pick, -1), -1, kind="stable"), -1)
-        rmask = np.isfinite(np.take_along_axis(d, pick, -1))
-        ga = np.take_along_axis(a, pick[..., None], 2)
-        gb = np.take_along_axis(b, pick[..., None], 2)
-        gt = np.take_along_axis(t, pick, -1)
+        pick = gather(pick, np.argsort(gather(d, pick, -1), -1, kind="stable"), -1)
+        rmask = np.isfinite(gather(d, pick, -1))
+        ga = gather(a, pick[..., None], 2)
+        gb = gather(b, pick[..., None], 2)
+        gt = gather(t, pick, -1)
         closest = ga + gt[..., None] * (gb - ga)
         la, lb, lc = (to_frame(v, xy, heading) for v in (ga, gb, closest))
-        onehot = np.eye(NUM_POLYLINE_TYPES)[np.clip(np.take_along_axis(types, pick, -1), 0, NUM_POLYLINE_TYPES - 1)]
+        onehot = np.eye(NUM_POLYLINE_TYPES)[np.clip(gather(types, pick, -1), 0, NUM_POLYLINE_TYPES - 1)]
         feats = np.concatenate([la, lb, lc, np.linalg.norm(lc, axis=-1, keepdims=True), onehot], -1)
         if p > c:
             feats = np.pad(feats, ((0, 0), (0, 0), (0, p - c), (0, 0)))
@@ -168,7 +170,7 @@ def build_observation(engine: SceneBatch, with_prediction: bool) -> dict[str, An
         obs["road_mask"] = rmask.astype(np.int8)
     if cfg.part("route"):
         paths = _controlled_paths(engine)
-        total = np.take_along_axis(paths.s, np.maximum(paths.count - 1, 0)[..., None], -1)
+        total = gather(paths.s, np.maximum(paths.count - 1, 0)[..., None], -1)
         s = np.minimum(engine.progress[..., None] + cfg.route_spacing * np.arange(1, cfg.route_points + 1), total)
         pts, _ = path_position(paths, s)
         obs["route"] = _finite(to_frame(pts, xy, heading), active)
@@ -191,9 +193,9 @@ def _traffic_lights(engine: SceneBatch, xy: np.ndarray, heading: np.ndarray) -> 
     s = d.shape[-1]
     zz = min(z, s)
     pick = np.argsort(d, axis=-1, kind="stable")[..., :zz]
-    ok = np.isfinite(np.take_along_axis(d, pick, -1)) & engine.active[..., None]
-    pl = np.take_along_axis(local, pick[..., None], 2)
-    pg = np.take_along_axis(np.broadcast_to(group[:, None], d.shape), pick, -1)
+    ok = np.isfinite(gather(d, pick, -1)) & engine.active[..., None]
+    pl = gather(local, pick[..., None], 2)
+    pg = gather(np.broadcast_to(group[:, None], d.shape), pick, -1)
     feats = np.concatenate([pl, np.linalg.norm(pl, axis=-1, keepdims=True), np.eye(4)[pg],
                             np.ones(pick.shape + (1,))], -1)
     feats = _finite(feats, ok)

@@ -5,11 +5,16 @@ nearest of each controlled agent, and the controlled agents themselves for their
 Forecasts are kept in each scene's frame and, between refreshes (`forecast_every` > 1), shifted
 in time by the steps elapsed and moved into the current ego frame, so they stay correct in time
 and space. Agents that became one of the K nearest since the last refresh are masked until the next.
+In a batch, refreshes follow the engine's step counter (every `forecast_every` steps for all scenes
+at once) so that scenes reset at different times still share one predictor call. The forecast at an
+episode's first step depends only on the scenario, the controlled agents and the model's weights, so
+it is kept in an LRU per scenario (`RESET_CACHE_SIZE`) and autoresets rarely call the predictor.
 torch and the predictor are imported here only, when an env with a predictor is built.
 """
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +22,7 @@ import numpy as np
 
 from mpp_env.envs.batch import SceneBatch, take, to_frame
 from mpp_env.envs.config import EnvConfig
+from mpp_env.sim.arrays import gather
 
 
 def rotate_covariance(vxx: np.ndarray, vxy: np.ndarray, vyy: np.ndarray, c: np.ndarray, s: np.ndarray
@@ -27,6 +33,9 @@ def rotate_covariance(vxx: np.ndarray, vxy: np.ndarray, vyy: np.ndarray, c: np.n
     out_yy = ss * vxx + 2 * cs * vxy + cc * vyy
     out_xy = cs * (vxx - vyy) + (cc - ss) * vxy
     return np.stack([out_xx, out_xy, out_yy], -1)
+
+
+RESET_CACHE_SIZE = 512  # first-step forecasts kept (about 0.1 MB each)
 
 
 class PredictorUnavailableError(RuntimeError):
@@ -70,7 +79,6 @@ class Forecaster:
         import torch
 
         from mpp_env.data.random_scenario import random_scenario
-        from mpp_env.predictor import RoadEncodingCache
         from mpp_env.predictor.features import RoadCache, build_features
 
         self.torch = torch
@@ -81,7 +89,8 @@ class Forecaster:
         self.horizon = min(cfg.forecast_horizon, self.model_horizon)
         self.stored = min(self.model_horizon, self.horizon + cfg.forecast_every - 1)
         self.road_cache = RoadCache(max_scenes=64)  # bounded: a WOMD-sized map is megabytes
-        self.road_encodings = RoadEncodingCache(refresh_interval=road_refresh)
+        self.road_refresh = road_refresh  # steps a cached road encoding is reused (it depends on the agent's pose)
+        self._road_store: dict[tuple, tuple[int, Any]] = {}  # (slot, episode, agent) -> (step, encoding)
         probe = random_scenario(0, num_tracks=3, num_steps=12, num_map_points=20, num_polylines=4)
         with torch.no_grad():
             out = self.model(build_features([probe], [np.array([0])], [probe.current_index], model.cfg.features,
@@ -89,8 +98,13 @@ class Forecaster:
         self.dims = (int(out.embedding.shape[1]), int(out.means.shape[1]), self.horizon)
         self.num_modes = self.dims[1]
         self._tables_for: tuple[int, int] | None = None
+        self._reset_cache: OrderedDict[tuple, tuple[np.ndarray, ...]] = OrderedDict()
+        self.reset_cache_size = RESET_CACHE_SIZE
+        self._version_token: tuple | None = None
+        self._version: tuple = ()
         self.calls = 0
         self.rows = 0
+        self.reset_hits = 0
 
     # ---- tables -------------------------------------------------------------------------
     def _ensure_tables(self, engine: SceneBatch) -> None:
@@ -105,13 +119,81 @@ class Forecaster:
         self.has = np.zeros((b, n), bool)
         self.refresh_step = np.full(b, -1, np.int64)
         self.episode = np.zeros(b, np.int64) if self._tables_for is None else self.episode
+        self.fresh = np.zeros(b, bool)  # loaded and not forecast yet: the first-step forecast can be cached
+        self.reset_keys: list[tuple | None] = [None] * b
         self._tables_for = (b, n)
 
-    def reset_slots(self, engine: SceneBatch, slots: list[int]) -> None:
+    def reset_slots(self, engine: SceneBatch, slots: list[int], cacheable: bool = True,
+                    new_episode: bool = True) -> None:
+        """Forget the forecasts of reloaded slots (`cacheable`: their first-step forecast may be cached)."""
         self._ensure_tables(engine)
         self.has[slots] = False
         self.refresh_step[slots] = -1
-        self.episode[slots] += 1
+        if new_episode:
+            self.episode[slots] += 1
+        self.fresh[slots] = cacheable
+        for b in slots:
+            sc = engine.scenarios[b]
+            ctrl = engine.ctrl[b][engine.active[b]]
+            self.reset_keys[b] = (sc.scenario_id, sc.num_tracks, sc.num_steps, int(engine.state.step[b]),
+                                  tuple(int(c) for c in ctrl))
+
+    def _model_version(self, engine: SceneBatch | None = None) -> tuple:
+        """Changes whenever the model's weights or buffers are modified (in place or replaced). Read once per
+        engine step and load (weights change between env steps, in a training loop, never within one)."""
+        token = None if engine is None else (id(engine), engine.tick, engine.loads)
+        if token is not None and self._version_token == token:
+            return self._version
+        version = (id(self.model),) + tuple((id(t), t._version) for t in self.model.state_dict(keep_vars=True).values())
+        self._version_token, self._version = token, version
+        return version
+
+    def _from_reset_cache(self, engine: SceneBatch, due: np.ndarray) -> np.ndarray:
+        """Fill due fresh slots from the first-step cache; returns `due` without the slots served."""
+        st = engine.state
+        cand = np.nonzero(due & self.fresh & (st.step == st.start_step))[0]
+        if cand.size == 0:
+            return due
+        version = self._model_version(engine)
+        due = due.copy()
+        for b in cand:
+            hit = self._reset_cache.get((version, self.reset_keys[b]))
+            if hit is None:
+                continue
+            self._reset_cache.move_to_end((version, self.reset_keys[b]))
+            agents, means, covs, probs, emb = hit
+            self.has[b] = False
+            self.means[b, agents], self.covs[b, agents], self.probs[b, agents] = means, covs, probs
+            self.embedding[b, agents] = emb
+            self.has[b, agents] = True
+            self.refresh_step[b] = engine.state.step[b]
+            self.fresh[b] = False
+            due[b] = False
+            self.reset_hits += 1
+        return due
+
+    def serve_reset(self, engine: SceneBatch, slots: np.ndarray) -> bool:
+        """Fill freshly loaded `slots` from the first-step cache; True when every one of them was served."""
+        self._ensure_tables(engine)
+        due = np.zeros(engine.B, bool)
+        due[slots] = True
+        return not self._from_reset_cache(engine, due).any()
+
+    def _to_reset_cache(self, engine: SceneBatch, rows: list[tuple[int, np.ndarray]]) -> None:
+        """Keep the first-step forecasts of fresh slots just predicted."""
+        version = None
+        st = engine.state
+        for b, agents in rows:
+            if not self.fresh[b] or st.step[b] != st.start_step[b] or self.reset_cache_size <= 0:
+                continue
+            self.fresh[b] = False
+            version = version or self._model_version(engine)
+            agents = np.unique(agents)
+            self._reset_cache[(version, self.reset_keys[b])] = (
+                agents, self.means[b, agents].copy(), self.covs[b, agents].copy(), self.probs[b, agents].copy(),
+                self.embedding[b, agents].copy())
+            if len(self._reset_cache) > self.reset_cache_size:
+                self._reset_cache.popitem(last=False)
 
     def after_step(self, engine: SceneBatch) -> None:
         """Nothing: forecasts are computed lazily when observed."""
@@ -139,15 +221,12 @@ class Forecaster:
         step_per_row = [s for s, a in zip(steps, agents) for _ in a]
         fcfg = self.model.cfg.features
         with torch.no_grad():
-            enc = self.road_encodings.get(keys, step_per_row)
-            if enc is None:
-                batch = self.build_features(views, agents, steps, fcfg, cache=self.road_cache)
+            if self.model.road_encoder is None:
+                batch = self.build_features(views, agents, steps, fcfg, road=False, cache=self.road_cache)
                 out = self.model(batch)
-                if out.road_encoding is not None:
-                    self.road_encodings.put(keys, step_per_row, out.road_encoding)
             else:
                 batch = self.build_features(views, agents, steps, fcfg, road=False, cache=self.road_cache)
-                out = self.model(batch, road_encoding=enc)
+                out = self.model(batch, road_encoding=self._road_encodings(views, agents, steps, keys, step_per_row))
         self.calls += 1
         self.rows += len(keys)
         scene = batch["scene_index"].numpy()
@@ -176,6 +255,34 @@ class Forecaster:
         for b, _ in rows:
             self.refresh_step[b] = st.step[b]
 
+    def _road_encodings(self, views: list, agents: list[np.ndarray], steps: list[int], keys: list[tuple],
+                        step_per_row: list[int]) -> Any:
+        """Road encodings [rows, W]: cached ones (at most `road_refresh` steps old) and, for the rest only,
+        road features and the road encoder run on just those rows."""
+        torch = self.torch
+        store = self._road_store
+        hits = [store.get(k) for k in keys]
+        fresh = [h is not None and 0 <= t - h[0] < self.road_refresh for h, t in zip(hits, step_per_row)]
+        if not all(fresh):
+            miss = np.logical_not(fresh)
+            ends = np.cumsum([len(a) for a in agents])
+            sub_views, sub_agents, sub_steps = [], [], []
+            for i, (view, ags) in enumerate(zip(views, agents)):
+                m = miss[ends[i] - len(ags): ends[i]]
+                if m.any():
+                    sub_views.append(view)
+                    sub_agents.append(ags[m])
+                    sub_steps.append(steps[i])
+            sub = self.build_features(sub_views, sub_agents, sub_steps, self.model.cfg.features, cache=self.road_cache)
+            nb = self.model.normalize(sub)
+            state = self.model.history_encoder(nb["history"], nb["history_diff"], nb["history_valid"])
+            enc = self.model.encode_road(nb, state)
+            if len(store) > 100_000:
+                store.clear()
+            for j, i in enumerate(np.nonzero(miss)[0]):
+                hits[i] = store[keys[i]] = (step_per_row[i], enc[j])
+        return torch.stack([h[1] for h in hits])
+
     # ---- serving ------------------------------------------------------------------------
     def observe(self, engine: SceneBatch, idx: np.ndarray, mask: np.ndarray) -> dict[str, np.ndarray]:
         """The `prediction` observation [B,A,...] for the K agents `idx [B,A,K]` (mask [B,A,K])."""
@@ -183,7 +290,11 @@ class Forecaster:
 
         self._ensure_tables(engine)
         st = engine.state
-        due = (self.refresh_step < 0) | (st.step - self.refresh_step >= self.cfg.forecast_every)
+        every = self.cfg.forecast_every
+        age_now = st.step - self.refresh_step
+        # Scenes refresh together on the engine's clock; an old forecast or a new episode also triggers one.
+        due = (self.refresh_step < 0) | (age_now >= every) | ((engine.tick % every == 0) & (age_now > 0))
+        due = self._from_reset_cache(engine, due)
         if due.any():
             rows = []
             for b in np.nonzero(due)[0]:
@@ -191,6 +302,7 @@ class Forecaster:
                 rows.append((int(b), want.astype(np.int64)))
             self.has[due] = False
             self._predict(engine, rows)
+            self._to_reset_cache(engine, rows)
         age = np.clip(st.step - self.refresh_step, 0, None)
         h = self.horizon
         bidx = np.arange(engine.B)[:, None, None]
@@ -201,8 +313,8 @@ class Forecaster:
         else:  # forecasts made `age` steps ago: drop the steps already past, hold the last one
             t_idx = np.minimum(age[:, None] + np.arange(h)[None], self.stored - 1)  # [B,H]
             tsel = t_idx[:, None, None, None, :, None]
-            means = np.take_along_axis(means, tsel, 4)
-            covs = np.take_along_axis(covs, tsel, 4)
+            means = gather(means, tsel, 4)
+            covs = gather(covs, tsel, 4)
         xy, heading, _ = engine.ctrl_pose()
         means = to_frame(means, xy, heading)
         c = np.cos(-heading)[:, :, None, None, None]
@@ -241,7 +353,7 @@ class Forecaster:
         want = st.simulated & st.at("valid")
         self._predict(engine, [(int(b), np.nonzero(want[b])[0]) for b in range(engine.B)])
         best = self.probs.argmax(-1)  # [B,N]
-        nxt = np.take_along_axis(self.means[:, :, :, 0], best[..., None, None], 2)[:, :, 0]
+        nxt = gather(self.means[:, :, :, 0], best[..., None, None], 2)[:, :, 0]
         # The refresh for the observation must still run after the step.
         self.refresh_step[:] = -1
         return nxt, want & self.has

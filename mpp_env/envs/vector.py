@@ -4,6 +4,7 @@ next-step autoreset (the step after an episode ends resets that scene to the nex
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from typing import Any
 
 import numpy as np
@@ -16,6 +17,27 @@ from mpp_env.envs.config import REWARD_TERMS, EnvConfig, ScenarioSource
 from mpp_env.envs.observation import build_observation, observation_space
 from mpp_env.envs.prediction import make_forecaster
 from mpp_env.envs.rendering import render_scene
+
+RESET_OBS_CACHE_SIZE = 512  # first observations kept (about 50 KB each with prediction)
+
+
+def _rows(tree: Any, b: int) -> Any:
+    """Row b of a nested dict of arrays (copied)."""
+    if isinstance(tree, dict):
+        return {k: _rows(v, b) for k, v in tree.items()}
+    return tree[b].copy()
+
+
+def _put_rows(tree: Any, b: int, row: Any) -> None:
+    if isinstance(tree, dict):
+        for k in tree:
+            _put_rows(tree[k], b, row[k])
+    else:
+        tree[b] = row
+
+
+def _copy(tree: Any) -> Any:
+    return {k: _copy(v) for k, v in tree.items()} if isinstance(tree, dict) else tree.copy()
 
 
 def _first_agent(tree: Any) -> Any:
@@ -62,6 +84,11 @@ class MPPVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, num_envs)
         self._rng = np.random.default_rng()
         self._needs_reset = np.zeros(num_envs, bool)
+        # An episode's first observation depends only on the scenario, the controlled agent, the options
+        # and the predictor's weights: autoresets splice it in from here instead of building it again.
+        self._reset_obs: OrderedDict[tuple, tuple[Any, np.ndarray]] = OrderedDict()
+        self.reset_obs_size = RESET_OBS_CACHE_SIZE
+        self.reset_obs_hits = 0
 
     def _draw(self, count: int) -> list:
         return [self.source[int(i)] for i in self._rng.integers(len(self.source), size=count)]
@@ -72,6 +99,44 @@ class MPPVectorEnv(VectorEnv):
 
     def _observation(self) -> dict[str, Any]:
         return _first_agent(build_observation(self.engine, self.with_prediction))
+
+    def _reset_key(self, b: int) -> tuple:
+        e = self.engine
+        sc = e.scenarios[b]
+        version = self.forecaster._model_version(e) if self.with_prediction else None
+        return (sc.scenario_id, sc.num_tracks, sc.num_steps, int(e.ctrl[b, 0]), version)
+
+    def _remember_first(self, obs: dict[str, Any], info: dict[str, Any], slots: np.ndarray) -> None:
+        """Keep the first observation (and expert action) of just-loaded slots."""
+        if self.reset_obs_size <= 0:
+            return
+        for b in slots:
+            self._reset_obs[self._reset_key(int(b))] = (_rows(obs, int(b)), info["expert_action"][b].copy())
+            if len(self._reset_obs) > self.reset_obs_size:
+                self._reset_obs.popitem(last=False)
+
+    def _after_autoreset(self, obs: dict[str, Any], info: dict[str, Any], slots: np.ndarray
+                         ) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Observation and info once `slots` were reloaded: cached first observations spliced into `obs`
+        when every slot (and its first forecast) is cached, else built again."""
+        hits = [self._reset_obs.get(self._reset_key(int(b))) for b in slots]
+        if all(h is not None for h in hits) and (not self.with_prediction or self.forecaster.serve_reset(self.engine,
+                                                                                                          slots)):
+            obs = _copy(obs)
+            e = self.engine
+            new_info = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in info.items()
+                        if not k.startswith("term_")}
+            for b, (row, expert) in zip(slots, hits):
+                _put_rows(obs, int(b), row)
+                new_info["expert_action"][b] = expert
+                new_info["scenario_index"][b] = self.source.index_of(e.scenarios[b].scenario_id)
+            new_info["step"] = e.state.step.copy()
+            new_info.update({f"metric_{k}": v[:, 0] for k, v in e.metrics.result().items()})
+            self.reset_obs_hits += len(slots)
+            return obs, new_info
+        obs, new_info = self._observation(), self._info(None)
+        self._remember_first(obs, new_info, slots)
+        return obs, new_info
 
     def _info(self, out: dict[str, Any] | None) -> dict[str, Any]:
         """Flat per-scene info arrays (flat so that TorchRL can read them): metric_<name>, term_<name>, ..."""
@@ -106,7 +171,9 @@ class MPPVectorEnv(VectorEnv):
             raise ValueError(f"options['scenarios'] names {len(scenarios)} scenarios for {self.num_envs} envs")
         self._load(list(range(self.num_envs)), scenarios)
         self._needs_reset[:] = False
-        return self._observation(), self._info(None)
+        obs, info = self._observation(), self._info(None)
+        self._remember_first(obs, info, np.arange(self.num_envs))
+        return obs, info
 
     def step(self, actions: np.ndarray):
         if self.engine.state is None:
@@ -136,8 +203,8 @@ class MPPVectorEnv(VectorEnv):
             slots = list(np.nonzero(done)[0])
             self._load(slots, self._draw(len(slots)))
             self._needs_reset[:] = False
-            obs = self._observation()
-            info = {**self._info(None), **{k: v for k, v in info.items() if k.startswith("term_")}}
+            obs, new_info = self._after_autoreset(obs, info, np.asarray(slots))
+            info = {**new_info, **{k: v for k, v in info.items() if k.startswith("term_")}}
             info.update(final_obs=final_obs, _final_obs=done.copy(), final_info=final_info,
                         _final_info=done.copy())
         return obs, reward, terminated, truncated, info

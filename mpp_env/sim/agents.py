@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mpp_env.sim.arrays import gather
 from mpp_env.sim.state import SimState
 
 SIM_AGENTS = ("log", "idm", "constant_velocity", "predictor")
@@ -84,10 +85,10 @@ def logged_paths(state: SimState) -> LoggedPaths:
     t = state.num_steps
     # Stable sort puts valid steps first, in time order.
     order = np.argsort(~valid, axis=-1, kind="stable")
-    xy = np.take_along_axis(state.log_xy, order[..., None].repeat(2, -1), 2)
+    xy = gather(state.log_xy, order[..., None].repeat(2, -1), 2)
     count = valid.sum(-1)
     idx = np.minimum(np.arange(t), np.maximum(count - 1, 0)[..., None])
-    xy = np.take_along_axis(xy, idx[..., None].repeat(2, -1), 2)
+    xy = gather(xy, idx[..., None].repeat(2, -1), 2)
     seg = np.linalg.norm(np.diff(xy, axis=2), axis=-1)
     s = np.concatenate([np.zeros(seg.shape[:2] + (1,)), np.cumsum(seg, -1)], -1)
     desired = np.where(valid, np.abs(state.log_speed), 0.0).max(-1)
@@ -99,9 +100,9 @@ def path_position(paths: LoggedPaths, s: np.ndarray) -> tuple[np.ndarray, np.nda
     t = paths.s.shape[-1]
     i = np.clip((paths.s[:, :, None, :] <= s[..., None]).sum(-1) - 1, 0, max(t - 2, 0))
     j = np.minimum(i + 1, t - 1)
-    s0, s1 = np.take_along_axis(paths.s, i, -1), np.take_along_axis(paths.s, j, -1)
-    a = np.take_along_axis(paths.xy, i[..., None], 2)
-    b = np.take_along_axis(paths.xy, j[..., None], 2)
+    s0, s1 = gather(paths.s, i, -1), gather(paths.s, j, -1)
+    a = gather(paths.xy, i[..., None], 2)
+    b = gather(paths.xy, j[..., None], 2)
     direction = b - a
     norm = np.linalg.norm(direction, axis=-1)
     unit = np.where(norm[..., None] > 1e-6, direction / np.maximum(norm, 1e-6)[..., None], 0.0)
@@ -115,7 +116,7 @@ def idm_start(state: SimState, paths: LoggedPaths) -> tuple[np.ndarray, np.ndarr
     """Arc position and speed [B,N] of every agent at its current step (the IDM state to carry)."""
     before = (state.log_valid & (np.arange(state.num_steps) < state.step[:, None, None])).sum(-1)
     idx = np.minimum(before, np.maximum(paths.count - 1, 0))
-    return np.take_along_axis(paths.s, idx[..., None], -1)[..., 0], np.abs(state.at("speed"))
+    return gather(paths.s, idx[..., None], -1)[..., 0], np.abs(state.at("speed"))
 
 
 def idm_step(
@@ -136,19 +137,19 @@ def idm_step(
     d_all = np.where(ok, d_all, np.inf)
     m = min(p.candidates, n)
     cand = np.argpartition(d_all, m - 1, axis=-1)[..., :m] if m < n else np.broadcast_to(np.arange(n), d_all.shape)
-    cand_ok = np.isfinite(np.take_along_axis(d_all, cand, -1))  # [B,N,M]
+    cand_ok = np.isfinite(gather(d_all, cand, -1))  # [B,N,M]
     bidx = np.arange(state.batch_size)[:, None, None]
     cand_xy = xy_now[bidx, cand]  # [B,N,M,2]
     # Distance of each candidate to agent i's path samples: [B,N,K,M].
     d = np.linalg.norm(sample_xy[:, :, :, None, :] - cand_xy[:, :, None, :, :], axis=-1)
     k_best = np.argmin(d, axis=2)  # [B,N,M]
-    d_best = np.take_along_axis(d, k_best[:, :, None, :], 2)[:, :, 0]
+    d_best = gather(d, k_best[:, :, None, :], 2)[:, :, 0]
     on_path = (d_best < p.lane_half_width) & cand_ok
     gap = (k_best + 1) * spacing - 0.5 * (length[:, :, None] + length[bidx, cand])
     gap = np.where(on_path, gap, np.inf)
     leader = np.argmin(gap, axis=-1)
-    lead_gap = np.take_along_axis(gap, leader[..., None], -1)[..., 0]
-    lead_speed = np.abs(state.at("speed"))[bidx[..., 0], np.take_along_axis(cand, leader[..., None], -1)[..., 0]]
+    lead_gap = gather(gap, leader[..., None], -1)[..., 0]
+    lead_speed = np.abs(state.at("speed"))[bidx[..., 0], gather(cand, leader[..., None], -1)[..., 0]]
     v0 = np.maximum(paths.desired_speed, 1e-3)
     free = 1.0 - (speed / v0) ** p.delta
     s_star = p.min_gap + speed * p.headway + speed * (speed - lead_speed) / (

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mpp_env.data.scenario import wrap_angle
+from mpp_env.sim.arrays import gather
 
 _EPS = 1e-3
 
@@ -186,7 +187,7 @@ def next_valid_indices(valid: np.ndarray, step: int | np.ndarray) -> tuple[np.nd
 
     def pick(offset: int) -> np.ndarray:
         k = np.minimum(step + offset, t - 1)
-        j = np.take_along_axis(first_at_or_after, k[..., None], -1)[..., 0]
+        j = gather(first_at_or_after, k[..., None], -1)[..., 0]
         return np.where(j >= t, last_valid, j)
 
     return pick(1), pick(2)
@@ -202,22 +203,22 @@ def expert_action(
     `max_lookahead_steps`): pure pursuit of a point only a step or two ahead oscillates at low speed.
     """
     j1, j2 = next_valid_indices(valid, step)
-    target1 = np.take_along_axis(xy, j1[..., None, None].repeat(2, -1), -2)[..., 0, :]
-    target2 = np.take_along_axis(xy, j2[..., None, None].repeat(2, -1), -2)[..., 0, :]
+    target1 = gather(xy, j1[..., None, None].repeat(2, -1), -2)[..., 0, :]
+    target2 = gather(xy, j2[..., None, None].repeat(2, -1), -2)[..., 0, :]
     step = np.broadcast_to(np.asarray(step), j1.shape)
     if isinstance(model, DeltaModel):
-        h1 = np.take_along_axis(heading, j1[..., None], -1)[..., 0]
+        h1 = gather(heading, j1[..., None], -1)[..., 0]
         return model.track(pose, target1, target2, h1, np.maximum(j1 - step, 1))
     t = xy.shape[-2]
     later = np.where(valid, np.arange(t), t)
     first_at_or_after = np.flip(np.minimum.accumulate(np.flip(later, -1), -1), -1)
     ks = np.minimum(step[..., None] + np.arange(2, max_lookahead_steps + 1), t - 1)
-    js = np.take_along_axis(first_at_or_after, ks, -1)
+    js = gather(first_at_or_after, ks, -1)
     js = np.where(js >= t, j2[..., None], js)
-    pts = np.take_along_axis(xy, js[..., None].repeat(2, -1), -2)  # [..., L, 2]
+    pts = gather(xy, js[..., None].repeat(2, -1), -2)  # [..., L, 2]
     far = np.hypot(pts[..., 0] - pose.x[..., None], pts[..., 1] - pose.y[..., None]) >= min_lookahead
     pick = np.where(far.any(-1), np.argmax(far, -1), far.shape[-1] - 1)
-    aim = np.take_along_axis(pts, pick[..., None, None].repeat(2, -1), -2)[..., 0, :]
+    aim = gather(pts, pick[..., None, None].repeat(2, -1), -2)[..., 0, :]
     return model.track(pose, target1, target2, np.maximum(j2 - step, 1), aim)
 
 

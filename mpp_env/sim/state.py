@@ -66,13 +66,23 @@ class SimState:
     def at(self, name: str, offset: int = 0) -> np.ndarray:
         """Field `name` ([B,N,T,...]) at each scene's `step + offset` (clipped to [0, T)) -> [B,N,...]."""
         arr = getattr(self, name)
-        t = np.clip(self.step + offset, 0, self.num_steps - 1)
-        return arr[np.arange(arr.shape[0]), :, t]
+        t = np.minimum(np.maximum(self.step + offset, 0), arr.shape[2] - 1)  # np.clip's wrapper costs more here
+        return arr[_scene_index(arr.shape[0]), :, t]
 
     @property
     def done(self) -> np.ndarray:
         """[B] bool: the scene reached the end of its log."""
         return self.step >= self.last_step
+
+
+_SCENE_INDEX: dict[int, np.ndarray] = {}
+
+
+def _scene_index(b: int) -> np.ndarray:
+    idx = _SCENE_INDEX.get(b)
+    if idx is None:
+        idx = _SCENE_INDEX[b] = np.arange(b)
+    return idx
 
 
 def _pad(arr: np.ndarray, n: int, t: int, has_time: bool) -> np.ndarray:
@@ -141,7 +151,10 @@ def put_scene(state: SimState, b: int, scene: dict[str, np.ndarray]) -> SimState
     if n > state.num_agents or t > state.num_steps:
         singles = [unstack_scene(state, i) for i in range(state.batch_size)]
         singles[b] = scene
-        return stack_scenes(singles, state.num_agents, state.num_steps)
+        # Grow with headroom so that a stream of ever larger scenes re-pads the batch only a few times.
+        grow_n = max(n, int(1.25 * state.num_agents)) if n > state.num_agents else state.num_agents
+        grow_t = max(t, state.num_steps)
+        return stack_scenes(singles, grow_n, grow_t)
     for f in fields(SimState):
         arr = getattr(state, f.name)
         val = scene[f.name]
