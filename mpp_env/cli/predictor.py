@@ -1,0 +1,114 @@
+"""`mpp predictor ...`: train the MultiPath++ predictor, evaluate a checkpoint or a baseline."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+BASELINES = ("constant_velocity",)
+# Rows of the human-readable table: (key, label).
+TABLE_ROWS = (
+    ("num_samples", "samples"),
+    ("minADE6", "minADE (K=6)"),
+    ("minFDE6", "minFDE (K=6)"),
+    ("miss_rate6", "miss rate, FDE > 2 m (K=6)"),
+    ("brier_minFDE6", "brier-minFDE (K=6)"),
+    ("minADE1", "minADE (K=1)"),
+    ("minFDE1", "minFDE (K=1)"),
+    ("miss_rate1", "miss rate (K=1)"),
+    ("womd_minADE", "WOMD minADE"),
+    ("womd_minFDE", "WOMD minFDE"),
+    ("womd_miss_rate", "WOMD miss rate"),
+    ("womd_mAP", "WOMD mAP"),
+    ("overlap_rate", "overlap rate"),
+    ("tri_h", "TRI-h (heading violations)"),
+    ("tri_c", "TRI-c (curvature violations)"),
+    ("tri_hc", "TRI-hc (either)"),
+)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    pred = sub.add_parser("predictor", help="train and evaluate the MultiPath++ predictor")
+    pred_sub = pred.add_subparsers(dest="predictor_command", metavar="PREDICTOR_COMMAND", required=True)
+
+    tr = pred_sub.add_parser("train", help="train a predictor on scenario stores (torchrun-able)",
+                             description="Adam, lr 2e-4, batch 64, lr halved every 2 epochs by default; "
+                             "TensorBoard logs in CKPT.tb, resumable state in CKPT.state.pt.")
+    from train.predictor import add_arguments
+
+    add_arguments(tr)
+    tr.set_defaults(func=run_train)
+
+    ev = pred_sub.add_parser("eval", help="forecasting metrics of a checkpoint or a baseline on a store")
+    ev.add_argument("--data", required=True, metavar="STORE", help="scenario store folder (or `default`)")
+    which = ev.add_mutually_exclusive_group()
+    which.add_argument("--checkpoint", default=None, metavar="CKPT", help="checkpoint path or name (default)")
+    which.add_argument("--baseline", choices=BASELINES, default=None, help="evaluate a baseline instead")
+    ev.add_argument("--horizon-steps", type=int, default=None,
+                    help="cut the future to this many steps (default: the model's horizon, or the log's)")
+    ev.add_argument("--stride", type=int, default=None, help="also evaluate later steps every N steps")
+    ev.add_argument("--config", default="small", help="feature config for a baseline (a preset name)")
+    ev.add_argument("--device", default="cpu")
+    ev.add_argument("--json", action="store_true", help="print exactly one JSON object")
+    ev.set_defaults(func=run_eval)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from train.predictor import args_from_namespace, train
+
+    train(args_from_namespace(args))
+    return 0
+
+
+def evaluate_predictor(
+    data: str, checkpoint: str | None = None, baseline: str | None = None, horizon_steps: int | None = None,
+    stride: int | None = None, config: str = "small", device: str = "cpu",
+) -> dict[str, Any]:
+    """The metrics dict of `mpp predictor eval` (also used by benchmarks)."""
+    import torch
+
+    from mpp_env.data.store import ScenarioStore
+    from mpp_env.predictor import MultiPathPP, PredictorConfig
+    from mpp_env.predictor.baselines import ConstantVelocity
+    from mpp_env.predictor.evaluate import evaluate
+
+    scenes = list(ScenarioStore(data))
+    if not scenes:
+        raise ValueError(f"{data}: empty store")
+    available = min(sc.num_steps - 1 - sc.current_index for sc in scenes)
+    if baseline is not None:
+        cfg = PredictorConfig.preset(config)
+        horizon = horizon_steps or max(available, 1)
+        forward: Any = ConstantVelocity(horizon, dt=scenes[0].dt).eval()
+        name = baseline
+    else:
+        model = MultiPathPP.from_pretrained(checkpoint or "default").to(device).eval()
+        cfg = model.cfg
+        horizon = horizon_steps or min(cfg.horizon, max(available, 1))
+        forward = model
+        name = str(checkpoint or "default")
+    with torch.no_grad():
+        metrics = evaluate(forward, scenes, cfg.features, horizon, stride=stride, device=device)
+    return {"predictor": name, "data": str(data), "horizon_steps": horizon, **metrics}
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from mpp_env.data.store import StoreError
+
+    try:
+        result = evaluate_predictor(args.data, args.checkpoint, args.baseline, args.horizon_steps, args.stride,
+                                    args.config, args.device)
+    except (StoreError, FileNotFoundError, ValueError) as e:
+        print(f"mpp predictor eval: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"{result['predictor']} on {result['data']}, horizon {result['horizon_steps']} steps")
+    for key, label in TABLE_ROWS:
+        v = result.get(key)
+        text = f"{v:d}" if isinstance(v, int) else (f"{v:.4f}" if isinstance(v, float) else str(v))
+        print(f"  {label:<32} {text}")
+    return 0

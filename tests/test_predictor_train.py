@@ -1,0 +1,86 @@
+"""The predictor trainer: splits, windows, a single-process run with resume, and 2-process DDP (gloo)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mpp_env.data.random_scenario import random_scenario
+from mpp_env.data.store import write_store
+from mpp_env.predictor import MultiPathPP
+from mpp_env.predictor.evaluate import prediction_windows
+from train.predictor import Args, lr_at, split_scenes, train
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def tiny_scenes(n: int = 6, steps: int = 50) -> list:
+    return [random_scenario(seed=s, num_tracks=10, num_steps=steps, num_map_points=300, num_polylines=12,
+                            num_signals=2) for s in range(n)]
+
+
+@pytest.fixture(scope="module")
+def tiny_store(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("store") / "tiny"
+    write_store(path, tiny_scenes())
+    return path
+
+
+def test_sliding_windows_cover_long_logs():
+    sc = tiny_scenes(1, steps=91)[0]
+    steps = [w.step for w in prediction_windows([sc], horizon=30, stride=10)]
+    assert steps == [10, 20, 30, 40, 50, 60]
+    assert [w.step for w in prediction_windows([sc], horizon=30)] == [10]
+    for w in prediction_windows([sc], horizon=30, stride=10):
+        assert sc.valid[w.agents, w.step].all() and set(w.agents) <= set(sc.tracks_to_predict)
+
+
+def test_time_split_trains_on_earlier_scenes_without_overlap():
+    scenes = [s.replace(metadata={"first_frame": 10 * i}) for i, s in enumerate(tiny_scenes(10, steps=41))]
+    train_idx, val_idx = split_scenes(scenes, 0.2, "time", seed=0)
+    assert val_idx == [8, 9]
+    # Scenes 4..7 span frames that reach into the validation period (first frame 80).
+    assert train_idx == [0, 1, 2, 3]
+    r_train, r_val = split_scenes(scenes, 0.2, "random", seed=0)
+    assert len(r_val) == 2 and sorted(r_train + r_val) == list(range(10))
+
+
+def test_lr_halves_every_two_epochs():
+    args = Args(lr=1e-3, lr_halve_epochs=2)
+    assert [lr_at(args, e) for e in (0, 1.9, 2.0, 4.5)] == [1e-3, 1e-3, 5e-4, 2.5e-4]
+
+
+def test_single_process_training_writes_a_loadable_checkpoint_and_resumes(tiny_store, tmp_path):
+    out = tmp_path / "model.pt"
+    args = Args(data=[str(tiny_store)], out=str(out), config="small", max_steps=3, batch_size=16, eval_every=0,
+                checkpoint_every=0, quiet=True, threads=1)
+    summary = train(args)
+    assert summary["steps"] == 3 and out.exists() and Path(str(out) + ".state.pt").exists()
+    assert any(Path(str(out) + ".tb").iterdir())  # TensorBoard event file
+    model = MultiPathPP.from_pretrained(out)
+    assert bool(model.normalization_fitted)
+    state = torch.load(str(out) + ".state.pt", weights_only=True)
+    assert state["step"] == 3 and "optimizer" in state
+    again = train(Args(**{**args.__dict__, "max_steps": 5}))
+    assert again["steps"] == 5  # resumed at 3, two more steps
+    assert np.isfinite(again["val"]["minADE6"])
+
+
+def test_two_process_ddp_on_cpu(tiny_store, tmp_path):
+    out = tmp_path / "ddp.pt"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+           "-m", "train.predictor", "--data", str(tiny_store), "--out", str(out), "--max-steps", "3",
+           "--batch-size", "16", "--eval-every", "0", "--checkpoint-every", "0", "--quiet", "--threads", "1"]
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads([line for line in proc.stdout.splitlines() if line.startswith("{")][-1])
+    assert summary["world_size"] == 2 and summary["steps"] == 3
+    assert MultiPathPP.from_pretrained(out).cfg.name == "small"

@@ -1,0 +1,462 @@
+"""Train the MultiPath++ predictor on scenario stores (`mpp predictor train` / `python -m train.predictor`).
+
+Reads top to bottom: arguments, data (stores -> split -> windows -> cached features), model,
+then the loop (Adam, lr halved every 2 epochs by default, gradient clipping, TensorBoard, periodic
+validation and resumable checkpoints). Under `torchrun --nproc_per_node N` it runs
+DistributedDataParallel (gloo on CPU, nccl on GPU): each process caches its shard of the windows
+and the global batch is split across the processes.
+
+Samples are every tracks_to_predict agent valid at current_index, plus later steps every
+`--window-stride` steps in logs long enough for a full horizon (sliding windows). The validation
+split is by scenario: random, or by time (`--split time`: earlier scenes train, later validate,
+with scenes overlapping the validation period dropped).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:  # torch and the model load lazily, so `mpp --help` stays fast
+    import torch
+
+    from mpp_env.data.scenario import Scenario
+    from mpp_env.predictor import MultiPathPP, PredictorConfig
+    from mpp_env.predictor.evaluate import Window
+
+
+@dataclass
+class Args:
+    """Hyperparameters and paths; every field is a command-line flag."""
+
+    data: list[str] = field(default_factory=list)
+    out: str = "predictor.pt"
+    config: str = "small"
+    max_steps: int | None = None
+    max_minutes: float | None = None
+    epochs: float | None = None  # when no step/time budget is given: 10 epochs
+    batch_size: int = 64  # global batch (split across processes)
+    lr: float = 2e-4
+    lr_halve_epochs: float = 2.0
+    grad_clip: float = 5.0
+    seed: int = 0
+    device: str = "cpu"
+    val_fraction: float = 0.1
+    split: str = "random"
+    window_stride: int = 10
+    max_cache_samples: int = 60_000
+    eval_every: int = 1000
+    checkpoint_every: int = 250
+    max_val_windows: int = 400
+    log_dir: str | None = None
+    resume: bool = True
+    init: str | None = None
+    threads: int | None = None
+    quiet: bool = False
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The trainer's flags (shared by `mpp predictor train` and `python -m train.predictor`)."""
+    d = Args()
+    p.add_argument("--data", nargs="+", required=True, metavar="STORE", help="scenario store folders (or `default`)")
+    p.add_argument("--out", required=True, metavar="CKPT", help="checkpoint to write (training state: CKPT.state.pt)")
+    p.add_argument("--config", default=d.config, help="predictor preset: small, paper or a small-<ablation> "
+                   "(PredictorConfig.presets())")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop after this much wall-clock time")
+    p.add_argument("--epochs", type=float, default=None, help="stop after this many epochs (default 10 if no budget)")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="global batch size (paper: 64)")
+    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate (paper: 2e-4)")
+    p.add_argument("--lr-halve-epochs", type=float, default=d.lr_halve_epochs, help="halve the lr every N epochs")
+    p.add_argument("--grad-clip", type=float, default=d.grad_clip, help="gradient norm clip (0: off)")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--device", default=d.device, help="cpu | cuda | cuda:N")
+    p.add_argument("--val-fraction", type=float, default=d.val_fraction, help="scenes held out for validation")
+    p.add_argument("--split", choices=["random", "time"], default=d.split, help="validation split of the scenes")
+    p.add_argument("--window-stride", type=int, default=d.window_stride, help="sliding-window stride in long logs")
+    p.add_argument("--max-cache-samples", type=int, default=d.max_cache_samples,
+                   help="samples whose features are cached per epoch (a random subset of windows beyond that)")
+    p.add_argument("--eval-every", type=int, default=d.eval_every, help="validate every N steps")
+    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="save every N steps")
+    p.add_argument("--max-val-windows", type=int, default=d.max_val_windows, help="validation windows evaluated")
+    p.add_argument("--log-dir", default=None, help="TensorBoard folder (default: CKPT.tb)")
+    p.add_argument("--no-resume", dest="resume", action="store_false", help="ignore an existing CKPT.state.pt")
+    p.add_argument("--init", default=None, help="start from this checkpoint's weights and normalisation")
+    p.add_argument("--threads", type=int, default=None, help="torch threads per process")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def args_from_namespace(ns: argparse.Namespace) -> Args:
+    known = {f for f in Args.__dataclass_fields__}
+    return Args(**{k: v for k, v in vars(ns).items() if k in known})
+
+
+# ---- distributed -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Dist:
+    rank: int = 0
+    world: int = 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: str) -> Dist:
+    """Join the torchrun process group when launched by torchrun with more than one process."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    import torch.distributed as dist
+
+    backend = "nccl" if device.startswith("cuda") else "gloo"
+    dist.init_process_group(backend=backend)
+    return Dist(dist.get_rank(), dist.get_world_size())
+
+
+def any_rank(flag: bool, d: Dist) -> bool:
+    """True on every rank when any rank says so (keeps the ranks stepping in lockstep)."""
+    if d.world == 1:
+        return flag
+    import torch
+    import torch.distributed as dist
+
+    t = torch.tensor([1.0 if flag else 0.0])
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return bool(t.item() > 0)
+
+
+# ---- data --------------------------------------------------------------------------------
+
+
+def load_scenarios(paths: list[str]) -> list[Scenario]:
+    from mpp_env.data.store import ScenarioStore
+
+    scenes: list[Scenario] = []
+    for p in paths:
+        store = ScenarioStore(p)
+        scenes.extend(store)
+    if not scenes:
+        raise ValueError(f"no scenarios in {paths}")
+    return scenes
+
+
+def split_scenes(scenes: list[Scenario], fraction: float, kind: str, seed: int) -> tuple[list[int], list[int]]:
+    """Train and validation scene indices. `time`: ordered by (scene, first frame), the last
+    `fraction` validates and training scenes whose frames reach into the validation period are dropped."""
+    n = len(scenes)
+    n_val = int(round(n * fraction)) if n > 1 and fraction > 0 else 0
+    n_val = min(max(n_val, 1 if fraction > 0 and n > 1 else 0), n - 1)
+    if kind == "random":
+        order = np.random.default_rng(seed).permutation(n)
+        return sorted(order[n_val:].tolist()), sorted(order[:n_val].tolist())
+    if kind != "time":
+        raise ValueError(f"split must be random or time, got {kind!r}")
+
+    def start(i: int) -> float:
+        md = scenes[i].metadata
+        return float(md.get("first_frame", md.get("start_time", i)))
+
+    order = sorted(range(n), key=lambda i: (start(i), i))
+    val = order[n - n_val:]
+    if not val:
+        return order, []
+    val_start = min(start(i) for i in val)
+    frames = "first_frame" in scenes[val[0]].metadata
+    train = [i for i in order[: n - n_val] if not frames or start(i) + scenes[i].num_steps <= val_start]
+    return train, val
+
+
+def window_samples(windows: list[Window]) -> int:
+    return int(sum(len(w.agents) for w in windows))
+
+
+class FeatureCache:
+    """Features and targets of a set of windows, built once and indexed by row.
+
+    Neighbour and road tensors are stored in float16 (they dominate the memory), the rest as built.
+    """
+
+    HALF = ("neighbors", "road")
+    KEEP = ("history", "history_diff", "history_valid", "neighbors", "neighbors_valid", "neighbors_mask", "av",
+            "av_valid", "road", "road_mask", "agent_size", "current_speed", "agent_type")
+
+    def __init__(self, scenes: list[Scenario], windows: list[Window], cfg: PredictorConfig, chunk: int = 64) -> None:
+        import torch
+
+        from mpp_env.predictor.features import RoadCache, build_features, future_targets
+
+        parts: dict[str, list[torch.Tensor]] = {}
+        road_cache = RoadCache()
+        for s in range(0, len(windows), chunk):
+            ws = windows[s : s + chunk]
+            sc, ag, st = [scenes[w.scene] for w in ws], [w.agents for w in ws], [w.step for w in ws]
+            batch = build_features(sc, ag, st, cfg.features, cache=road_cache)
+            targets, valid, headings = future_targets(sc, ag, st, cfg.horizon, return_headings=True)
+            for key in self.KEEP:
+                v = batch[key]
+                parts.setdefault(key, []).append(v.half() if key in self.HALF else v)
+            parts.setdefault("targets", []).append(targets)
+            parts.setdefault("target_valid", []).append(valid)
+            parts.setdefault("target_headings", []).append(headings)
+        self.data = {k: torch.cat(v) for k, v in parts.items()}
+        self.size = int(self.data["targets"].shape[0]) if parts else 0
+
+    def batch(self, rows: torch.Tensor, device: torch.device) -> tuple[dict[str, torch.Tensor], ...]:
+        feats = {k: (self.data[k][rows].float() if k in self.HALF else self.data[k][rows]).to(device)
+                 for k in self.KEEP}
+        return feats, self.data["targets"][rows].to(device), self.data["target_valid"][rows].to(device), \
+            self.data["target_headings"][rows].to(device)
+
+
+def subsample_windows(windows: list[Window], max_samples: int, rng: np.random.Generator) -> list[Window]:
+    """A random subset of windows with at most max_samples agents (all of them if they fit)."""
+    if window_samples(windows) <= max_samples:
+        return windows
+    order = rng.permutation(len(windows))
+    counts = np.array([len(windows[i].agents) for i in order])
+    keep = order[: int(np.searchsorted(np.cumsum(counts), max_samples, side="right"))]
+    return [windows[i] for i in sorted(keep)]
+
+
+# ---- training ------------------------------------------------------------------------------
+
+
+def lr_at(args: Args, epoch: float) -> float:
+    return args.lr * 0.5 ** math.floor(epoch / args.lr_halve_epochs) if args.lr_halve_epochs > 0 else args.lr
+
+
+def state_path(out: str | Path) -> Path:
+    return Path(str(out) + ".state.pt")
+
+
+def save_state(path: Path, model: MultiPathPP, opt: torch.optim.Optimizer, step: int, elapsed: float,
+               extra: dict[str, Any]) -> None:
+    import torch
+
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "elapsed": elapsed,
+                "extra": extra}, tmp)
+    tmp.replace(path)
+
+
+def validate(model: MultiPathPP, scenes: list[Scenario], windows: list[Window], device: torch.device,
+             val_cache: FeatureCache | None) -> dict[str, float]:
+    """Forecasting metrics and the loss on the validation windows (model left in eval mode)."""
+    import torch
+
+    from mpp_env.predictor.evaluate import evaluate
+
+    model.eval()
+    metrics = evaluate(model, scenes, model.cfg.features, model.cfg.horizon, windows=windows, device=device)
+    if val_cache is not None and val_cache.size:
+        with torch.no_grad():
+            losses = []
+            for s in range(0, val_cache.size, 256):
+                rows = torch.arange(s, min(s + 256, val_cache.size))
+                feats, tg, tv, th = val_cache.batch(rows, device)
+                out = model(feats, aggregate=False)
+                losses.append(model.loss(out, tg, tv, target_headings=th)["loss"].item() * len(rows))
+            metrics["loss"] = float(sum(losses) / val_cache.size)
+    return metrics
+
+
+def train(args: Args) -> dict[str, Any]:
+    """Run the training; returns a summary (steps, minutes, final validation metrics, paths)."""
+    import torch
+    import torch.distributed as dist
+
+    from mpp_env.predictor import MultiPathPP, PredictorConfig
+    from mpp_env.predictor.baselines import kmeans_anchors
+    from mpp_env.predictor.evaluate import prediction_windows
+
+    d = init_distributed(args.device)
+    device = torch.device(args.device if not args.device.startswith("cuda") or d.world == 1
+                          else f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}")
+    threads = args.threads or max(1, (os.cpu_count() or 1) // d.world)
+    torch.set_num_threads(threads)
+    torch.manual_seed(args.seed + d.rank)
+    rng = np.random.default_rng(args.seed + 1000 * d.rank)
+    cfg = PredictorConfig.preset(args.config)
+    log = print if d.main and not args.quiet else (lambda *a, **k: None)
+
+    # Data: scenes -> split -> windows; this rank caches its shard of the training windows.
+    scenes = load_scenarios(args.data)
+    train_idx, val_idx = split_scenes(scenes, args.val_fraction, args.split, args.seed)
+    train_scenes = [scenes[i] for i in train_idx]
+    val_scenes = [scenes[i] for i in val_idx]
+    all_windows = prediction_windows(train_scenes, cfg.horizon, stride=args.window_stride)
+    if not all_windows:
+        raise ValueError("no training samples: no tracks_to_predict valid at a step with a future")
+    shard = all_windows[d.rank :: d.world]
+    val_windows = prediction_windows(val_scenes, cfg.horizon)
+    val_windows = [val_windows[i] for i in np.random.default_rng(args.seed).permutation(len(val_windows))
+                   [: args.max_val_windows]] if val_windows else []
+    total_samples = window_samples(all_windows)
+    log(f"{len(scenes)} scenes: {len(train_scenes)} train ({len(all_windows)} windows, {total_samples} samples), "
+        f"{len(val_scenes)} validation ({len(val_windows)} windows); split {args.split}; {d.world} process(es)")
+    per_rank_cap = max(args.max_cache_samples // d.world, 1)
+    t0 = time.time()
+    cache = FeatureCache(train_scenes, subsample_windows(shard, per_rank_cap, rng), cfg)
+    log(f"features of {cache.size} samples cached in {time.time() - t0:.1f} s")
+    val_cache = FeatureCache(val_scenes, val_windows, cfg) if d.main and val_windows else None
+
+    # Model: fresh (normalisation fitted on the cache, k-means anchors if configured) or from --init.
+    if args.init:
+        model = MultiPathPP.from_pretrained(args.init)
+        if model.cfg.to_dict() != cfg.replace(name=model.cfg.name).to_dict():
+            log(f"--init {args.init}: using its config {model.cfg.name!r}")
+        cfg = model.cfg
+    else:
+        model = MultiPathPP(cfg)
+        sample = torch.randperm(cache.size)[: min(cache.size, 8192)]
+        model.fit_normalization([cache.batch(sample[i : i + 1024], torch.device("cpu"))[0]
+                                 for i in range(0, len(sample), 1024)])
+        if cfg.anchor_kind == "kmeans":
+            full = cache.data["target_valid"].all(1)
+            fut = cache.data["targets"][full] if full.sum() >= cfg.num_anchors else cache.data["targets"]
+            model.set_anchor_trajectories(torch.from_numpy(kmeans_anchors(fut[:20000].numpy(), cfg.num_anchors,
+                                                                          seed=args.seed)))
+    model.to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    step, elapsed_before = 0, 0.0
+    spath = state_path(args.out)
+    if args.resume and spath.exists():
+        st = torch.load(spath, map_location=device, weights_only=True)
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["optimizer"])
+        step, elapsed_before = int(st["step"]), float(st["elapsed"])
+        log(f"resumed from {spath} at step {step}")
+    net: torch.nn.Module = model
+    if d.world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
+
+    writer = None
+    if d.main:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(args.log_dir or str(args.out) + ".tb")
+        writer.add_text("config", "```\n" + json.dumps({"args": asdict(args), "model": cfg.to_dict()}, indent=1)
+                        + "\n```", step)
+
+    local_batch = max(1, args.batch_size // d.world)
+    epochs = args.epochs if args.epochs is not None else (10.0 if args.max_steps is None and args.max_minutes is None
+                                                          else None)
+    steps_per_epoch = max(1, total_samples // args.batch_size)
+    max_steps = args.max_steps
+    if epochs is not None:
+        max_steps = min(max_steps or 10**12, int(math.ceil(epochs * steps_per_epoch)))
+    progress = None
+    if d.main and not args.quiet:
+        from tqdm import tqdm
+
+        progress = tqdm(total=max_steps, initial=step, desc="predictor", unit="step", dynamic_ncols=True,
+                        file=sys.stderr)
+
+    start = time.time()
+    perm, pos, cache_epoch = torch.randperm(cache.size), 0, 0
+    last_val: dict[str, float] = {}
+    stats: dict[str, float] = {}
+
+    def elapsed() -> float:
+        return elapsed_before + time.time() - start
+
+    def checkpoint(final: bool = False) -> None:
+        if not d.main:
+            return
+        meta = {"steps": step, "train_minutes": round(elapsed() / 60, 2), "data": [str(p) for p in args.data],
+                "split": args.split, "seed": args.seed, "val": last_val}
+        model.save(args.out, normalization=model.normalization, **meta)
+        save_state(spath, model, opt, step, elapsed(), {"final": final})
+
+    while True:
+        out_of_budget = (max_steps is not None and step >= max_steps) or (
+            args.max_minutes is not None and elapsed() >= args.max_minutes * 60)
+        if any_rank(out_of_budget, d):
+            break
+        if pos + local_batch > cache.size:  # next epoch of this shard: reshuffle (resample if capped)
+            cache_epoch += 1
+            if window_samples(shard) > per_rank_cap:
+                cache = FeatureCache(train_scenes, subsample_windows(shard, per_rank_cap, rng), cfg)
+            perm, pos = torch.randperm(cache.size), 0
+        rows = perm[pos : pos + local_batch]
+        pos += local_batch
+        epoch = step * args.batch_size / max(total_samples, 1)
+        lr = lr_at(args, epoch)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        model.train()
+        feats, tg, tv, th = cache.batch(rows, device)
+        out = net(feats)
+        losses = model.loss(out, tg, tv, target_headings=th)
+        loss = losses["loss"]
+        opt.zero_grad(set_to_none=True)
+        if not any_rank(not bool(torch.isfinite(loss)), d):  # every rank skips a non-finite step together
+            loss.backward()
+            if args.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
+            opt.step()
+        step += 1
+        scalars = {k: float(v.detach()) for k, v in losses.items() if torch.is_tensor(v) and v.dim() == 0}
+        for k, v in scalars.items():
+            stats[k] = 0.98 * stats.get(k, v) + 0.02 * v
+        if writer is not None and step % 10 == 0:
+            for k, v in scalars.items():
+                writer.add_scalar(f"train/{k}", v, step)
+            writer.add_scalar("train/lr", lr, step)
+            writer.add_scalar("train/epoch", epoch, step)
+        if progress is not None:
+            progress.update(1)
+            if step % 10 == 0:
+                progress.set_postfix(loss=f"{stats.get('loss', float('nan')):.3f}", lr=f"{lr:.1e}",
+                                     epoch=f"{epoch:.2f}")
+        if d.main and val_windows and args.eval_every > 0 and step % args.eval_every == 0:
+            last_val = validate(model, val_scenes, val_windows, device, val_cache)
+            for k in ("loss", "minADE6", "minFDE6", "miss_rate6"):
+                if k in last_val and writer is not None:
+                    writer.add_scalar(f"val/{k}", last_val[k], step)
+        if args.checkpoint_every > 0 and step % args.checkpoint_every == 0:
+            checkpoint()
+
+    if progress is not None:
+        progress.close()
+    if d.main and val_windows:
+        last_val = validate(model, val_scenes, val_windows, device, val_cache)
+        if writer is not None:
+            for k in ("loss", "minADE6", "minFDE6", "miss_rate6"):
+                if k in last_val:
+                    writer.add_scalar(f"val/{k}", last_val[k], step)
+    checkpoint(final=True)
+    summary = {"steps": step, "minutes": round(elapsed() / 60, 2), "samples": total_samples,
+               "checkpoint": str(args.out), "val": last_val, "world_size": d.world}
+    if writer is not None:
+        writer.close()
+    if d.world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    if d.main:
+        print(json.dumps(summary), flush=True)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m train.predictor", description=__doc__.split("\n")[0])
+    add_arguments(parser)
+    train(args_from_namespace(parser.parse_args(argv)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
