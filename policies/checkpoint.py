@@ -1,0 +1,60 @@
+"""Save and load a policy with its config: one torch.save of plain types and tensors, loaded with
+`weights_only=True` (no pickled code), rebuilt through `actor_critic_from_config`."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from torchrl.modules import ProbabilisticActor, ValueOperator
+
+from policies.factory import PolicyConfig, actor_critic_from_config
+
+CHECKPOINT_VERSION = 1
+
+
+def save_policy(
+    path: str | os.PathLike[str],
+    actor: ProbabilisticActor,
+    critic: ValueOperator | None = None,
+    extra: dict[str, Any] | None = None,
+) -> Path:
+    """Write actor (and critic) weights, the PolicyConfig and `extra` (plain types: step, metrics, ...)."""
+    config = getattr(actor, "policy_config", None)
+    if not isinstance(config, PolicyConfig):
+        raise ValueError("save_policy: the actor has no policy_config; build it with policies.make_actor_critic")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "version": CHECKPOINT_VERSION,
+        "config": config.to_dict(),
+        "actor": actor.state_dict(),
+        "critic": critic.state_dict() if critic is not None else None,
+        "extra": extra or {},
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_policy(
+    path: str | os.PathLike[str], map_location: str | torch.device = "cpu"
+) -> tuple[ProbabilisticActor, ValueOperator, dict[str, Any]]:
+    """(actor, critic, extra) from `save_policy`'s file; the critic keeps fresh weights if none were saved."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no policy checkpoint")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - name the file whatever torch raised
+        raise ValueError(f"{path}: not a readable policy checkpoint ({e})") from e
+    if not isinstance(payload, dict) or payload.get("version") != CHECKPOINT_VERSION or "config" not in payload:
+        raise ValueError(f"{path}: not a policy checkpoint of version {CHECKPOINT_VERSION}")
+    actor, critic = actor_critic_from_config(PolicyConfig.from_dict(payload["config"]))
+    actor.load_state_dict(payload["actor"])
+    if payload.get("critic") is not None:
+        critic.load_state_dict(payload["critic"])
+    return actor, critic, dict(payload.get("extra") or {})

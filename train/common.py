@@ -1,0 +1,113 @@
+"""What every trainer script shares: dataclass -> command line, seeding, the held-out split of a store,
+TensorBoard logging with the run's config, and observation dicts -> TensorDicts."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import random
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+C = TypeVar("C")
+
+
+def parse_config(cls: type[C], argv: Sequence[str] | None = None, prog: str | None = None) -> C:
+    """The dataclass `cls` with every field settable as `--field-name VALUE` (bools: true/false)."""
+    parser = argparse.ArgumentParser(prog=prog, description=(cls.__doc__ or "").strip())
+    for f in dataclasses.fields(cls):
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(default, bool):
+            parser.add_argument(flag, type=_bool, default=default, metavar="BOOL", help=f"(default {default})")
+        else:
+            kind = type(default) if default is not None else str
+            parser.add_argument(flag, type=kind, default=default, help=f"(default {default})")
+    return cls(**vars(parser.parse_args(argv)))
+
+
+def _bool(text: str) -> bool:
+    if text.lower() in ("1", "true", "yes", "on"):
+        return True
+    if text.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def split_ids(ids: Sequence[str], holdout_fraction: float) -> tuple[list[str], list[str]]:
+    """(train ids, held-out ids): the last `holdout_fraction` of the store's order is held out.
+
+    The default store is ordered by generation seed, so this holds out the highest seeds.
+    """
+    ids = list(ids)
+    n_hold = int(round(len(ids) * holdout_fraction))
+    if holdout_fraction > 0 and n_hold == 0 and len(ids) > 1:
+        n_hold = 1
+    if n_hold >= len(ids):
+        raise ValueError(f"holdout_fraction {holdout_fraction} leaves no training scenario out of {len(ids)}")
+    return ids[: len(ids) - n_hold], ids[len(ids) - n_hold :]
+
+
+def split_store(store: Any, holdout_fraction: float, holdout_seeds_from: int = -1) -> tuple[list[str], list[str]]:
+    """(train ids, held-out ids) of a ScenarioStore: by `split_ids`, or by generation seed when
+    `holdout_seeds_from` >= 0 (held out: scenes whose `metadata["seed"]` is at least that)."""
+    if holdout_seeds_from < 0:
+        return split_ids(store.ids, holdout_fraction)
+    seeds = [int(store[i].metadata.get("seed", -1)) for i in range(len(store))]
+    train = [sid for sid, s in zip(store.ids, seeds) if s < holdout_seeds_from]
+    held = [sid for sid, s in zip(store.ids, seeds) if s >= holdout_seeds_from]
+    return train, held
+
+
+class RunLogger:
+    """TensorBoard scalars (and a JSON-lines copy) under `out`, with the config written once as text and JSON."""
+
+    def __init__(self, out: str | Path, config: Any):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        cfg = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
+        (self.out / "config.json").write_text(json.dumps(cfg, indent=2, default=str))
+        self.writer = SummaryWriter(str(self.out / "tb"))
+        table = "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in cfg.items())
+        self.writer.add_text("config", table)
+        self._jsonl = open(self.out / "scalars.jsonl", "a")
+        self.start = time.time()
+
+    def log(self, step: int, scalars: Mapping[str, float]) -> None:
+        for name, value in scalars.items():
+            self.writer.add_scalar(name, float(value), step)
+        row = {"step": int(step), "time": round(time.time() - self.start, 2)}
+        row.update({k: float(v) for k, v in scalars.items()})
+        self._jsonl.write(json.dumps(row) + "\n")
+        self._jsonl.flush()
+
+    def close(self) -> None:
+        self.writer.close()
+        self._jsonl.close()
+
+
+def observation_to_td(obs: Mapping[str, Any], batch_size: Sequence[int] = ()) -> TensorDict:
+    """A (nested) dict of numpy arrays -> TensorDict; float64 becomes float32."""
+
+    def convert(value: Any) -> Any:
+        if isinstance(value, Mapping):
+            return {k: convert(v) for k, v in value.items()}
+        t = torch.as_tensor(np.asarray(value))
+        return t.to(torch.float32) if t.dtype == torch.float64 else t
+
+    return TensorDict(convert(obs), batch_size=list(batch_size))
