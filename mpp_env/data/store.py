@@ -137,6 +137,10 @@ class _Shard:
         self.buf = mmap.mmap(self._file.fileno(), 0, access=mmap.ACCESS_READ) if os.path.getsize(path) else b""
         self.entries = _read_footer(path, self.buf, expected_size)["scenarios"]
 
+    def close(self) -> None:
+        # Arrays handed out still reference the map; mmap.close would fail, so drop our references only.
+        self._file.close()
+
     def scenario(self, local: int) -> Scenario:
         entry = self.entries[local]
         kwargs: dict[str, Any] = dict(entry["scalars"])
@@ -206,6 +210,21 @@ class ScenarioStore:
     def __iter__(self) -> Iterator[Scenario]:
         for i in range(len(self)):
             yield self[i]
+
+    def close(self) -> None:
+        """Close the shard files (memory maps stay valid for arrays already read)."""
+        for shard in getattr(self, "_shards", {}).values():  # getattr: __del__ after a failed __init__
+            shard.close()
+        self._shards = {}
+
+    def __enter__(self) -> ScenarioStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        self.close()
 
     def __repr__(self) -> str:
         return f"ScenarioStore({str(self.path)!r}, {len(self)} scenarios)"
