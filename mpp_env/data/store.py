@@ -134,8 +134,12 @@ class _Shard:
             self._file = open(path, "rb")
         except OSError as e:
             raise StoreError(f"{path}: cannot open shard ({e})") from e
-        self.buf = mmap.mmap(self._file.fileno(), 0, access=mmap.ACCESS_READ) if os.path.getsize(path) else b""
-        self.entries = _read_footer(path, self.buf, expected_size)["scenarios"]
+        try:
+            self.buf = mmap.mmap(self._file.fileno(), 0, access=mmap.ACCESS_READ) if os.path.getsize(path) else b""
+            self.entries = _read_footer(path, self.buf, expected_size)["scenarios"]
+        except BaseException:
+            self._file.close()
+            raise
 
     def close(self) -> None:
         # Arrays handed out still reference the map; mmap.close would fail, so drop our references only.
