@@ -6,7 +6,7 @@ separately and together, each the fastest of repeated calls. With `--reference` 
 the same run, the issue's yardstick: a straightforward width-64 network with 3-block MCGs, LSTM
 neighbour encoder, 16 neighbours, 64 road segments, one head of 6 modes (about 3,000 agents/s on
 an idle 2-core machine), so figures on a loaded machine can be read relative to it.
-Run: `python benchmarks/predictor_throughput.py [--threads 2] [--data STORE] [--reference]`.
+Run: `python benchmarks/predictor_throughput.py [--threads 1 2] [--data STORE] [--reference]`.
 """
 
 from __future__ import annotations
@@ -120,7 +120,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="small")
     parser.add_argument("--checkpoint", default=None, help="a checkpoint path or name instead of --config")
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, nargs="+", default=[2],
+                        help="torch threads; several values (e.g. 1 2) time each in turn (outputs do not depend on it)")
     parser.add_argument("--data", default=None, help="a ScenarioStore to draw scenes from (default: random scenes)")
     parser.add_argument("--reference", action="store_true", help="also time the issue's straightforward network")
     args = parser.parse_args()
@@ -133,7 +134,8 @@ def main() -> None:
         def scenes_fn(count: int, agents: int) -> list[Scenario]:
             return [store[i % len(store)] for i in range(count)]
 
-    run(args.config, args.threads, scenes_fn=scenes_fn, checkpoint=args.checkpoint, reference=args.reference)
+    for threads in args.threads:
+        run(args.config, threads, scenes_fn=scenes_fn, checkpoint=args.checkpoint, reference=args.reference)
 
 
 if __name__ == "__main__":

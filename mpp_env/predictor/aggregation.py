@@ -78,15 +78,18 @@ def aggregate_gmm(
     centre = means.detach().mean(1, keepdim=True)  # work relative to the mixture's centre (precision)
     mu = means - centre
     chosen, gains = greedy_coverage_centroids(mu, p, num_modes, tau)
-    x, y = mu[..., 0], mu[..., 1]
-    cxx, cyy, cxy = sigma_x.square(), sigma_y.square(), rho * sigma_x * sigma_y
+    x, y = mu[..., 0].contiguous(), mu[..., 1].contiguous()  # contiguous: strided elementwise ops are ~4x slower
+    cxx, cyy, cxy = sigma_x * sigma_x, sigma_y * sigma_y, rho * sigma_x * sigma_y
+    xx, xy, yy = x * x, x * y, y * y  # shared by both tables (2 * xy is exact)
     # Per input: [x, y, x^2 + cxx, xy + cxy, y^2 + cyy] over steps: the M-step is one matmul with it.
-    moments = torch.cat([x, y, x * x + cxx, x * y + cxy, y * y + cyy], -1)  # [B, n, 5H]
+    moments = torch.cat([x, y, xx + cxx, xy + cxy, yy + cyy], -1)  # [B, n, 5H]
     # Per input for the E-step quadratic form: [x^2, 2xy, y^2, x, y] over steps.
-    quad = torch.cat([x * x, 2 * x * y, y * y, x, y], -1)  # [B, n, 5H]
+    quad = torch.cat([xx, 2 * xy, yy, x, y], -1)  # [B, n, 5H]
 
-    def pick(t: torch.Tensor) -> torch.Tensor:
-        return torch.gather(t, 1, chosen[:, :, None].expand(-1, -1, t.shape[-1]))
+    rows = torch.arange(means.shape[0], device=means.device).unsqueeze(1)
+
+    def pick(t: torch.Tensor) -> torch.Tensor:  # advanced indexing: much faster than torch.gather here on CPU
+        return t[rows, chosen]
 
     mx, my, vxx, vxy, vyy = pick(x), pick(y), pick(cxx), pick(cxy), pick(cyy)
     log_q = (gains.clamp(min=1e-6) / gains.clamp(min=1e-6).sum(-1, keepdim=True)).log()
@@ -99,6 +102,8 @@ def aggregate_gmm(
         coeffs = torch.cat([pxx, pxy, pyy, -2 * lin_x, -2 * lin_y], -1)  # [B, M', 5H]
         const = (mx * lin_x + my * lin_y + det.log()).sum(-1) + 2 * h * math.log(2 * math.pi)
         maha_plus = torch.baddbmm(const.unsqueeze(1), quad, coeffs.transpose(1, 2))  # [B, n, M']
+        # (softmax over the innermost M' is slow on CPU, but a transposed one differs by an ulp, and EM amplifies
+        # that past 1e-4 m on some rows of the shipped checkpoint: keep the reference's exact arithmetic)
         resp = torch.softmax(log_q.unsqueeze(1) - 0.5 * maha_plus, -1)
         # M-step: q_j, and the weighted first and second moments of the inputs.
         w = p.unsqueeze(-1) * resp

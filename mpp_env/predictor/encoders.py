@@ -11,9 +11,16 @@ from torch import nn
 
 from mpp_env.predictor.config import PredictorConfig
 from mpp_env.predictor.features import DIFF_DIM, ROAD_DIM, STATE_DIM
-from mpp_env.predictor.layers import MLP, make_set_function
+from mpp_env.predictor.layers import MCG, MLP, make_set_function
 
 __all__ = ["HistoryEncoder", "InteractionEncoder", "RoadEncoder"]
+
+
+def _pooled_only(set_fn: nn.Module) -> nn.Module:
+    """Mark an MCG whose element outputs are discarded so it skips computing them (no effect on others)."""
+    if isinstance(set_fn, MCG):
+        set_fn.pooled_only = True
+    return set_fn
 
 
 def _last_hidden(lstm: nn.LSTM, x: torch.Tensor) -> torch.Tensor:
@@ -33,8 +40,8 @@ class HistoryEncoder(nn.Module):
         self.use_mcg = cfg.use_history_mcg
         if self.use_mcg:
             self.point_in = MLP(STATE_DIM + 1 + steps, cfg.width, 0)
-            self.point_set = make_set_function(cfg.set_function, cfg.width, None, cfg.history_blocks,
-                                               cfg.mlp_layers, cfg.pool, cfg.layer_norm)
+            self.point_set = _pooled_only(make_set_function(cfg.set_function, cfg.width, None, cfg.history_blocks,
+                                                            cfg.mlp_layers, cfg.pool, cfg.layer_norm))
             offsets = torch.arange(-(steps - 1), 1, dtype=torch.float32) * cfg.dt
             self.register_buffer("time_features", torch.cat([offsets[:, None], torch.eye(steps)], -1), persistent=False)
         self.out_dim = 2 * cfg.lstm_width + (cfg.width if self.use_mcg else 0)
@@ -62,8 +69,8 @@ class InteractionEncoder(nn.Module):
         else:  # one MLP over the flattened history: B*K sequences through an LSTM dominate CPU time
             self.neighbor_in = MLP(steps * STATE_DIM, cfg.width, 1, width=cfg.width, layer_norm=cfg.layer_norm)
         self.av_lstm = nn.LSTM(STATE_DIM, cfg.lstm_width, batch_first=True)
-        self.set = make_set_function(cfg.set_function, cfg.width, state_dim + cfg.lstm_width, cfg.neighbor_blocks,
-                                     cfg.mlp_layers, cfg.pool, cfg.layer_norm)
+        self.set = _pooled_only(make_set_function(cfg.set_function, cfg.width, state_dim + cfg.lstm_width,
+                                                  cfg.neighbor_blocks, cfg.mlp_layers, cfg.pool, cfg.layer_norm))
         self.out_dim = cfg.width
 
     def forward(self, state: torch.Tensor, neighbors: torch.Tensor, neighbors_mask: torch.Tensor,
@@ -86,8 +93,8 @@ class RoadEncoder(nn.Module):
         # mlp_layers=0 (small): Linear + ReLU; the CG blocks' gating adds the rest of the nonlinearity.
         self.segment_in = MLP(ROAD_DIM, cfg.width, cfg.mlp_layers, final_act=cfg.mlp_layers == 0,
                               layer_norm=cfg.layer_norm)
-        self.set = make_set_function(cfg.set_function, cfg.width, state_dim, cfg.road_blocks, cfg.mlp_layers,
-                                     cfg.pool, cfg.layer_norm)
+        self.set = _pooled_only(make_set_function(cfg.set_function, cfg.width, state_dim, cfg.road_blocks,
+                                                  cfg.mlp_layers, cfg.pool, cfg.layer_norm))
         self.out_dim = cfg.width
 
     def forward(self, state: torch.Tensor, road: torch.Tensor, road_mask: torch.Tensor) -> torch.Tensor:

@@ -66,7 +66,10 @@ class CGBlock(nn.Module):
 
 
 class MCG(nn.Module):
-    """MCG_N: N CG blocks, each fed the running average of all previous outputs (the paper's skips)."""
+    """MCG_N: N CG blocks, each fed the running average of all previous outputs (the paper's skips).
+
+    With `pooled_only` set, forward returns (None, pooled) and skips the last elements' average.
+    """
 
     def __init__(self, dim: int, context_dim: int | None = None, num_blocks: int = 3, hidden: int = 1,
                  pool: str = "max", layer_norm: bool = True):
@@ -77,6 +80,9 @@ class MCG(nn.Module):
             [CGBlock(dim, context_dim if i == 0 else dim, hidden, pool, layer_norm) for i in range(num_blocks)]
         )
         self.context_proj = nn.Linear(context_dim, dim) if context_dim != dim else nn.Identity()
+        # Set by encoders that use only the pooled output: forward then returns (None, pooled), skipping
+        # the last running average over the elements (identical pooled values, less work).
+        self.pooled_only = False
 
     def forward(
         self, s: torch.Tensor, mask: torch.Tensor | None, c: torch.Tensor | None
@@ -87,12 +93,17 @@ class MCG(nn.Module):
             mask = None  # nothing to mask: skip the masking work in every block
         s_sum, c_sum = s, self.context_proj(c)
         s_avg, c_avg, c_in = s, c_sum, c
+        last = len(self.blocks) - 1
         for k, block in enumerate(self.blocks):
             s_new, c_new = block(s_avg, mask, c_in)
-            s_sum = s_sum + s_new
             c_sum = c_sum + c_new
-            s_avg, c_avg = s_sum * (1.0 / (k + 2)), c_sum * (1.0 / (k + 2))
+            c_avg = c_sum * (1.0 / (k + 2))
             c_in = c_avg
+            if k < last or not self.pooled_only:  # the last elements' average is only needed when returned
+                s_sum = s_sum + s_new
+                s_avg = s_sum * (1.0 / (k + 2))
+            else:
+                s_avg = None
         return s_avg, c_avg
 
 
