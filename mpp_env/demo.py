@@ -1,14 +1,17 @@
-"""`mpp demo`: one episode of MPPReplay-v0 on a default scenario when the environment can be made,
-else a replay of the logged scenario; writes a top-down picture and a video, prints timings.
+"""`mpp demo`: one episode of MPPReplay-v0 on a default scenario driven by the shipped prediction-aware
+policy (or its prediction-blind twin, or the logged expert action) when the environment can be made, else a
+replay of the logged scenario; prints the episode metrics, writes a top-down picture and a video, prints timings.
 
-Grows with the project: the environment part runs as soon as `mpp_env.envs` registers
-MPPReplay-v0 (expert actions today; a trained policy once the training issue ships one).
+Layering: `mpp_env` never imports `policies` or `train` at module import time (they build on it). The demo is
+the top of the stack, so `load_controller` imports `policies` lazily, inside the function, and falls back to the
+expert action (saying why) when the policy cannot be loaded.
 """
 
 from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +24,89 @@ from mpp_env.data.store import ScenarioStore
 ENV_ID = "MPPReplay-v0"
 MAX_EPISODE_STEPS = 300
 _METRIC_KEYS = ("episode_metrics", "metrics", "episode")
+# --controller name -> shipped checkpoint file in policies/checkpoints/ (None: the logged expert action)
+CONTROLLERS: dict[str, str | None] = {"policy": "set_aware.pt", "policy_blind": "set_blind.pt", "expert": None}
+Controller = Callable[[Any, dict[str, Any]], np.ndarray]  # (observation, info) -> action
+
+
+def expert_action(env: Any) -> Controller:
+    """The inverse-dynamics expert action from info (zero action when absent, a random one without a shape)."""
+    zero = np.zeros(env.action_space.shape, env.action_space.dtype) if env.action_space.shape else None
+
+    def act(obs: Any, info: dict[str, Any]) -> np.ndarray:
+        action = info.get("expert_action", zero)
+        return env.action_space.sample() if action is None else action
+
+    return act
+
+
+def shipped_checkpoint(name: str) -> Path:
+    """Path of a shipped policy checkpoint (`set_aware.pt`, `set_blind.pt`) beside the `policies` package."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("policies")
+    if spec is None or not spec.submodule_search_locations:
+        raise FileNotFoundError("the `policies` package is not installed")
+    return Path(next(iter(spec.submodule_search_locations))) / "checkpoints" / name
+
+
+def policy_action(actor: Any) -> Controller:
+    """A single gym observation dict -> the actor's deterministic action (batch of one, as TorchRL nests keys)."""
+    import torch
+    from tensordict import TensorDict
+
+    from policies import deterministic  # lazy: the demo is the top of the stack (see the module docstring)
+
+    def to_tensor(value: Any) -> Any:
+        if isinstance(value, dict):
+            return {k: to_tensor(v) for k, v in value.items()}
+        t = torch.as_tensor(np.asarray(value))[None]
+        return t.to(torch.float32) if t.dtype == torch.float64 else t
+
+    def act(obs: Any, info: dict[str, Any]) -> np.ndarray:
+        td = TensorDict(to_tensor(obs), batch_size=[1])
+        with deterministic():
+            return actor(td)["action"][0].numpy()
+
+    return act
+
+
+def with_expert_fallback(controller: Controller, env: Any) -> Controller:
+    """`controller`, switching for good to the expert action (printing why) the first time it raises."""
+    expert = expert_action(env)
+    failed: list[str] = []
+
+    def act(obs: Any, info: dict[str, Any]) -> np.ndarray:
+        if not failed:
+            try:
+                return controller(obs, info)
+            except Exception as e:  # an observation the policy cannot read (other layout, no forecasts, ...)
+                failed.append(f"{type(e).__name__}: {e}")
+                print(f"the policy cannot drive this env ({failed[0]}): driving the logged expert action instead")
+        return expert(obs, info)
+
+    act.failed = failed  # type: ignore[attr-defined]
+    return act
+
+
+def load_controller(name: str = "policy") -> tuple[Any | None, str]:
+    """(actor, description) of the shipped policy `name` (see CONTROLLERS), or (None, why it cannot be loaded).
+
+    `expert` gives (None, ""): the caller drives the logged expert action.
+    """
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown controller {name!r}; expected one of {sorted(CONTROLLERS)}")
+    file = CONTROLLERS[name]
+    if file is None:
+        return None, ""
+    try:
+        from policies import load_policy  # lazy: mpp_env must not import policies at module import time
+
+        path = shipped_checkpoint(file)
+        actor, _, _ = load_policy(path)
+    except Exception as e:  # no torch policy stack, missing or unreadable file: the demo still runs
+        return None, f"shipped policy {file} cannot be loaded ({type(e).__name__}: {e})"
+    return actor, f"{name} ({file})"
 
 
 def scene_summary(scenario: Scenario) -> str:
@@ -52,8 +138,8 @@ def pick_scenario(store: ScenarioStore, scenario: str | None) -> Scenario:
     raise KeyError(f"{store.path}: no scenario {scenario!r} (ids: {shown})")
 
 
-def make_env(data: str = "default") -> tuple[Any | None, str]:
-    """MPPReplay-v0 with rgb_array rendering, or None and the reason it cannot be made yet."""
+def make_env(data: str = "default", use_prediction: bool = True) -> tuple[Any | None, str]:
+    """MPPReplay-v0 with rgb_array rendering (forecasts off for a prediction-blind policy), or None and why not."""
     try:
         import gymnasium
 
@@ -63,6 +149,8 @@ def make_env(data: str = "default") -> tuple[Any | None, str]:
     kwargs: dict[str, Any] = {"render_mode": "rgb_array"}
     if data != "default":
         kwargs["data"] = data
+    if not use_prediction:
+        kwargs.update(predictor=None, observation={"prediction": False})
     try:
         return gymnasium.make(ENV_ID, **kwargs), ""
     except Exception as e:  # any failure means: try without forecasts, then fall back to the log replay
@@ -83,10 +171,12 @@ def _episode_metrics(info: dict[str, Any]) -> dict[str, Any] | None:
     return None
 
 
-def run_env_episode(env: Any, scenario_id: str, seed: int = 0) -> dict[str, Any]:
-    """One episode driven by the expert action from info (zero action when absent); frames from env.render()."""
+def run_env_episode(
+    env: Any, scenario_id: str, seed: int = 0, controller: Controller | None = None, controller_name: str = ""
+) -> dict[str, Any]:
+    """One episode driven by `controller` (default: the expert action from info); frames from env.render()."""
     obs, info = env.reset(seed=seed, options={"scenario": scenario_id})
-    zero = np.zeros(env.action_space.shape, env.action_space.dtype) if env.action_space.shape else None
+    act = controller or expert_action(env)
     has_prediction = isinstance(obs, dict) and "prediction" in obs
     frames = []
     total_reward, steps = 0.0, 0
@@ -95,9 +185,7 @@ def run_env_episode(env: Any, scenario_id: str, seed: int = 0) -> dict[str, Any]
         frames.append(frame)
     terminated = truncated = False
     while not (terminated or truncated) and steps < MAX_EPISODE_STEPS:
-        action = info.get("expert_action", zero)
-        if action is None:
-            action = env.action_space.sample()
+        action = act(obs, info)
         obs, reward, terminated, truncated, info = env.step(action)
         total_reward += float(reward)
         steps += 1
@@ -111,7 +199,7 @@ def run_env_episode(env: Any, scenario_id: str, seed: int = 0) -> dict[str, Any]
         "metrics": _episode_metrics(info),
         "prediction": has_prediction,
         "terminated": bool(terminated),
-        "controller": "expert_action" if "expert_action" in info else "zero action",
+        "controller": controller_name or ("expert_action" if "expert_action" in info else "zero action"),
     }
 
 
@@ -133,8 +221,12 @@ def run_demo(
     data: str = "default",
     use_env: bool = True,
     size: int = 512,
+    controller: str = "policy",
 ) -> dict[str, Any]:
-    """Run the demo into `out_dir`; returns what it wrote ({'picture', 'video', 'mode', 'timings', ...})."""
+    """Run the demo into `out_dir`; returns what it wrote ({'picture', 'video', 'mode', 'timings', ...}).
+
+    `controller`: `policy` (shipped prediction-aware policy), `policy_blind` (its twin) or `expert`.
+    """
     from mpp_env.visualization.render import log_replay_frames
     from mpp_env.visualization.video import mp4_available, save_picture, write_video
 
@@ -150,12 +242,21 @@ def run_demo(
     frames: list[np.ndarray] = []
     if use_env:
         t = time.perf_counter()
-        env, why = make_env(data)
+        actor, described = load_controller(controller)
+        if actor is None and controller != "expert":
+            print(f"{described}: driving the logged expert action instead")
+        use_prediction = actor is None or bool(getattr(actor.policy_config, "use_prediction", True))
+        env, why = make_env(data) if use_prediction else make_env(data, use_prediction=False)
         if env is None:
             print(f"{why}: replaying the log instead")
         else:
             try:
-                episode = run_env_episode(env, scene.scenario_id)
+                act = with_expert_fallback(policy_action(actor), env) if actor is not None else None
+                episode = run_env_episode(env, scene.scenario_id, controller=act,
+                                          controller_name=described if actor is not None else "")
+                if act is not None and act.failed:  # type: ignore[attr-defined]
+                    episode["controller"] = f"expert_action (the policy failed: {act.failed[0]})"  # type: ignore
+                    episode["policy_error"] = act.failed[0]  # type: ignore[attr-defined]
             except Exception as e:  # the demo still writes the replay; the error is shown
                 print(f"{ENV_ID} episode failed: {type(e).__name__}: {e}: replaying the log instead")
                 result["env_error"] = f"{type(e).__name__}: {e}"

@@ -325,7 +325,7 @@ def test_demo_runs_an_env_episode_when_available(small_store, tmp_path, monkeypa
 
     fake = FakeReplayEnv()
     monkeypatch.setattr(demo, "make_env", lambda data: (fake, ""))
-    result = demo.run_demo(tmp_path / "d", scenario="random-1", data=str(small_store.path))
+    result = demo.run_demo(tmp_path / "d", scenario="random-1", data=str(small_store.path), controller="expert")
     assert result["mode"] == "MPPReplay-v0 episode" and result["frames"] == 5
     assert fake.reset_options == {"scenario": "random-1"}
     assert all(np.allclose(a, 0.5) for a in fake.actions) and len(fake.actions) == 4
@@ -335,6 +335,71 @@ def test_demo_runs_an_env_episode_when_available(small_store, tmp_path, monkeypa
     assert "episode metrics: collision=False, progress=12.5" in printed
     with Image.open(result["video"]) as im:
         assert im.n_frames == 5 and im.size == (32, 32)
+
+
+def test_demo_drives_with_the_shipped_policy_on_the_real_env(small_store, tmp_path, capsys) -> None:
+    from mpp_env import demo
+
+    result = demo.run_demo(tmp_path / "d", scenario="random-0", data=str(small_store.path), size=64)
+    printed = capsys.readouterr().out
+    episode = result["episode"]
+    assert result["mode"] == "MPPReplay-v0 episode" and episode["controller"] == "policy (set_aware.pt)"
+    assert episode["prediction"] and "policy_error" not in episode and episode["steps"] > 0
+    assert "episode metrics: collision=" in printed and "progress=" in printed
+    assert result["picture"].suffix == ".png" and result["video"].is_file()
+
+
+def test_demo_blind_policy_runs_without_forecasts(small_store, tmp_path) -> None:
+    from mpp_env import demo
+
+    result = demo.run_demo(tmp_path / "d", scenario="random-0", data=str(small_store.path), controller="policy_blind")
+    assert result["episode"]["controller"] == "policy_blind (set_blind.pt)" and not result["episode"]["prediction"]
+
+
+def test_demo_falls_back_to_the_expert_when_the_policy_cannot_be_loaded(
+    small_store, tmp_path, monkeypatch, capsys
+) -> None:
+    from mpp_env import demo
+
+    monkeypatch.setitem(demo.CONTROLLERS, "policy", "missing.pt")
+    actor, why = demo.load_controller("policy")
+    assert actor is None and "missing.pt cannot be loaded" in why
+    fake = FakeReplayEnv()
+    monkeypatch.setattr(demo, "make_env", lambda data: (fake, ""))
+    result = demo.run_demo(tmp_path / "d", scenario="random-1", data=str(small_store.path))
+    assert "driving the logged expert action instead" in capsys.readouterr().out
+    assert result["episode"]["controller"] == "expert_action" and all(np.allclose(a, 0.5) for a in fake.actions)
+    with pytest.raises(ValueError, match="unknown controller"):
+        demo.load_controller("nobody")
+
+
+def test_demo_falls_back_to_the_expert_when_the_policy_cannot_read_the_env(small_store, tmp_path, monkeypatch) -> None:
+    from mpp_env import demo
+
+    fake = FakeReplayEnv()  # an observation layout the shipped policy was not built for
+    monkeypatch.setattr(demo, "make_env", lambda data: (fake, ""))
+    result = demo.run_demo(tmp_path / "d", scenario="random-1", data=str(small_store.path))
+    assert result["episode"]["controller"].startswith("expert_action (the policy failed")
+    assert all(np.allclose(a, 0.5) for a in fake.actions) and len(fake.actions) == 4
+
+
+def test_demo_cli_controller_option(small_store, tmp_path, capsys) -> None:
+    out = tmp_path / "demo"
+    args = ["demo", "--data", str(small_store.path), "--out", str(out), "--controller", "expert"]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "MPPReplay-v0: " in printed and " steps, expert_action, reward" in printed
+    with pytest.raises(SystemExit):
+        main(["demo", "--controller", "nobody"])
+
+
+def test_mpp_env_does_not_import_policies_at_import_time() -> None:
+    import subprocess
+    import sys
+
+    code = "import sys, mpp_env.demo, mpp_env.cli.demo; print('policies' in sys.modules, 'train' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.split() == ["False", "False"]
 
 
 def test_viewer_shows_frames() -> None:
