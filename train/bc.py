@@ -27,6 +27,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from train.common import format_metrics
+
 
 @dataclass
 class Config:
@@ -184,10 +186,10 @@ def run(cfg: Config) -> dict[str, Any]:
                                **{**kwargs, "predictor": None, "observation": {"prediction": False}})
     baseline = evaluate(blind_env, constant_velocity_controller(), eval_ids)
     logger.log(0, {f"baseline_constant_velocity/{k}": v for k, v in baseline.items()})
-    print("bc: constant velocity on held-out:", _fmt(baseline), flush=True)
+    print("bc: constant velocity on held-out:", format_metrics(baseline), flush=True)
     expert = evaluate(blind_env, expert_controller(), eval_ids)
     logger.log(0, {f"reference_expert/{k}": v for k, v in expert.items()})
-    print("bc: inverse-dynamics expert on held-out:", _fmt(expert), flush=True)
+    print("bc: inverse-dynamics expert on held-out:", format_metrics(expert), flush=True)
 
     actor, critic = make_actor_critic(train_env.single_observation_space, train_env.single_action_space,
                                       kind=cfg.kind, use_prediction=cfg.use_prediction,
@@ -222,8 +224,8 @@ def run(cfg: Config) -> dict[str, Any]:
                 metrics = evaluate(eval_env, policy_controller(actor, cfg.device), eval_ids)
                 eval_seconds += time.time() - t_eval
                 logger.log(step, {f"eval/{k}": v for k, v in metrics.items()})
-                print(f"bc: step {step} ({elapsed / 60:.1f} min) loss {stats['loss']:.3f}  eval: {_fmt(metrics)}",
-                      flush=True)
+                print(f"bc: step {step} ({elapsed / 60:.1f} min) loss {stats['loss']:.3f}  "
+                      f"eval: {format_metrics(metrics)}", flush=True)
                 history.append({"step": step, **metrics})
                 save_policy(out / "policy.pt", actor, critic, extra={"step": step, "config": asdict(cfg)})
                 next_eval += cfg.eval_every_minutes * 60.0
@@ -238,16 +240,12 @@ def run(cfg: Config) -> dict[str, Any]:
               "expert": expert,
               "history": history, "train_scenarios": len(train_ids), "eval_scenarios": len(eval_ids)}
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
-    print(f"bc: final after {step} steps: {_fmt(final)}", flush=True)
-    print(f"bc: constant velocity:        {_fmt(baseline)}", flush=True)
-    print(f"bc: expert (reference):       {_fmt(expert)}", flush=True)
+    print(f"bc: final after {step} steps: {format_metrics(final)}", flush=True)
+    print(f"bc: constant velocity:        {format_metrics(baseline)}", flush=True)
+    print(f"bc: expert (reference):       {format_metrics(expert)}", flush=True)
     logger.close()
     return result
 
-
-def _fmt(m: dict[str, float]) -> str:
-    keys = ("collision", "offroad", "log_divergence", "progress_ratio", "return")
-    return "  ".join(f"{k} {m[k]:.3f}" for k in keys if k in m)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -111,3 +111,11 @@ def observation_to_td(obs: Mapping[str, Any], batch_size: Sequence[int] = ()) ->
         return t.to(torch.float32) if t.dtype == torch.float64 else t
 
     return TensorDict(convert(obs), batch_size=list(batch_size))
+
+
+METRIC_KEYS = ("return", "progress_ratio", "collision", "offroad", "log_divergence")
+
+
+def format_metrics(metrics: Mapping[str, float], keys: Sequence[str] = METRIC_KEYS) -> str:
+    """One line of the closed-loop metrics the trainers print."""
+    return "  ".join(f"{k} {metrics[k]:.3f}" for k in keys if k in metrics)

@@ -20,6 +20,8 @@ from typing import Any
 
 import torch
 
+from train.common import format_metrics
+
 
 @dataclass
 class Config:
@@ -112,7 +114,7 @@ def run(cfg: Config) -> dict[str, Any]:
     def run_eval(it: int, tag: str = "eval") -> dict[str, float]:
         metrics = evaluate(eval_env, policy_controller(actor, cfg.device), eval_ids)
         logger.log(it, {f"{tag}/{k}": v for k, v in metrics.items()})
-        print(f"ppo: iter {it} {tag}: {_fmt(metrics)}", flush=True)
+        print(f"ppo: iter {it} {tag}: {format_metrics(metrics)}", flush=True)
         return metrics
 
     baseline = evaluate(blind_env, constant_velocity_controller(), eval_ids)
@@ -183,7 +185,7 @@ def run(cfg: Config) -> dict[str, Any]:
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     plot_curves(out)
     logger.close()
-    print(f"ppo: before: {_fmt(before)}\nppo: after:  {_fmt(after)}", flush=True)
+    print(f"ppo: before: {format_metrics(before)}\nppo: after:  {format_metrics(after)}", flush=True)
     return result
 
 
@@ -211,10 +213,6 @@ def plot_curves(out: Path) -> Path | None:
     plt.close(fig)
     return path
 
-
-def _fmt(m: dict[str, float]) -> str:
-    keys = ("return", "progress_ratio", "collision", "offroad", "log_divergence")
-    return "  ".join(f"{k} {m[k]:.3f}" for k in keys if k in m)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
