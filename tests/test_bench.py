@@ -272,3 +272,11 @@ def test_bench_all_writes_benchmarks_md(tmp_path, monkeypatch):
     assert "agents figure 42" in text and "store figure 7" in text and "rc 3" in text
     assert "Reproduce: `python -c" in text
     assert (tmp_path / "store.log").is_file()
+
+
+def test_bench_agents_reports_bad_data_without_traceback(tmp_path, capsys) -> None:
+    from mpp_env.cli import main
+
+    assert main(["bench", "agents", "--data", str(tmp_path / "missing"), "--scenarios", "1", "--json"]) == 2
+    err = capsys.readouterr().err
+    assert "mpp bench agents:" in err and "missing" in err and "Traceback" not in err

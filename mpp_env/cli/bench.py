@@ -66,6 +66,7 @@ def run_agents(args: argparse.Namespace) -> int:
     from mpp_env.bench.agents import parse_agent
     from mpp_env.bench.report import summary, write_report
     from mpp_env.bench.runner import BenchConfig, run_benchmark
+    from mpp_env.data.store import StoreError
 
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
@@ -83,7 +84,11 @@ def run_agents(args: argparse.Namespace) -> int:
         "bench", "agents"] else ""
     # Anything a library prints (pygame's banner, trainers' notes) goes to stderr: stdout is the JSON alone.
     with contextlib.redirect_stdout(sys.stderr):
-        result = run_benchmark(cfg, specs)
+        try:
+            result = run_benchmark(cfg, specs)
+        except (ValueError, KeyError, OSError, StoreError) as e:  # bad data or split: say what, no traceback
+            print(f"mpp bench agents: {e}", file=sys.stderr)
+            return 2
         if args.out:
             stats = write_report(result, args.out, {s.name: s for s in specs}, args.videos, command)
             print(f"mpp bench agents: wrote {args.out}/report.md", file=sys.stderr)
