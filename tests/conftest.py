@@ -23,3 +23,14 @@ def real_data() -> Path:
     if not root.is_dir():
         pytest.fail(f"real data folder {root} is missing: set MPP_REAL_DATA (tests must not skip it)")
     return root
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """The predictor's small batches run far faster single-threaded on a shared CPU."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -20,14 +20,7 @@ from mpp_env.data.scenario import Scenario, polylines_from_list
 T, START, DT = 41, 10, 0.1
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    import torch
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see tests/conftest.py
 
 
 def scene(scenario_id: str, tracks: list[tuple[np.ndarray, np.ndarray]], lanes: list[np.ndarray]) -> Scenario:

@@ -14,16 +14,7 @@ import mpp_env  # noqa: F401  (registers MPPReplay-v0)
 from mpp_env.data.random_scenario import random_scenario
 from mpp_env.envs.replay import MPPReplay
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """The predictor's small batches run far faster single-threaded on a shared CPU."""
-    import torch
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see tests/conftest.py
 
 
 @pytest.fixture(scope="module")

@@ -10,16 +10,7 @@ import pytest
 from mpp_env.data.enums import ObjectType
 from mpp_env.data.random_scenario import random_scenario
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """The predictor's small batches run far faster single-threaded on a shared CPU."""
-    import torch
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see tests/conftest.py
 
 
 @pytest.fixture(scope="module")

@@ -16,14 +16,7 @@ import mpp_env  # noqa: F401  (registers MPPHighway-v0)
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    import torch
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see tests/conftest.py
 
 
 @pytest.fixture(scope="module")
