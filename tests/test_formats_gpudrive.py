@@ -9,8 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import assert_physically_consistent
 
-from mpp_env.data import ObjectType, PolylineType, Scenario, SignalState, read
+from mpp_env.data import PolylineType, Scenario, SignalState, read
 from mpp_env.data.formats import RecordError, gpudrive, nocturne
 from mpp_env.data.scenario import wrap_angle
 
@@ -20,25 +21,6 @@ SCENES = {  # file -> (objects, road elements, tracks_to_predict)
 }
 
 
-def assert_physically_consistent(sc: Scenario) -> None:
-    """Vehicles above 3 m/s: heading agrees with velocity and displacement; tracks on the map; no sentinels."""
-    moving = sc.valid & (sc.object_type == ObjectType.VEHICLE)[:, None] & (np.linalg.norm(sc.velocity, axis=-1) > 3)
-    assert moving.sum() > 100
-    velocity_dir = np.arctan2(sc.velocity[..., 1], sc.velocity[..., 0])
-    assert np.abs(wrap_angle(sc.heading - velocity_dir))[moving].mean() < 0.1
-    step = sc.xy[:, 1:] - sc.xy[:, :-1]
-    both = moving[:, 1:] & moving[:, :-1]
-    mid_heading = sc.heading[:, :-1] + wrap_angle(sc.heading[:, 1:] - sc.heading[:, :-1]) / 2
-    displacement_dir = np.arctan2(step[..., 1], step[..., 0])
-    assert np.abs(wrap_angle(mid_heading - displacement_dir))[both].mean() < 0.1
-    lo, hi = sc.points[:, :2].min(0), sc.points[:, :2].max(0)
-    xy = sc.xy[sc.valid]
-    assert (xy >= lo).all() and (xy <= hi).all(), "valid positions outside the map's extent"
-    for name in ("xy", "z", "heading", "velocity", "size"):
-        arr = getattr(sc, name)
-        assert not (arr[~sc.valid] != 0).any(), f"{name} of invalid steps is not zero"
-        assert np.isfinite(arr).all() and (np.abs(arr) < 5000).all(), f"{name} holds a sentinel"
-    assert (np.abs(sc.points[:, :2]) < 5000).all()
 
 
 @pytest.fixture(scope="module")

@@ -4,29 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from helpers import constant_motion_scenario
 
 from mpp_env.data.random_scenario import random_scenario
-from mpp_env.data.scenario import Scenario
 from mpp_env.predictor.baselines import ConstantVelocity, KMeansAnchorModel, fit_kmeans_anchor_model, kmeans_anchors
 from mpp_env.predictor.config import FeatureConfig
 from mpp_env.predictor.features import build_features, future_targets
-
-
-def constant_motion_scenario(num_steps: int = 41) -> Scenario:
-    """Three vehicles each at its own constant velocity and heading (exact for constant velocity)."""
-    velocities = np.array([[10.0, 0.0], [3.0, 4.0], [-2.0, 1.0]])
-    t = np.arange(num_steps) * 0.1
-    start = np.array([[0.0, 0.0], [20.0, -5.0], [-10.0, 30.0]])
-    xy = start[:, None] + velocities[:, None] * t[None, :, None]
-    heading = np.repeat(np.arctan2(velocities[:, 1], velocities[:, 0])[:, None], num_steps, 1)
-    n = len(velocities)
-    return Scenario(
-        scenario_id="constant", source="test", dt=0.1, current_index=10, sdc_index=0,
-        xy=xy, z=np.zeros((n, num_steps)), heading=heading,
-        velocity=np.repeat(velocities[:, None], num_steps, 1), size=np.full((n, num_steps, 3), [4.5, 2.0, 1.5]),
-        valid=np.ones((n, num_steps), bool), object_type=np.ones(n), track_id=np.arange(n),
-        tracks_to_predict=np.arange(n), origin=np.array([1000.0, -2000.0]),
-    ).validate()
 
 
 def test_constant_velocity_is_exact_on_constant_motion():

@@ -7,31 +7,13 @@ import json
 
 import numpy as np
 import pytest
+from helpers import constant_motion_scenario
 
 from mpp_env.cli import main as mpp_main
-from mpp_env.data.scenario import Scenario
 from mpp_env.data.store import write_store
 from mpp_env.predictor.baselines import ConstantVelocity
 from mpp_env.predictor.config import FeatureConfig
 from mpp_env.predictor.evaluate import evaluate, ground_truth, prediction_windows
-
-
-def constant_motion_scenario(num_steps: int = 41) -> Scenario:
-    """Three vehicles each at its own constant velocity and heading (exact for constant velocity)."""
-    velocities = np.array([[10.0, 0.0], [3.0, 4.0], [-2.0, 1.0]])
-    t = np.arange(num_steps) * 0.1
-    start = np.array([[0.0, 0.0], [20.0, -5.0], [-10.0, 30.0]])
-    xy = start[:, None] + velocities[:, None] * t[None, :, None]
-    heading = np.repeat(np.arctan2(velocities[:, 1], velocities[:, 0])[:, None], num_steps, 1)
-    n = len(velocities)
-    return Scenario(
-        scenario_id="constant", source="test", dt=0.1, current_index=10, sdc_index=0,
-        xy=xy, z=np.zeros((n, num_steps)), heading=heading,
-        velocity=np.repeat(velocities[:, None], num_steps, 1), size=np.full((n, num_steps, 3), [4.5, 2.0, 1.5]),
-        valid=np.ones((n, num_steps), bool), object_type=np.ones(n), track_id=np.arange(n),
-        tracks_to_predict=np.arange(n), origin=np.array([1000.0, -2000.0]),
-    ).validate()
-
 
 JSON_KEYS = ("num_samples", "minADE6", "minFDE6", "miss_rate6", "brier_minFDE6", "minADE1", "minFDE1", "womd_minADE",
              "womd_minFDE", "womd_miss_rate", "womd_mAP", "overlap_rate", "tri_c")

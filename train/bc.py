@@ -247,7 +247,6 @@ def run(cfg: Config) -> dict[str, Any]:
     return result
 
 
-
 def main(argv: Sequence[str] | None = None) -> int:
     from train.common import parse_config
 

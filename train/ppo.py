@@ -214,7 +214,6 @@ def plot_curves(out: Path) -> Path | None:
     return path
 
 
-
 def main(argv: Sequence[str] | None = None) -> int:
     from train.common import parse_config
 
