@@ -9,13 +9,17 @@ from policies.checkpoint import load_policy, save_policy
 from policies.factory import PolicyConfig, actor_critic_from_config, make_actor_critic
 from policies.heads import deterministic
 from policies.observation import ObservationLayout
+from policies.qvalue import QValue, copy_actor_encoder, qvalue_network
 
 __all__ = [
     "ObservationLayout",
     "PolicyConfig",
+    "QValue",
     "actor_critic_from_config",
+    "copy_actor_encoder",
     "deterministic",
     "load_policy",
     "make_actor_critic",
+    "qvalue_network",
     "save_policy",
 ]
