@@ -1,0 +1,247 @@
+"""MAPPO (train/mappo.py): the masked multi-agent TorchRL env, the shared-parameter group actor, GAE and the
+PPO loss over live agent-steps only, the held-out evaluation, and the trainer end to end."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+from helpers import constant_motion_scenario
+from tensordict import TensorDict
+from torchrl.objectives import ClipPPOLoss
+
+import mpp_env
+from policies import load_policy, make_actor_critic, save_policy
+from train.mappo import (
+    GROUP,
+    Config,
+    SharedGroupActor,
+    agent_samples,
+    constant_velocity,
+    evaluate_agents,
+    fill_values,
+    main,
+    make_env,
+    make_gae,
+    run,
+)
+
+BLIND = {"predictor": None, "observation": {"prediction": False}}
+TINY = dict(data="default", predictor="none", use_prediction=False, width=16, num_blocks=1, max_controlled=3,
+            max_train_scenarios=3, max_eval_scenarios=2, eval_steps=6, rollout_steps=8, epochs=1,
+            minibatch_size=8)
+
+
+def staggered_scene():
+    """Two vehicles at constant velocity (tracks 0, 1) and a pedestrian standing on vehicle 1's path 1.5 s
+    ahead: driven at constant velocity, vehicle 1 collides and leaves the scene while vehicle 0 drives on."""
+    sc = constant_motion_scenario(41)
+    xy, velocity = sc.xy.copy(), sc.velocity.copy()
+    xy[2] = sc.xy[1, sc.current_index + 15]
+    velocity[2] = 0.0
+    object_type = sc.object_type.copy()
+    object_type[2] = 2  # ObjectType.PEDESTRIAN
+    return dataclasses.replace(sc, xy=xy, velocity=velocity, object_type=object_type).validate()
+
+
+def test_env_masks_padding_and_finished_vehicles():
+    env = make_env([staggered_scene()], seed=0, max_controlled=4, terminate_on=("collision",), **BLIND)
+    rollout = env.rollout(40, policy=lambda td: td.set((GROUP, "action"), torch.zeros(4, 2)),
+                          break_when_any_done=True)
+    live = rollout[GROUP, "mask"]
+    done = rollout["next", GROUP, "done"].squeeze(-1)
+    terminated = rollout["next", GROUP, "terminated"].squeeze(-1)
+    assert live[0].tolist() == [True, True, False, False]  # 2 vehicles in 4 slots: the others are padding
+    assert done[:, 2:].all() and not live[:, 2:].any()
+    # Vehicle 1 collides first (terminated); afterwards it is masked while vehicle 0 drives on.
+    end = int(done[:, 1].nonzero()[0])
+    assert terminated[end, 1] and rollout["next", GROUP, "info", "metric_collision"][end, 1] == 1
+    assert 0 < end < len(rollout) - 1 and not done[end, 0]
+    assert not live[end + 1 :, 1].any() and live[:, 0].all()
+    # The scene ends (root done) only when every slot is done: vehicle 0 at the end of its log (truncated).
+    assert rollout["next", "done"].squeeze(-1).nonzero().flatten().tolist() == [len(rollout) - 1]
+    assert done[-1].all() and rollout["next", GROUP, "truncated"][-1, 0]
+
+
+def tiny_actor_critic(seed: int = 0):
+    torch.manual_seed(seed)
+    obs = spaces.Dict({"ego": spaces.Box(-10, 10, (4,), np.float32)})
+    return make_actor_critic(obs, spaces.Box(-1, 1, (2,), np.float32), kind="mlp", hidden=[16])
+
+
+def group_batch(actor, t: int = 6, n: int = 3, seed: int = 0) -> TensorDict:
+    """A collected-like batch [T] with a group of n slots: slot 0 lives throughout, slot 1 finishes (terminated)
+    at step 2 and is masked after, slot 2 is padding."""
+    g = torch.Generator().manual_seed(seed)
+    mask = torch.zeros(t, n, dtype=torch.bool)
+    mask[:, 0] = True
+    mask[:3, 1] = True
+    done = ~mask.clone()
+    done[2, 1] = True
+    obs = torch.randn(t, n, 4, generator=g)
+    now = TensorDict({"observation": {"ego": obs}, "mask": mask}, batch_size=[t, n])
+    after = TensorDict({"observation": {"ego": torch.randn(t, n, 4, generator=g)},
+                        "reward": torch.randn(t, n, 1, generator=g), "done": done.unsqueeze(-1),
+                        "terminated": done.unsqueeze(-1).clone()}, batch_size=[t, n])
+    data = TensorDict({GROUP: now, "next": TensorDict({GROUP: after}, [t])}, batch_size=[t], names=["time"])
+    with torch.no_grad():  # as the collector runs it
+        SharedGroupActor(actor)(data)
+    return data
+
+
+def corrupt_masked(data: TensorDict) -> TensorDict:
+    """The same batch with every masked slot's inputs replaced by NaN or huge numbers."""
+    bad = data.clone()
+    dead = ~bad[GROUP, "mask"]
+    for key in [(GROUP, "observation", "ego"), ("next", GROUP, "observation", "ego"), (GROUP, "action")]:
+        bad[key][dead] = float("nan")
+    bad["next", GROUP, "reward"][dead] = 1e6
+    bad[GROUP, "action_log_prob"][dead] = -1e6
+    return bad
+
+
+def test_shared_group_actor_runs_the_same_actor_on_live_slots_only():
+    actor, _ = tiny_actor_critic()
+    data = group_batch(actor)
+    live = data[GROUP, "mask"]
+    assert (data[GROUP, "action"][~live] == 0).all() and (data[GROUP, "action_log_prob"][~live] == 0).all()
+    from policies import deterministic
+
+    with deterministic():
+        det = SharedGroupActor(actor)(data.clone())[GROUP, "action"]
+        alone = actor(TensorDict({"ego": data[GROUP, "observation", "ego"][live]}, [int(live.sum())]))["action"]
+    torch.testing.assert_close(det[live], alone)  # shared parameters: one forward over the live agents
+
+
+def test_gae_per_agent_with_masks_matches_a_manual_gae():
+    actor, critic = tiny_actor_critic()
+    data = group_batch(actor)
+    gae = make_gae(0.9, 0.8)
+    with torch.no_grad():
+        fill_values(critic, data)
+        gae(data)
+    live = data[GROUP, "mask"]
+    adv = data[GROUP, "advantage"].squeeze(-1)
+    assert (adv[~live] == 0).all()
+    v, nv = data[GROUP, "state_value"].squeeze(-1), data["next", GROUP, "state_value"].squeeze(-1)
+    r, d = data["next", GROUP, "reward"].squeeze(-1), data["next", GROUP, "done"].squeeze(-1).float()
+    for i in (0, 1):  # each live agent on its own: delta_t + gamma lambda (1 - done_t) A_{t+1}
+        steps = live[:, i].nonzero().flatten().tolist()
+        running, want = 0.0, {}
+        for t in reversed(steps):
+            delta = r[t, i] + 0.9 * nv[t, i] * (1 - d[t, i]) - v[t, i]
+            running = delta + 0.9 * 0.8 * (1 - d[t, i]) * running
+            want[t] = running
+        torch.testing.assert_close(adv[steps, i], torch.stack([want[t] for t in steps]))
+    # Whatever the masked slots hold, the live agents' advantages do not change.
+    bad = corrupt_masked(data)
+    with torch.no_grad():
+        fill_values(critic, bad)
+        gae(bad)
+    torch.testing.assert_close(bad[GROUP, "advantage"][live], data[GROUP, "advantage"][live])
+
+
+def test_masked_agents_contribute_nothing_to_the_loss():
+    actor, critic = tiny_actor_critic()
+    data = group_batch(actor)
+    with torch.no_grad():
+        fill_values(critic, data)
+        make_gae(0.99, 0.95)(data)
+    loss_module = ClipPPOLoss(actor, critic, loss_critic_type="l2", normalize_advantage=True)
+    samples = agent_samples(data)
+    live = data[GROUP, "mask"]
+    assert samples.batch_size == (int(live.sum()),)
+    torch.testing.assert_close(samples["ego"], data[GROUP, "observation", "ego"][live])
+
+    def loss_and_grads(batch: TensorDict):
+        actor.zero_grad()
+        critic.zero_grad()
+        losses = loss_module(agent_samples(batch))
+        (losses["loss_objective"] + losses["loss_critic"]).backward()
+        return losses, [p.grad.clone() for p in loss_module.parameters() if p.grad is not None]
+
+    clean, clean_grads = loss_and_grads(data)
+    bad = corrupt_masked(data)
+    bad[GROUP, "advantage"] = data[GROUP, "advantage"].masked_fill(~live.unsqueeze(-1), 1e6)
+    bad[GROUP, "value_target"] = data[GROUP, "value_target"].masked_fill(~live.unsqueeze(-1), float("nan"))
+    dirty, dirty_grads = loss_and_grads(bad)
+    for k in ("loss_objective", "loss_critic"):
+        assert torch.isfinite(dirty[k]).all()
+        torch.testing.assert_close(dirty[k], clean[k])
+    assert clean_grads and all(torch.isfinite(g).all() for g in dirty_grads)
+    for a, b in zip(clean_grads, dirty_grads):
+        torch.testing.assert_close(a, b)
+
+
+def test_evaluate_agents_averages_over_vehicles():
+    env = mpp_env.parallel_env(data=[staggered_scene()], max_controlled=4, **BLIND)
+    metrics = evaluate_agents(env, constant_velocity, ["constant"])
+    assert metrics["vehicles"] == 2 and metrics["scenes"] == 1
+    assert metrics["collision"] == 0.5  # vehicle 1 runs into the pedestrian
+    assert metrics["log_divergence"] < 0.05  # constant velocity replays these logs
+    assert {"return", "progress_ratio", "offroad", "max_log_divergence"} <= set(metrics)
+    short = evaluate_agents(env, constant_velocity, ["constant"], max_steps=3)
+    assert short["progress_ratio"] < metrics["progress_ratio"]
+
+
+def test_mappo_two_iterations_end_to_end(tmp_path, one_torch_thread):
+    out = tmp_path / "mappo"
+    argv = [f"--{k.replace('_', '-')}={v}" for k, v in TINY.items()]
+    assert main([*argv, "--out", str(out), "--max-iters", "2", "--eval-every", "1"]) == 0
+    result = json.loads((out / "metrics.json").read_text())
+    assert result["iters"] == 2 and result["frames"] == 16 and 16 <= result["agent_frames"] <= 48
+    for key in ("before", "after", "constant_velocity"):
+        assert {"return", "progress_ratio", "collision", "log_divergence", "vehicles"} <= set(result[key])
+        assert result[key]["vehicles"] == 6  # 2 held-out scenes x 3 slots
+    rows = [json.loads(line) for line in (out / "scalars.jsonl").read_text().splitlines()]
+    losses = [r[k] for r in rows for k in ("train/loss_objective", "train/loss_critic") if k in r]
+    assert len(losses) == 4 and all(np.isfinite(losses))
+    assert any("eval/collision" in r for r in rows) and (out / "curves.png").stat().st_size > 0
+    assert list((out / "tb").glob("events.*"))
+    actor, critic, extra = load_policy(out / "policy.pt")
+    assert extra["iter"] == 2 and extra["trainer"] == "mappo" and actor.policy_config.kind == "set"
+
+
+def test_mappo_first_iteration_is_reproducible_from_its_seed(tmp_path, one_torch_thread):
+    def first_iteration(name: str, seed: int):
+        cfg = Config(**{**TINY, "max_eval_scenarios": 1}, out=str(tmp_path / name), seed=seed, max_iters=1,
+                     eval_every=100)
+        result = run(cfg)
+        actor, _, _ = load_policy(tmp_path / name / "policy.pt")
+        rows = [json.loads(line) for line in (tmp_path / name / "scalars.jsonl").read_text().splitlines()]
+        row = next(r for r in rows if "train/loss_objective" in r)
+        return result, actor.state_dict(), row
+
+    a, wa, ra = first_iteration("a", 3)
+    b, wb, rb = first_iteration("b", 3)
+    c, wc, _ = first_iteration("c", 4)
+    assert a["after"] == b["after"] and a["agent_frames"] == b["agent_frames"]
+    for k in ("train/loss_objective", "train/loss_critic", "train/reward"):
+        assert ra[k] == rb[k]
+    for k in wa:
+        torch.testing.assert_close(wa[k], wb[k], msg=k)
+    assert any(not torch.equal(wa[k], wc[k]) for k in wa)
+
+
+@pytest.mark.parametrize("kind", ["mlp"])
+def test_mappo_starts_from_a_single_agent_checkpoint(tmp_path, kind, one_torch_thread):
+    env = mpp_env.parallel_env(max_controlled=2, **BLIND)
+    torch.manual_seed(0)
+    actor, critic = make_actor_critic(env.observation_space("vehicle_0"), env.action_space("vehicle_0"), kind=kind,
+                                      use_prediction=False, hidden=[32])
+    init = save_policy(tmp_path / "bc.pt", actor, critic)
+    cfg = Config(**{**TINY, "use_prediction": True}, out=str(tmp_path / "mappo"), init=str(init), max_iters=1,
+                 critic_warmup_iters=1, init_log_std=-2.0)
+    result = run(cfg)
+    assert result["init"] == str(init)
+    tuned, _, _ = load_policy(tmp_path / "mappo" / "policy.pt")
+    assert tuned.policy_config.kind == kind and not tuned.policy_config.use_prediction  # read from the checkpoint
+    for (n, a), (_, b) in zip(actor.state_dict().items(), tuned.state_dict().items()):
+        if n.endswith("log_std"):
+            assert (b == -2.0).all()  # narrowed exploration noise
+        else:
+            torch.testing.assert_close(a, b, msg=n)  # one critic-only iteration: the actor is the checkpoint's

@@ -1,0 +1,415 @@
+"""Multi-agent PPO (MAPPO) on the PettingZoo env (`mpp_env.parallel_env`) through TorchRL's PettingZooWrapper.
+
+    python -m train.mappo --minutes 10 --init policies/checkpoints/set_aware.pt --out runs/mappo
+
+Agents: every eligible vehicle of a scene, up to `max_controlled` slots (8; the sdc first, further vehicles
+replay their logs), form one TorchRL group `vehicle` whose tensors carry the slot as a dim ([..., 8, ...]).
+The cap keeps every tensor one fixed shape. Slots without a vehicle and vehicles that
+collided or reached the end of their log are masked: the wrapper (`use_mask=True`) writes
+`("vehicle", "mask")` = False for them, zero observations and done = True. A scene resets when every slot
+is done (`done_on_any=False`), not when the first vehicle is.
+
+Policy: the single-agent `policies/` actor and critic, their parameters shared by every vehicle, the slot
+dim a batch dim (`SharedGroupActor` runs them on the live rows only). The critic is decentralised: V(o_i)
+from each vehicle's own observation. GAE runs on the group's per-agent reward/done/terminated keys with the
+mask as its `valid` key; ClipPPOLoss sees only the live agent-steps (`agent_samples`), so masked slots
+contribute nothing to the loss, its gradients or its advantage normalisation.
+
+Evaluation: the parallel env driven directly on held-out scenes (deterministic actions), metrics averaged
+over vehicles; before training, every `eval_every` iterations and at the end; curves in TensorBoard and PNG.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from train.common import format_metrics
+
+GROUP = "vehicle"  # agents are named vehicle_0 ... by the parallel env
+
+
+@dataclass
+class Config:
+    """MAPPO (PettingZooWrapper + Collector + GAE + ClipPPOLoss, shared parameters) on the parallel env."""
+
+    data: str = "default"
+    out: str = "runs/mappo"
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 1  # torch CPU threads (the CPUs are shared)
+    minutes: float = 10.0  # wall-clock budget of the training loop
+    max_iters: int = 0  # stop after this many iterations (0 = time budget only)
+    init: str = ""  # a single-agent policy checkpoint (train.bc / train.ppo) to start from
+    kind: str = "set"  # without --init: set | mlp
+    use_prediction: bool = True  # without --init
+    predictor: str = "default"
+    forecast_every: int = 1
+    terminate_on: str = "collision"  # comma-separated per-vehicle ends: collision, offroad, goal ("" = none)
+    max_controlled: int = 8  # vehicle slots per scene (the group's size); more vehicles are not controlled
+    holdout_fraction: float = 0.2
+    holdout_seeds_from: int = -1  # >= 0: hold out instead the scenes whose metadata seed is >= this
+    max_train_scenarios: int = 0
+    max_eval_scenarios: int = 12
+    eval_steps: int = 0  # steps per evaluation episode (0 = to the end of the log)
+    rollout_steps: int = 160  # env steps per iteration (each step holds up to max_controlled agent-steps)
+    epochs: int = 4
+    minibatch_size: int = 256  # live agent-steps per gradient step
+    lr: float = 1e-4
+    critic_lr: float = 5e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_epsilon: float = 0.2
+    entropy_coeff: float = 0.0
+    critic_coeff: float = 0.5
+    max_grad_norm: float = 0.5
+    critic_warmup_iters: int = 2  # with --init: iterations fitting only the critic
+    init_log_std: float = 0.0  # with --init, if < 0: the actor's log-std set to this (BC's own spread is wide)
+    eval_every: int = 10  # iterations between evaluations
+    width: int = 64
+    num_blocks: int = 2
+
+
+def env_kwargs(cfg: Config, use_prediction: bool) -> dict[str, Any]:
+    """Keyword arguments of `mpp_env.parallel_env` for the config (forecasts on or off)."""
+    predictor = None if cfg.predictor.lower() == "none" or not use_prediction else cfg.predictor
+    return {"predictor": predictor, "observation": {"prediction": bool(use_prediction)},
+            "forecast_every": cfg.forecast_every, "max_controlled": cfg.max_controlled,
+            "terminate_on": tuple(t for t in cfg.terminate_on.split(",") if t)}
+
+
+def zeros_like_tree(value: Any) -> Any:
+    """A (nested) dict of arrays/numbers with every leaf zeroed."""
+    if isinstance(value, dict):
+        return {k: zeros_like_tree(v) for k, v in value.items()}
+    return np.zeros_like(np.asarray(value))
+
+
+def make_env(scenes: Sequence[Any], seed: int, device: str = "cpu", **kwargs: Any) -> Any:
+    """The parallel env over `scenes` as a TorchRL env: one group of all vehicle slots, masked, reset when all done."""
+    from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+
+    import mpp_env
+
+    class PaddedPettingZooWrapper(PettingZooWrapper):
+        """TorchRL's wrapper reads an observation and an info for every possible agent at reset; a scene with
+        fewer vehicles than slots gives zeros for the empty slots (masked, as they are not in `env.agents`)."""
+
+        def _reset_parallel(self, **reset_kwargs: Any) -> tuple[dict, dict]:
+            observations, infos = self._env.reset(**reset_kwargs)
+            first = next(iter(observations))
+            for agent in self.possible_agents:
+                if agent not in observations:
+                    observations[agent] = zeros_like_tree(observations[first])
+                    infos[agent] = zeros_like_tree(infos[first])
+            return observations, infos
+
+    pz = mpp_env.parallel_env(data=list(scenes), **kwargs)
+    return PaddedPettingZooWrapper(pz, group_map={GROUP: list(pz.possible_agents)}, use_mask=True,
+                                   done_on_any=False, seed=seed, device=device)
+
+
+def scatter_rows(rows: TensorDictBase, live: torch.Tensor) -> TensorDict:
+    """[n_live] rows -> [*live.shape] with zeros where `live` is False."""
+    full = TensorDict({k: v.new_zeros(*live.shape, *v.shape[1:]) for k, v in rows.items(include_nested=True,
+                                                                                         leaves_only=True)},
+                      batch_size=live.shape, device=rows.device)
+    full[live] = rows
+    return full
+
+
+class SharedGroupActor(TensorDictModuleBase):
+    """A single-agent actor applied to every live agent of a group: reads `(group, "observation", ...)`,
+    writes its outputs (action, log-prob, loc, scale) under `group`, zeros for masked slots."""
+
+    def __init__(self, actor: TensorDictModuleBase, group: str = GROUP):
+        super().__init__()
+        self.actor = actor
+        self.group = group
+        self.in_keys = [(group, "observation", *((k,) if isinstance(k, str) else k)) for k in actor.in_keys]
+        self.in_keys.append((group, "mask"))
+        self.out_keys = [(group, k) for k in actor.out_keys]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        group = tensordict.get(self.group)
+        live = group.get("mask")
+        obs = group.get("observation").select(*self.actor.in_keys)
+        # With no live agent (never inside an episode) one row still runs, for the output shapes.
+        rows = obs[live] if live.any() else obs.reshape(-1)[:1]
+        out = self.actor(rows).select(*self.actor.out_keys)
+        group.update(scatter_rows(out[: int(live.sum())], live))
+        return tensordict
+
+
+def fill_values(critic: TensorDictModuleBase, data: TensorDictBase, group: str = GROUP) -> None:
+    """Write `(group, "state_value")` and `("next", group, "state_value")` for the agents live at each step
+    (one critic pass over the live rows; the next value of a vehicle that just finished bootstraps truncations)."""
+    live = data.get((group, "mask"))
+    obs = data.get((group, "observation"))[live]
+    next_obs = data.get(("next", group, "observation"))[live]
+    n = obs.batch_size[0]
+    both = torch.cat([obs.select(*critic.in_keys), next_obs.select(*critic.in_keys)], 0)
+    values = critic(both).get("state_value")
+    zeros = torch.zeros(*live.shape, 1, device=values.device)
+    data.set((group, "state_value"), zeros.masked_scatter(live.unsqueeze(-1), values[:n]))
+    data.set(("next", group, "state_value"), zeros.masked_scatter(live.unsqueeze(-1), values[n:]))
+
+
+def make_gae(gamma: float, lmbda: float, group: str = GROUP) -> Any:
+    """GAE on the group's per-agent keys, the agent mask as its validity mask (values come from `fill_values`)."""
+    from torchrl.objectives.value import GAE
+
+    gae = GAE(gamma=gamma, lmbda=lmbda, value_network=None, average_gae=False)
+    gae.set_keys(reward=(group, "reward"), done=(group, "done"), terminated=(group, "terminated"),
+                 value=(group, "state_value"), advantage=(group, "advantage"),
+                 value_target=(group, "value_target"), valid=(group, "mask"))
+    return gae
+
+
+SAMPLE_KEYS = ("action", "action_log_prob", "advantage", "value_target", "state_value")
+
+
+def agent_samples(data: TensorDictBase, group: str = GROUP) -> TensorDict:
+    """A collected batch [*B, T] -> its live agent-steps [N]: each vehicle's observation at the root (the keys the
+    single-agent actor and critic read) with its action, log-prob, advantage and value target. Masked slots are
+    not in it, so they contribute nothing to the loss."""
+    g = data.get(group)
+    flat = g.get("observation").clone(False)
+    for key in SAMPLE_KEYS:
+        if key in g.keys():
+            flat.set(key, g.get(key))
+    return flat[g.get("mask")]
+
+
+def episode_stats(data: TensorDictBase, group: str = GROUP) -> dict[str, float]:
+    """Mean live-agent reward per step, and the episode metrics of the vehicles that finished in this batch."""
+    live = data.get((group, "mask"))
+    reward = data.get(("next", group, "reward")).squeeze(-1)
+    stats = {"train/reward": float(reward[live].mean()) if live.any() else 0.0,
+             "train/live_agents": float(live.float().sum(-1).mean())}
+    ended = live & data.get(("next", group, "done")).squeeze(-1)
+    if ended.any():
+        for name in ("progress_ratio", "collision", "log_divergence"):
+            stats[f"train/episode_{name}"] = float(data.get(("next", group, "info", f"metric_{name}"))[ended].mean())
+        stats["train/vehicles_finished"] = float(ended.sum())
+    return stats
+
+
+# ---- evaluation: the parallel env driven directly ------------------------------------------------------------
+Controller = Callable[[TensorDict], np.ndarray]  # stacked observations [n_live] -> actions [n_live, A]
+EVAL_METRICS = ("collision", "offroad", "goal_reached", "progress_ratio", "log_divergence", "max_log_divergence")
+
+
+def actor_controller(actor: TensorDictModuleBase, device: str = "cpu") -> Controller:
+    """The actor's deterministic action for every live vehicle (one batched forward)."""
+    from policies import deterministic
+
+    def act(obs: TensorDict) -> np.ndarray:
+        with deterministic():
+            return actor(obs.to(device))["action"].cpu().numpy()
+
+    return act
+
+
+def constant_velocity(obs: TensorDict) -> np.ndarray:
+    """Zero acceleration and curvature for every vehicle (bicycle model): the reference controller."""
+    return np.zeros((obs.batch_size[0], 2), np.float32)
+
+
+def stack_observations(observations: dict[str, Any], agents: Sequence[str]) -> TensorDict:
+    """{agent: observation dict} -> one TensorDict [len(agents)] (nested keys kept, float64 -> float32)."""
+    from train.common import observation_to_td
+
+    return torch.stack([observation_to_td(observations[a]) for a in agents])
+
+
+def evaluate_agents(env: Any, controller: Controller, scenario_ids: Sequence[str], max_steps: int = 0
+                    ) -> dict[str, float]:
+    """Drive each scene once with every vehicle under `controller`; metrics and return averaged over vehicles
+    (per-vehicle collision rate, offroad rate, progress ratio, mean log divergence in m)."""
+    rows: list[dict[str, float]] = []
+    for sid in scenario_ids:
+        observations, infos = env.reset(options={"scenario": sid})
+        returns = dict.fromkeys(env.agents, 0.0)
+        final: dict[str, dict[str, Any]] = {}
+        steps = 0
+        while env.agents and (max_steps <= 0 or steps < max_steps):
+            agents = list(env.agents)
+            actions = controller(stack_observations(observations, agents))
+            observations, rewards, _, _, infos = env.step(dict(zip(agents, actions)))
+            steps += 1
+            for a in agents:
+                returns[a] += rewards[a]
+                final[a] = infos[a]
+        rows += [{**{k: float(final[a][f"metric_{k}"]) for k in EVAL_METRICS}, "return": returns[a]} for a in final]
+    if not rows:
+        raise ValueError(f"evaluation on {len(scenario_ids)} scenes drove no vehicle")
+    out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+    out.update({"vehicles": float(len(rows)), "scenes": float(len(scenario_ids))})
+    return out
+
+
+# ---- training ----------------------------------------------------------------------------------------------
+def run(cfg: Config) -> dict[str, Any]:
+    """Train for `cfg.minutes` (or `cfg.max_iters`); returns before/after held-out metrics (also out/metrics.json)."""
+    from torchrl.collectors import Collector
+    from torchrl.objectives import ClipPPOLoss
+
+    import mpp_env
+    from mpp_env.data.store import ScenarioStore
+    from policies import load_policy, make_actor_critic, save_policy
+    from train.common import RunLogger, seed_everything, split_store
+
+    seed_everything(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    logger = RunLogger(out, cfg)
+    store = ScenarioStore(cfg.data)
+    train_ids, heldout_ids = split_store(store, cfg.holdout_fraction, cfg.holdout_seeds_from)
+    if cfg.max_train_scenarios:
+        train_ids = train_ids[: cfg.max_train_scenarios]
+    eval_ids = heldout_ids[: cfg.max_eval_scenarios] if cfg.max_eval_scenarios else heldout_ids
+
+    if cfg.init:
+        actor, critic, _ = load_policy(cfg.init)
+        use_prediction = actor.policy_config.use_prediction
+        if cfg.init_log_std < 0:
+            with torch.no_grad():
+                for name, param in actor.named_parameters():
+                    if name.endswith("log_std"):
+                        param.fill_(cfg.init_log_std)
+        print(f"mappo: initialised from {cfg.init} ({actor.policy_config.kind}, use_prediction={use_prediction})")
+    else:
+        actor = critic = None
+        use_prediction = cfg.use_prediction
+    kwargs = env_kwargs(cfg, use_prediction)
+    env = make_env([store.get(i) for i in train_ids], cfg.seed, cfg.device, **kwargs)
+    if actor is None:  # the single-agent specs: one slot of the group
+        actor, critic = make_actor_critic(env.observation_spec[GROUP, "observation"][0],
+                                          env.action_spec[GROUP, "action"][0], kind=cfg.kind,
+                                          use_prediction=use_prediction, width=cfg.width, num_blocks=cfg.num_blocks)
+    actor.to(cfg.device)
+    critic.to(cfg.device)
+    eval_scenes = [store.get(i) for i in eval_ids]
+    eval_env = mpp_env.parallel_env(data=eval_scenes, **kwargs)
+    blind_env = mpp_env.parallel_env(data=eval_scenes, **{**kwargs, "predictor": None,
+                                                          "observation": {"prediction": False}})
+
+    def run_eval(it: int, tag: str = "eval") -> dict[str, float]:
+        metrics = evaluate_agents(eval_env, actor_controller(actor, cfg.device), eval_ids, cfg.eval_steps)
+        logger.log(it, {f"{tag}/{k}": v for k, v in metrics.items()})
+        print(f"mappo: iter {it} {tag} ({metrics['vehicles']:.0f} vehicles): {format_metrics(metrics)}", flush=True)
+        return metrics
+
+    baseline = evaluate_agents(blind_env, constant_velocity, eval_ids, cfg.eval_steps)
+    logger.log(0, {f"baseline_constant_velocity/{k}": v for k, v in baseline.items()})
+    print(f"mappo: constant velocity: {format_metrics(baseline)}", flush=True)
+    before = run_eval(0)
+
+    policy = SharedGroupActor(actor)
+    collector = Collector(env, policy, frames_per_batch=cfg.rollout_steps, total_frames=-1, device=cfg.device,
+                          auto_register_policy_transforms=False)
+    advantage = make_gae(cfg.gamma, cfg.gae_lambda)
+    loss_module = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_bonus=cfg.entropy_coeff > 0,
+                              entropy_coeff=cfg.entropy_coeff, critic_coeff=cfg.critic_coeff,
+                              loss_critic_type="l2", normalize_advantage=True)
+    optim = torch.optim.Adam([
+        {"params": list(actor.parameters()), "lr": cfg.lr},
+        {"params": list(critic.parameters()), "lr": cfg.critic_lr},
+    ])
+    warmup = cfg.critic_warmup_iters if cfg.init else 0
+    start, frames, agent_frames, it = time.time(), 0, 0, 0
+    history = []
+    collected = time.time()
+    for data in collector:
+        it += 1
+        update_start = time.time()
+        frames += data.numel()
+        with torch.no_grad():
+            fill_values(critic, data)
+            advantage(data)
+        samples = agent_samples(data)
+        agent_frames += samples.numel()
+        stats = ppo_update(loss_module, optim, samples, cfg, critic_only=it <= warmup)
+        collector.update_policy_weights_()
+        elapsed = time.time() - start
+        scalars = {f"train/{k}": v for k, v in stats.items()}
+        scalars.update({"train/collect_seconds": update_start - collected,
+                        "train/update_seconds": time.time() - update_start})
+        scalars.update(episode_stats(data))
+        scalars.update({"train/fps": frames / elapsed, "train/agent_fps": agent_frames / elapsed,
+                        "train/frames": frames, "train/agent_frames": agent_frames,
+                        "train/critic_only": float(it <= warmup)})
+        logger.log(it, scalars)
+        print(f"mappo: iter {it} frames {frames} (agent-steps {agent_frames}) fps {frames / elapsed:.1f} "
+              f"agent-fps {agent_frames / elapsed:.1f} reward {scalars['train/reward']:.3f} "
+              f"(collect {scalars['train/collect_seconds']:.1f} s, update {scalars['train/update_seconds']:.1f} s)"
+              f"{' (critic warm-up)' if it <= warmup else ''}", flush=True)
+        out_of_time = elapsed >= cfg.minutes * 60 or (cfg.max_iters and it >= cfg.max_iters)
+        if it % cfg.eval_every == 0 and not out_of_time:
+            history.append({"iter": it, "frames": frames, **run_eval(it)})
+            save_policy(out / "policy.pt", actor, critic, extra={"iter": it, "frames": frames})
+        if out_of_time:
+            break
+        collected = time.time()
+    collector.shutdown()
+    seconds = time.time() - start
+    after = run_eval(it)
+    save_policy(out / "policy.pt", actor, critic, extra={"iter": it, "frames": frames, "eval": after,
+                                                          "trainer": "mappo"})
+    result = {"iters": it, "frames": frames, "agent_frames": agent_frames, "seconds": seconds,
+              "fps": frames / seconds, "agent_fps": agent_frames / seconds, "before": before, "after": after,
+              "constant_velocity": baseline, "history": history, "init": cfg.init, "config": asdict(cfg)}
+    (out / "metrics.json").write_text(json.dumps(result, indent=2))
+    from train.ppo import plot_curves  # same scalar names: train/reward, train/episode_*, eval/*
+
+    plot_curves(out)
+    logger.close()
+    print(f"mappo: {it} iterations, {frames} env steps, {agent_frames} agent-steps in {seconds:.0f} s "
+          f"({frames / seconds:.1f} env steps/s, {agent_frames / seconds:.1f} agent-steps/s)\n"
+          f"mappo: constant velocity: {format_metrics(baseline)}\n"
+          f"mappo: before: {format_metrics(before)}\nmappo: after:  {format_metrics(after)}", flush=True)
+    return result
+
+
+def ppo_update(loss_module: Any, optim: torch.optim.Optimizer, samples: TensorDict, cfg: Config,
+               critic_only: bool = False) -> dict[str, float]:
+    """`cfg.epochs` passes of clipped PPO over shuffled minibatches of live agent-steps; mean loss statistics."""
+    stats: dict[str, list[float]] = {}
+    params = list(loss_module.parameters())
+    for _ in range(cfg.epochs):
+        perm = torch.randperm(samples.numel())
+        for i in range(0, samples.numel(), cfg.minibatch_size):
+            losses = loss_module(samples[perm[i : i + cfg.minibatch_size]])
+            loss = losses["loss_critic"]
+            if not critic_only:
+                loss = loss + losses["loss_objective"] + losses.get("loss_entropy", torch.zeros(()))
+            optim.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+            optim.step()
+            for k in ("loss_objective", "loss_critic", "entropy", "kl_approx", "clip_fraction"):
+                if k in losses.keys():
+                    stats.setdefault(k, []).append(float(losses[k].detach().mean()))
+    return {k: sum(v) / len(v) for k, v in stats.items()}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from train.common import parse_config
+
+    run(parse_config(Config, argv, prog="python -m train.mappo"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
