@@ -179,3 +179,68 @@ def test_the_default_dataset_is_what_the_generator_records() -> None:
     """Regenerating a shipped scene from its seed gives it back exactly (the data matches the code)."""
     stored = ScenarioStore("default").get("highway-env-highway-0")
     assert synthetic.simulate_scene("highway", 0).equals(stored)
+
+
+def test_a_continuous_line_beside_another_road_is_crossable_not_an_edge() -> None:
+    from highway_env.road.lane import LineType, StraightLane
+    from highway_env.road.road import RoadNetwork
+
+    c = LineType.CONTINUOUS
+    net = RoadNetwork()
+    net.add_lane("a", "b", StraightLane([0.0, 0.0], [100.0, 0.0], line_types=(c, c)))
+    # Another road runs beside the second half of the first (a merge lane): no edge between them there.
+    net.add_lane("x", "y", StraightLane([50.0, 4.0], [100.0, 4.0], line_types=(c, c)))
+
+    class Road:
+        network = net
+
+    road_map = hwc.road_polylines(Road(), spacing=2.0)
+    pts, starts, lengths = road_map["points"], road_map["polyline_start"], road_map["polyline_length"]
+    runs = [(PolylineType(t), pts[s : s + n, 0].min(), pts[s : s + n, 0].max(), float(pts[s, 1]))
+            for t, s, n in zip(road_map["polyline_type"], starts, lengths)]
+    edge, crossable = PolylineType.ROAD_EDGE_BOUNDARY, PolylineType.ROAD_LINE_BROKEN_SINGLE_WHITE
+    between = sorted((r for r in runs if r[3] == pytest.approx(-2.0)), key=lambda r: r[1])  # mirrored y
+    # The first lane's right line: an edge up to where the other road starts, crossable from there on.
+    assert [r[0] for r in between if r[1] < 45.0] == [edge] and between[0][2] == pytest.approx(50.0, abs=2.0)
+    assert all(r[0] == crossable for r in between if r[1] >= 45.0)
+    assert {r[0] for r in runs if r[3] in (pytest.approx(2.0), pytest.approx(-6.0))} == {edge}  # the kerbs
+    assert len(set(road_map["polyline_id"].tolist())) == len(runs)
+
+
+@pytest.mark.parametrize("kind", ["roundabout", "merge"])
+def test_no_road_edge_runs_across_an_entry_exit_or_merge(kind: str) -> None:
+    """Every lane centreline, entries and exits of the roundabout included, keeps 1.5 m from every road edge."""
+    from mpp_env.metrics.closed_loop import point_segment_distance
+
+    env, spec = synthetic._reset(kind, 0)
+    road_map = hwc.road_polylines(env.road, lane_type=spec.lane_type, spacing=synthetic.MAP_SPACING)
+    pts = road_map["points"][:, :2].astype(np.float64)
+    edges = [(pts[s : s + n - 1], pts[s + 1 : s + n]) for t, s, n in
+             zip(road_map["polyline_type"], road_map["polyline_start"], road_map["polyline_length"]) if IS_ROAD_EDGE[t]]
+    assert edges  # the outer kerbs stay edges
+    a = np.concatenate([e[0] for e in edges])
+    b = np.concatenate([e[1] for e in edges])
+    for index, lane in env.road.network.lanes_dict().items():
+        centre = hwc.to_canonical_xy(hwc.lane_points(lane, np.linspace(0.0, lane.length, int(lane.length) + 2)))
+        d, _ = point_segment_distance(centre[:, None], a[None], b[None])
+        assert d.min() > 1.5, (index, float(d.min()))
+
+
+def test_shipped_roundabout_and_merge_maps_have_no_edge_across_a_lane() -> None:
+    """The embedded dataset was recorded with the current edge typing: no road edge within 1.5 m of a lane centre."""
+    from mpp_env.metrics.closed_loop import point_segment_distance
+
+    store = ScenarioStore("default")
+    for scenario_id in ("highway-env-roundabout-2", "highway-env-roundabout-6", "highway-env-merge-1"):
+        sc = store.get(scenario_id)
+        pts = sc.points[:, :2].astype(np.float64)
+        lanes, edges = [], []
+        for t, s, n in zip(sc.polyline_type, sc.polyline_start, sc.polyline_length):
+            if IS_LANE[t]:
+                lanes.append(pts[s : s + n])
+            elif IS_ROAD_EDGE[t]:
+                edges.append((pts[s : s + n - 1], pts[s + 1 : s + n]))
+        a = np.concatenate([e[0] for e in edges])
+        b = np.concatenate([e[1] for e in edges])
+        d, _ = point_segment_distance(np.concatenate(lanes)[:, None], a[None], b[None])
+        assert d.min() > 1.5, scenario_id

@@ -3,7 +3,8 @@
 - `log`: replay the log (the default; not reactive).
 - `constant_velocity`: keep the velocity of the episode's first step.
 - `idm`: follow the agent's own logged path with Intelligent Driver Model speed control, yielding
-  to the nearest agent ahead on that path (reactive: it brakes for the policy's vehicle).
+  to any agent whose box is on that path ahead and to traffic whose path crosses or merges into it
+  and reaches the conflict point first (reactive: it brakes for the policy's vehicle and each other).
 - `predictor`: move to the predictor's most likely forecast one step ahead, refreshed each step
   (reactive, learned); the forecasts come from the environment, which owns the predictor.
 Each returns the next step's (xy, heading, speed, valid) as [B,N,...] arrays for every agent; the
@@ -56,17 +57,20 @@ def follow_forecast(state: SimState, next_xy: np.ndarray, has_forecast: np.ndarr
 
 @dataclass
 class IDMParams:
-    """Intelligent Driver Model parameters (Treiber et al. 2000), shared by every IDM agent."""
+    """Intelligent Driver Model parameters (Treiber et al. 2000) and the leader search, shared by every IDM agent."""
 
     max_accel: float = 2.0  # m/s^2
     comfortable_decel: float = 3.0  # m/s^2
+    max_decel: float = 9.0  # m/s^2, the hardest braking
     headway: float = 1.2  # s
     min_gap: float = 2.0  # m
     delta: float = 4.0
-    lookahead: float = 40.0  # m searched for a leader along the path
-    samples: int = 10
-    lane_half_width: float = 1.8  # m: an agent this close to the path ahead is on it
-    candidates: int = 8  # nearest agents considered as leaders
+    lookahead: float = 40.0  # m of path searched ahead, for the follower's path and each other agent's
+    samples: int = 12  # points along each path ahead (the current position excluded)
+    lane_half_width: float = 1.8  # m: an agent whose box comes this close to the path is on it
+    candidates: int = 8  # nearest agents tested as leaders or conflicting traffic
+    clear_buffer: float = 1.0  # s: yield to traffic that leaves the conflict area less than this before we arrive
+    controlled_margin: float = 1.0  # s: yield to the controlled vehicle even when it arrives this much later
 
 
 @dataclass
@@ -119,51 +123,185 @@ def idm_start(state: SimState, paths: LoggedPaths) -> tuple[np.ndarray, np.ndarr
     return gather(paths.s, idx[..., None], -1)[..., 0], np.abs(state.at("speed"))
 
 
-def idm_step(
-    state: SimState, paths: LoggedPaths, s: np.ndarray, speed: np.ndarray, params: IDMParams | None = None
-) -> tuple[NextStep, np.ndarray, np.ndarray]:
-    """One IDM step of every agent along its logged path -> (next step, new arc position, new speed)."""
-    p = params or IDMParams()
-    dt = state.dt[:, None]
-    xy_now, valid_now = state.at("xy"), state.at("valid")
-    length = state.size[..., 0]
-    spacing = p.lookahead / p.samples
-    ahead = s[..., None] + spacing * np.arange(1, p.samples + 1)
-    sample_xy, _ = path_position(paths, ahead)  # [B,N,K,2]
-    n = state.num_agents
-    # Leader candidates: the M nearest other valid agents within reach of the lookahead.
-    d_all = np.linalg.norm(xy_now[:, :, None] - xy_now[:, None, :], axis=-1)
-    ok = valid_now[:, None, :] & ~np.eye(n, dtype=bool)[None] & (d_all < p.lookahead + 10.0)
-    d_all = np.where(ok, d_all, np.inf)
-    m = min(p.candidates, n)
-    cand = np.argpartition(d_all, m - 1, axis=-1)[..., :m] if m < n else np.broadcast_to(np.arange(n), d_all.shape)
-    cand_ok = np.isfinite(gather(d_all, cand, -1))  # [B,N,M]
-    bidx = np.arange(state.batch_size)[:, None, None]
-    cand_xy = xy_now[bidx, cand]  # [B,N,M,2]
-    # Distance of each candidate to agent i's path samples: [B,N,K,M].
-    d = np.linalg.norm(sample_xy[:, :, :, None, :] - cand_xy[:, :, None, :, :], axis=-1)
-    k_best = np.argmin(d, axis=2)  # [B,N,M]
-    d_best = gather(d, k_best[:, :, None, :], 2)[:, :, 0]
-    on_path = (d_best < p.lane_half_width) & cand_ok
-    gap = (k_best + 1) * spacing - 0.5 * (length[:, :, None] + length[bidx, cand])
-    gap = np.where(on_path, gap, np.inf)
-    leader = np.argmin(gap, axis=-1)
-    lead_gap = gather(gap, leader[..., None], -1)[..., 0]
-    lead_speed = np.abs(state.at("speed"))[bidx[..., 0], gather(cand, leader[..., None], -1)[..., 0]]
-    v0 = np.maximum(paths.desired_speed, 1e-3)
+def _path_ahead(state: SimState, paths: LoggedPaths, s: np.ndarray, p: IDMParams
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every valid agent's path ahead: points [B,N,K+1,2] and tangent headings [B,N,K+1] at distances d [K+1].
+
+    IDM agents (`state.simulated`) start at their arc position `s`; the others (controlled, replayed)
+    at their projection onto their own logged path, or straight ahead along their heading where they
+    are farther than a half lane from it (a policy off its route) or have no logged path. Rows of
+    agents not valid now are zero.
+    """
+    d = np.linspace(0.0, p.lookahead, p.samples + 1)
+    xy_now, heading_now, valid_now = state.at("xy"), state.at("heading"), state.at("valid")
+    start = np.where(state.simulated, s, 0.0)
+    straight = np.zeros(start.shape, bool)
+    pb, pi = np.nonzero(~state.simulated & valid_now)  # projected onto their logged path: few rows
+    if pb.size:
+        a, b = paths.xy[pb, pi, :-1], paths.xy[pb, pi, 1:]  # [R,T-1,2]
+        ab = b - a
+        seg_len2 = (ab * ab).sum(-1)
+        rel = xy_now[pb, pi][:, None] - a
+        t = np.clip((rel * ab).sum(-1) / np.maximum(seg_len2, 1e-12), 0.0, 1.0)
+        lateral = np.linalg.norm(rel - t[..., None] * ab, axis=-1)
+        lateral = np.where(np.arange(ab.shape[1]) < paths.count[pb, pi][:, None] - 1, lateral, np.inf)
+        seg = np.argmin(lateral, -1)
+        rows = np.arange(pb.size)
+        start[pb, pi] = paths.s[pb, pi, seg] + t[rows, seg] * np.sqrt(seg_len2[rows, seg])
+        straight[pb, pi] = ~(lateral[rows, seg] < p.lane_half_width)
+    vb, vi = np.nonzero(valid_now)
+    xy = np.zeros(start.shape + (p.samples + 1, 2))
+    heading = np.zeros(start.shape + (p.samples + 1,))
+    if vb.size:
+        one = LoggedPaths(paths.xy[vb, vi][None], paths.s[vb, vi][None], paths.count[vb, vi][None],
+                          paths.desired_speed[vb, vi][None])
+        xy_v, heading_v = path_position(one, start[vb, vi][None, :, None] + d)
+        xy[vb, vi], heading[vb, vi] = xy_v[0], heading_v[0]
+    direction = np.stack([np.cos(heading_now), np.sin(heading_now)], -1)
+    xy = np.where(straight[..., None, None], xy_now[:, :, None] + d[:, None] * direction[:, :, None], xy)
+    heading = np.where(straight[..., None], heading_now[..., None], heading)
+    return xy, heading, d
+
+
+def _arrival_time(distance: np.ndarray, speed: np.ndarray, p: IDMParams) -> np.ndarray:
+    """Seconds to cover `distance` from `speed` accelerating at `max_accel` (the earliest arrival), the same
+    estimate for every agent so that two agents agree on which of them reaches a conflict first."""
+    return (np.sqrt(speed * speed + 2.0 * p.max_accel * distance) - speed) / p.max_accel
+
+
+def _idm_accel(p: IDMParams, speed: np.ndarray, v0: np.ndarray, gap: np.ndarray, lead_speed: np.ndarray) -> np.ndarray:
+    """IDM acceleration toward a leader at `gap` m moving at `lead_speed` (inf gap: the free road)."""
     free = 1.0 - (speed / v0) ** p.delta
     s_star = p.min_gap + speed * p.headway + speed * (speed - lead_speed) / (
         2 * np.sqrt(p.max_accel * p.comfortable_decel))
-    ratio = np.maximum(s_star, 0.0) / np.maximum(np.where(np.isfinite(lead_gap), lead_gap, 1.0), 0.1)
-    interact = np.where(np.isfinite(lead_gap), ratio**2, 0.0)
-    accel = np.clip(p.max_accel * (free - interact), -9.0, p.max_accel)
+    has = np.isfinite(gap)
+    ratio = np.maximum(s_star, 0.0) / np.maximum(np.where(has, gap, 1.0), 0.1)
+    return p.max_accel * (free - np.where(has, ratio**2, 0.0))
+
+
+def idm_leaders(state: SimState, paths: LoggedPaths, s: np.ndarray, params: IDMParams | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The constraints on every IDM agent: (gap [B,N,M] m, lead speed [B,N,M] m/s), one per candidate.
+
+    Candidates are the M nearest other valid agents (controlled, IDM or replayed). A candidate
+    constrains the follower as a leader when its box is on the follower's path ahead now (gap along
+    the path, speed along the path), and as a conflict when its own path ahead crosses or merges
+    into the follower's and it reaches the conflict point first (or is the controlled vehicle and
+    arrives less than `controlled_margin` later) without clearing it before the follower arrives:
+    the follower then treats the conflict point as a leader moving at the other's speed along its
+    path (zero for crossing traffic). Unconstrained pairs, and agents that are not IDM agents, have
+    an infinite gap. The work runs on the valid IDM agents alone (padding and replayed rows skipped).
+    """
+    p = params or IDMParams()
+    n = state.num_agents
+    xy_now, heading_now, valid_now = state.at("xy"), state.at("heading"), state.at("valid")
+    speed_now = np.abs(state.at("speed"))
+    length, width = state.size[..., 0], state.size[..., 1]
+    ahead_xy, ahead_heading, d = _path_ahead(state, paths, s, p)  # [B,N,K+1,2], [B,N,K+1], [K+1]
+    m = min(p.candidates, n)
+    gap_out = np.full((state.batch_size, n, m), np.inf)
+    lead_out = np.zeros((state.batch_size, n, m))
+    fb, fi = np.nonzero(state.simulated & valid_now)  # follower rows [F]
+    if fb.size == 0 or n < 2:
+        return gap_out, lead_out
+    # Candidates: the M nearest other valid agents within reach (both paths' lookahead).
+    d_all = np.linalg.norm(xy_now[fb, fi][:, None] - xy_now[fb], axis=-1)  # [F,N]
+    ok = valid_now[fb] & (np.arange(n) != fi[:, None]) & (d_all < 2 * p.lookahead)
+    d_all = np.where(ok, d_all, np.inf)
+    cand = np.argpartition(d_all, m - 1, axis=-1)[:, :m] if m < n else np.broadcast_to(np.arange(n), d_all.shape)
+    cand_ok = np.isfinite(np.take_along_axis(d_all, cand, -1))  # [F,M]
+    cb = fb[:, None]
+    c_xy, c_heading, c_speed = xy_now[cb, cand], heading_now[cb, cand], speed_now[cb, cand]
+    c_len, c_wid = length[cb, cand], width[cb, cand]
+    f_path, f_heading = ahead_xy[fb, fi], ahead_heading[fb, fi]  # [F,K+1,2], [F,K+1]
+    half_len = 0.5 * length[fb, fi][:, None]  # [F,1]
+    f_speed = speed_now[fb, fi][:, None]
+
+    # Leaders: the candidate's centre projected onto the follower's path pieces ahead.
+    a, b = f_path[:, None, :-1], f_path[:, None, 1:]  # [F,1,K,2]
+    ab = b - a
+    rel = c_xy[:, :, None] - a  # [F,M,K,2]
+    t_raw = (rel * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12)
+    t = np.clip(t_raw, 0.0, 1.0)
+    lateral = np.linalg.norm(rel - t[..., None] * ab, axis=-1)
+    lateral = np.where((np.arange(p.samples) == 0) & (t_raw < 0), np.inf, lateral)  # behind the follower
+    k = np.argmin(lateral, -1)  # [F,M]
+    lat = np.take_along_axis(lateral, k[..., None], -1)[..., 0]
+    along = d[k] + np.take_along_axis(t, k[..., None], -1)[..., 0] * (d[1] - d[0])
+    rel_heading = c_heading - np.take_along_axis(f_heading, k, -1)
+    cos, sin = np.abs(np.cos(rel_heading)), np.abs(np.sin(rel_heading))
+    on_path = cand_ok & (lat < p.lane_half_width + 0.5 * (c_len * sin + c_wid * cos)) & (along > 0)
+    gap = np.where(on_path, along - half_len - 0.5 * (c_len * cos + c_wid * sin), np.inf)
+    lead = np.where(on_path, c_speed * np.cos(rel_heading), 0.0)
+
+    # Conflicts: the first point of the follower's path within reach of the candidate's path ahead
+    # (float32 squared distances: this [F,M,K+1,K] test is the search's bulk).
+    path32 = ahead_xy.astype(np.float32)
+    c_path = path32[cb, cand][:, :, 1:]  # [F,M,K,2]
+    diff = path32[fb, fi][:, None, :, None] - c_path[:, :, None]
+    dist2 = np.einsum("...d,...d->...", diff, diff)  # [F,M,K+1,K]
+    reach = (p.lane_half_width + 0.5 * c_wid).astype(np.float32)
+    hit = dist2 < (reach * reach)[..., None, None]
+    # A candidate coming up behind the follower (its path ahead runs through the follower's position now)
+    # is not yielded to: the follower keeps going, out of its way.
+    f_xy, f_dir = xy_now[fb, fi][:, None], heading_now[fb, fi][:, None]
+    in_back = ((c_xy - f_xy) * np.stack([np.cos(f_dir), np.sin(f_dir)], -1)).sum(-1) < 0
+    behind = hit[:, :, 0].any(-1) & in_back
+    hit &= (d[:, None] > half_len[..., None, None]) & cand_ok[..., None, None]  # ahead of the follower's front
+    flat = hit.reshape(hit.shape[:2] + (-1,))
+    first = np.argmax(flat, -1)  # row-major: the follower's nearest conflict, then the candidate's
+    any_hit = flat.any(-1)
+    ki, li = first // p.samples, first % p.samples + 1
+    conflict_heading = ahead_heading[cb, cand, li] - np.take_along_axis(f_heading, ki, -1)
+    t_follower = _arrival_time(d[ki], f_speed, p)
+    t_in = _arrival_time(d[li], c_speed, p)
+    t_out = _arrival_time(d[li] + 2 * p.lane_half_width + c_len + width[fb, fi][:, None], c_speed, p)
+    first_in = (t_in < t_follower) | ((t_in == t_follower) & (cand < fi[:, None]))
+    first_in |= state.controlled[cb, cand] & (t_in < t_follower + p.controlled_margin)
+    yield_to = any_hit & first_in & ~behind & (t_out + p.clear_buffer > t_follower)
+    # Stop short of the conflict by the other's half length across our path (crossing traffic).
+    conflict_gap = np.where(yield_to, d[ki] - half_len - 0.5 * c_len * np.abs(np.sin(conflict_heading)), np.inf)
+    conflict_lead = np.where(yield_to, np.maximum(c_speed * np.cos(conflict_heading), 0.0), 0.0)
+    use_conflict = conflict_gap < gap
+    gap_out[fb, fi] = np.where(use_conflict, conflict_gap, gap)
+    lead_out[fb, fi] = np.where(use_conflict, conflict_lead, lead)
+    return gap_out, lead_out
+
+
+def idm_step(
+    state: SimState, paths: LoggedPaths, s: np.ndarray, speed: np.ndarray, params: IDMParams | None = None
+) -> tuple[NextStep, np.ndarray, np.ndarray]:
+    """One IDM step of every agent along its logged path -> (next step, new arc position, new speed).
+
+    Each agent brakes for the most constraining of its leaders and conflicts (`idm_leaders`). An
+    agent whose logged track ends before the scene does leaves where its logged path ends.
+    """
+    p = params or IDMParams()
+    dt = state.dt[:, None]
+    xy_now, valid_now = state.at("xy"), state.at("valid")
+    gap, lead_speed = idm_leaders(state, paths, s, p)
+    v0 = np.maximum(paths.desired_speed, 1e-3)
+    accel = _idm_accel(p, speed[..., None], v0[..., None], gap, lead_speed).min(-1)
+    accel = np.clip(accel, -p.max_decel, p.max_accel)
     new_speed = np.maximum(speed + accel * dt, 0.0)
     new_s = s + 0.5 * (speed + new_speed) * dt
+    path_end = gather(paths.s, np.maximum(paths.count - 1, 0)[..., None], -1)[..., 0]
+    # A path whose last piece has no length (the logged vehicle stopped, or the track ended and the
+    # path is padded) gives no direction to go on in: the agent stops at its end.
+    stops = (new_s > path_end) & (np.linalg.norm(paths.xy[:, :, -1] - paths.xy[:, :, -2], axis=-1) < 1e-6)
+    reached_end = new_s >= path_end
+    new_s = np.where(stops, path_end, new_s)
+    new_speed = np.where(stops, 0.0, new_speed)
     xy, heading = path_position(paths, new_s[..., None])
     xy, heading = xy[:, :, 0], heading[:, :, 0]
     moved = np.linalg.norm(xy - xy_now, axis=-1) > 1e-3
     heading = np.where(moved, heading, state.at("heading"))
-    return (xy, heading, new_speed, valid_now), new_s, new_speed
+    # Tracks that end inside the log (the vehicle left the road, or was removed) leave at the path's end.
+    t = state.num_steps
+    last_valid = t - 1 - np.argmax(state.log_valid[..., ::-1], -1)
+    leaves = (last_valid < state.last_step[:, None]) & reached_end
+    valid = valid_now & ~(state.simulated & leaves)
+    return (xy, heading, new_speed, valid), new_s, new_speed
 
 
 def next_sim_agent_step(kind: str, state: SimState) -> NextStep:

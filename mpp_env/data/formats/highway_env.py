@@ -13,8 +13,10 @@ Type mapping (highway-env -> PolylineType):
   side line STRIPED                            -> ROAD_LINE_BROKEN_SINGLE_WHITE
   side line CONTINUOUS / CONTINUOUS_LINE with a lane of the same road beside it
                                                -> ROAD_LINE_SOLID_SINGLE_WHITE
-  side line CONTINUOUS / CONTINUOUS_LINE with no lane beside it (outer boundary)
-                                               -> ROAD_EDGE_BOUNDARY
+  side line CONTINUOUS / CONTINUOUS_LINE with no lane of the same road beside it, split where the
+  ground just beyond it is another lane's surface (an entry, exit or merge joins there):
+      stretches beside another lane             -> ROAD_LINE_BROKEN_SINGLE_WHITE (crossed legitimately)
+      stretches with no lane beyond (kerb)      -> ROAD_EDGE_BOUNDARY
   side line NONE                               -> nothing (the neighbour lane draws the shared line)
 """
 
@@ -36,6 +38,9 @@ FREEWAY_SPEED = 25.0
 # highway-env's LineType values (highway_env.road.lane.LineType), kept here so importing this
 # module does not import highway-env.
 LINE_NONE, LINE_STRIPED, LINE_CONTINUOUS, LINE_CONTINUOUS_LINE = 0, 1, 2, 3
+# m beyond a continuous side line probed for another lane: a lane there means the line is crossed
+# (an entry, exit or merge), not a road edge.
+EDGE_PROBE = 1.0
 
 
 def to_canonical_xy(xy: np.ndarray) -> np.ndarray:
@@ -111,6 +116,49 @@ def _successors(lanes: dict[Any, Any], graph: dict[str, dict[str, list[Any]]]) -
     return pairs
 
 
+def _on_other_lane(
+    points: np.ndarray, index: Any, lanes: dict[Any, Any], centres: dict[Any, np.ndarray]
+) -> np.ndarray:
+    """[n] bool: each point (canonical frame) lies on the surface of a lane other than `index`.
+
+    A point is on a lane when it is closer than half the lane's width to its centreline; only
+    lanes whose centreline's bounding box comes within reach are tested.
+    """
+    hw_points = to_canonical_xy(points)  # the mirror is its own inverse
+    lo, hi = hw_points.min(0), hw_points.max(0)
+    covered = np.zeros(len(points), bool)
+    for other, centre in centres.items():
+        if other == index or len(centre) < 2:
+            continue
+        half = 0.5 * _lane_width(lanes[other])
+        if (centre.min(0) > hi + half).any() or (centre.max(0) < lo - half).any():
+            continue
+        a, b = centre[:-1], centre[1:]
+        ab = b - a
+        t = np.einsum("pkd,kd->pk", hw_points[:, None] - a[None], ab) / np.maximum((ab * ab).sum(-1), 1e-12)
+        nearest = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
+        covered |= (np.linalg.norm(hw_points[:, None] - nearest, axis=-1) < half).any(-1)
+    return covered
+
+
+def _edge_runs(points: np.ndarray, beside_lane: np.ndarray) -> list[tuple[np.ndarray, PolylineType]]:
+    """A continuous side line split into runs: ROAD_LINE_BROKEN_SINGLE_WHITE over the segments with an
+    end point beside another lane, ROAD_EDGE_BOUNDARY over the rest. Consecutive runs share their
+    boundary point, so the line stays unbroken and every run has at least 2 points."""
+    if len(points) < 2:
+        return [(points, PolylineType.ROAD_LINE_BROKEN_SINGLE_WHITE if beside_lane.any()
+                 else PolylineType.ROAD_EDGE_BOUNDARY)]
+    crossed = beside_lane[:-1] | beside_lane[1:]  # per segment
+    change = np.flatnonzero(crossed[1:] != crossed[:-1]) + 1
+    starts = np.concatenate([[0], change])
+    ends = np.concatenate([change, [len(crossed)]])  # segment runs [start, end): points [start, end]
+    return [
+        (points[a : b + 1],
+         PolylineType.ROAD_LINE_BROKEN_SINGLE_WHITE if crossed[a] else PolylineType.ROAD_EDGE_BOUNDARY)
+        for a, b in zip(starts, ends)
+    ]
+
+
 def _crop_span(points: np.ndarray, bounds: Sequence[float] | None) -> slice | None:
     """The index span from the first to the last point inside `bounds` (xmin, ymin, xmax, ymax); None if none."""
     if bounds is None:
@@ -139,6 +187,7 @@ def road_polylines(
     """
     lanes = road.network.lanes_dict()
     neighbours = _side_neighbours(lanes)
+    centres = {index: lane_points(lane, _sample_stations(lane.length, spacing)) for index, lane in lanes.items()}
     polylines: list[np.ndarray] = []
     types: list[int] = []
     ids: list[int] = []
@@ -163,20 +212,24 @@ def road_polylines(
             line = lane.line_types[side] if lane.line_types is not None else LINE_NONE
             if line == LINE_NONE:
                 continue
-            if line == LINE_STRIPED:
-                kind = PolylineType.ROAD_LINE_BROKEN_SINGLE_WHITE
-            elif sign in neighbours[index]:
-                kind = PolylineType.ROAD_LINE_SOLID_SINGLE_WHITE
-            else:
-                kind = PolylineType.ROAD_EDGE_BOUNDARY
             points = to_canonical_xy(lane_points(lane, s, sign * width / 2))
             line_span = _crop_span(points, crop_bounds)
             if line_span is None:
                 continue
-            polylines.append(points[line_span])
-            types.append(int(kind))
-            ids.append(3 * lane_number + 1 + side)
-            speeds.append(0.0)
+            line_id = 3 * lane_number + 1 + side
+            if line == LINE_STRIPED or sign in neighbours[index]:
+                kind = (PolylineType.ROAD_LINE_BROKEN_SINGLE_WHITE if line == LINE_STRIPED
+                        else PolylineType.ROAD_LINE_SOLID_SINGLE_WHITE)
+                runs = [(points[line_span], kind)]
+            else:
+                beyond = to_canonical_xy(lane_points(lane, s[line_span], sign * (width / 2 + EDGE_PROBE)))
+                runs = _edge_runs(points[line_span], _on_other_lane(beyond, index, lanes, centres))
+            for run, (run_points, kind) in enumerate(runs):
+                polylines.append(run_points)
+                types.append(int(kind))
+                # The first run keeps the line's id; later runs of a split edge get ids past every lane's.
+                ids.append(line_id + 3 * len(lanes) * run)
+                speeds.append(0.0)
 
     edges: list[tuple[int, int, int]] = []
     for a, b in _successors(lanes, road.network.graph):
