@@ -163,3 +163,28 @@ def test_collisions_prefilter_matches_brute_force():
                              all_xy[:, None], all_h[:, None], all_size[:, None])
     brute &= all_valid[:, None] & (np.arange(n)[None, None] != idx[..., None])
     assert overlap.sum() > 0 and (overlap == brute).all() and (collided == brute.any(-1)).all()
+
+
+def test_prepared_segments_and_routes_match_the_direct_functions():
+    """The prepared forms the env caches per episode (Segments, Route, offroad_from) give bit-identical results."""
+    rng = np.random.default_rng(1)
+    b, a, c, t = 4, 2, 30, 12
+    p = rng.uniform(-10, 10, (b, a, 2))
+    prev = p + rng.normal(0, 2, (b, a, 2))
+    seg_a, seg_b = rng.uniform(-10, 10, (b, a, c, 2)), rng.uniform(-10, 10, (b, a, c, 2))
+    seg_b[:, :, 0] = seg_a[:, :, 0]  # a zero-length segment
+    d, frac = cl.point_segment_distance(p[:, :, None], seg_a, seg_b)
+    d2, frac2 = cl.distance_to_segments(p[:, :, None], cl.segments(seg_a, seg_b))
+    assert (d == d2).all() and (frac == frac2).all()
+    lane, edge = rng.random((b, a, c)) > 0.5, rng.random((b, a, c)) > 0.7
+    lane[0, 0] = False  # no lane nearby: judged by the edges alone
+    crossed = (cl.segments_intersect(prev[:, :, None], p[:, :, None], seg_a, seg_b) & edge).any(-1)
+    want = cl.offroad(p, prev, seg_a, seg_b, lane, seg_a, seg_b, edge, 3.0)
+    got = cl.offroad_from(d, lane, crossed, 3.0)
+    assert all((w == g).all() for w, g in zip(want, got))
+    route_xy = np.cumsum(rng.normal(0, 1, (b, a, t, 2)), 2)
+    route_s = np.concatenate([np.zeros((b, a, 1)), np.cumsum(np.linalg.norm(np.diff(route_xy, axis=2), axis=-1), -1)],
+                             -1)
+    count = rng.integers(1, t + 1, (b, a))
+    want = cl.route_progress(p, route_xy, route_s, count)
+    assert (cl.progress_on_route(p, cl.Route.of(route_xy, route_s, count)) == want).all()

@@ -10,7 +10,16 @@ import pytest
 from mpp_env.data.random_scenario import random_scenario
 from mpp_env.data.scenario import Scenario
 from mpp_env.envs.batch import choose_controlled
-from mpp_env.sim.dynamics import AgentPose, BicycleModel, DeltaModel, expert_actions, make_dynamics
+from mpp_env.sim.dynamics import (
+    AgentPose,
+    BicycleModel,
+    DeltaModel,
+    expert_action,
+    expert_actions,
+    make_dynamics,
+    next_valid_indices,
+    valid_index,
+)
 
 # format -> folder under the real-data root
 REAL_SOURCES = {
@@ -117,3 +126,22 @@ def test_expert_replay_real_data(real_data: Path, fmt: str):
     assert scenarios, f"no {fmt} scenarios under {real_data / REAL_SOURCES[fmt]}"
     errors = np.array([_sdc_replay_error(sc) for sc in scenarios])
     assert errors.max() < 0.5, f"{fmt}: mean replay error per scenario {errors}"
+
+
+def test_valid_index_and_precomputed_expert_action():
+    """valid_index: next valid step at or after each step (T where none) and the last valid step; passing it to
+    expert_action (as the env does, once per episode) changes nothing."""
+    valid = np.array([[False, True, False, False, True, False], [False] * 6])
+    first, last = valid_index(valid)
+    assert first.tolist() == [[1, 1, 4, 4, 4, 6], [6] * 6] and last.tolist() == [4, 0]
+    assert [j.tolist() for j in next_valid_indices(valid, 1)] == [[4, 0], [4, 0]]
+    rng = np.random.default_rng(0)
+    xy = np.cumsum(rng.normal(1, 0.3, (5, 20, 2)), 1)
+    heading = np.arctan2(np.gradient(xy[..., 1], axis=1), np.gradient(xy[..., 0], axis=1))
+    ok = rng.random((5, 20)) > 0.3
+    pose = AgentPose(xy[:, 3, 0] + 0.2, xy[:, 3, 1], heading[:, 3], np.full(5, 8.0))
+    for model in (BicycleModel(), DeltaModel()):
+        for step in (3, 18):
+            want = expert_action(model, pose, xy, heading, ok, step)
+            got = expert_action(model, pose, xy, heading, ok, step, index=valid_index(ok))
+            assert np.array_equal(want, got)

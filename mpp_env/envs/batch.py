@@ -17,7 +17,7 @@ from mpp_env.envs.road import SceneMap, put_padded, scene_map
 from mpp_env.metrics import closed_loop as cl
 from mpp_env.sim import agents as sim_agents
 from mpp_env.sim.arrays import gather
-from mpp_env.sim.dynamics import AgentPose, expert_action, make_dynamics
+from mpp_env.sim.dynamics import AgentPose, expert_action, make_dynamics, valid_index
 from mpp_env.sim.state import SimState, advance, put_scene, single_scene, stack_scenes
 
 # Per-scenario caches: 256 holds the whole default dataset (240 scenes, about 0.5 MB each prepared);
@@ -25,6 +25,9 @@ from mpp_env.sim.state import SimState, advance, put_scene, single_scene, stack_
 _MAP_CACHE_SIZE = 256
 _PREPARED_CACHE_SIZE = 256
 TIE_BREAK = 1e-9  # metres per index: breaks exact distance ties deterministically
+_LAST_FOUR = np.arange(-3, 1)
+_SEG_FIELDS = ("ax", "ay", "abx", "aby", "ab2")
+_TERM_ORDER = ("progress", "collision", "offroad", "log_divergence", "comfort", "goal")
 
 
 def take(arr: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -120,23 +123,43 @@ class SceneBatch:
         self.progress = np.zeros((b, a))
         self.goal_given = np.zeros((b, a), bool)
         self.metrics = cl.EpisodeMetrics((b, a))
+        self._reward_weights = np.array([cfg.reward_weights[k] for k in _TERM_ORDER], np.float64)[:, None, None]
         self.step_metrics: dict[str, np.ndarray] = {}
         c = cfg.road_candidates
         self.cand = np.zeros((b, a, c), np.int64)
         self.cand_mask = np.zeros((b, a, c), bool)
         self.cand_center = np.zeros((b, a, 2))
         self.cand_reach = np.full((b, a), -1.0)
+        # The candidates' end points and types, gathered when the candidates change (not per step).
+        self.cand_a = np.zeros((b, a, c, 2))
+        self.cand_b = np.zeros((b, a, c, 2))
+        self.cand_type = np.zeros((b, a, c), np.int64)
+        self.cand_lane = np.zeros((b, a, c), bool)
+        self.cand_edge = np.zeros((b, a, c), bool)
+        self._arange_a = np.arange(a)[None]
+        self.bsel1 = np.arange(b)  # [B] scene index
+        self.bidx3 = np.arange(b)[:, None, None]  # [B,1,1] scene index beside [B,A,K] agent indices
+        self._seg = cl.segments(self.cand_a, self.cand_b)
         # Map and signal arrays, padded along their segment / signal axes; grown on demand.
         self.seg_a = np.zeros((b, 1, 2))
         self.seg_b = np.zeros((b, 1, 2))
         self.seg_type = np.zeros((b, 1), np.int64)
         self.seg_mask = np.zeros((b, 1), bool)
+        self.map_seg = np.ones((b, 5, 1))
         self.sig_xy = np.zeros((b, 1, 2))
         self.sig_group = np.zeros((b, 1, 1), np.int64)
         self.sig_valid = np.zeros((b, 1, 1), bool)
         self.paths: sim_agents.LoggedPaths | None = None
         self.idm_s = self.idm_speed = None
         self._now: dict[str, np.ndarray] = {}
+        # Per-episode constants of the controlled agents (their log, size, route, valid-step index), kept
+        # [B,A,...] and refreshed per loaded slot: the hot paths index these instead of gathering per step.
+        self._bsel = np.arange(b)[:, None]  # [B,1] scene index beside ctrl's [B,A]
+        self._csel = np.zeros((b, a), np.int64)  # ctrl with empty slots reading agent 0 (as `take` does)
+        self._c: dict[str, np.ndarray] = {}
+        self.route: cl.Route | None = None  # the controlled agents' logged routes, prepared for projections
+        self.controlled_paths: sim_agents.LoggedPaths | None = None  # [B,A,T] logged paths of the controlled agents
+        self.route_total: np.ndarray | None = None  # [B,A,1] their arc length
         self.tick = 0  # steps since every slot was last loaded: the clock batched forecast refreshes follow
         self.loads = 0  # load() calls so far
         # Observed acceleration / yaw rate are zero at an episode's first step unless the loaded history is
@@ -213,6 +236,7 @@ class SceneBatch:
         for b, sc, ctrl in zip(slots, scenarios, controlled):
             self._load_slot(b, sc, ctrl)
         rows = np.asarray(slots)
+        self._load_controlled(rows)
         # The nearest-segment candidates and route start at the first step are fixed per scene: cached.
         keys = [self._prepared_key(sc, ctrl) for sc, ctrl in zip(scenarios, controlled)]
         starts = [self._starts.get(k) if cacheable else None for k in keys]
@@ -225,17 +249,25 @@ class SceneBatch:
                 if cacheable:
                     if len(self._starts) >= _PREPARED_CACHE_SIZE:
                         self._starts.pop(next(iter(self._starts)))
-                    self._starts[k] = (self.cand[b].copy(), self.cand_mask[b].copy(), self.cand_center[b].copy(),
-                                       self.cand_reach[b].copy(), self.route_s0[b].copy())
+                    self._starts[k] = tuple(arr[b].copy() for arr in self._start_arrays())
             else:
-                (self.cand[b], self.cand_mask[b], self.cand_center[b], self.cand_reach[b],
-                 self.route_s0[b]) = start
+                for arr, value in zip(self._start_arrays(), start):
+                    arr[b] = value
+                seg = cl.segments(self.cand_a[b], self.cand_b[b])  # what the map's prepared segments hold
+                for name in _SEG_FIELDS:
+                    getattr(self._seg, name)[b] = getattr(seg, name)
         self._now.pop("candidates", None)
+        self._now.pop("cand_distance", None)
         self.route_len[rows] = np.maximum(self._route_total[rows] - self.route_s0[rows], 1e-3)
         self.progress[rows] = self.route_s0[rows]
         self.metrics.reset(rows, self.route_len)
         if self.predictor is not None:
             self.predictor.reset_slots(self, slots, cacheable, new_episode)
+
+    def _start_arrays(self) -> tuple[np.ndarray, ...]:
+        """The [B,...] arrays a cached episode start restores: candidates (with their gathered segments), route s0."""
+        return (self.cand, self.cand_mask, self.cand_center, self.cand_reach, self.route_s0, self.cand_a, self.cand_b,
+                self.cand_type, self.cand_lane, self.cand_edge)
 
     def _load_paths(self, slots: list[int], paths: list[tuple[np.ndarray, ...]]) -> None:
         """Logged paths (for routes and IDM) and IDM state of the loaded slots, kept at the state's padding."""
@@ -270,6 +302,10 @@ class SceneBatch:
         self.seg_b = put_padded(self.seg_b, b, m.seg_b)
         self.seg_type = put_padded(self.seg_type, b, m.seg_type)
         self.seg_mask = put_padded(self.seg_mask, b, np.ones(len(m.seg_type), bool))
+        # The map's segments prepared for the candidate search (padding: a zero-length segment at the origin).
+        # [B,5,S]: ax, ay, abx, aby, ab2 (cl.Segments' fields) packed, so that a refresh copies one row block.
+        self.map_seg = put_padded(self.map_seg, b, m.prepared, (1,))
+        np.maximum(self.map_seg[:, 4], 1e-12, out=self.map_seg[:, 4])  # padding (also grown into other rows)
         self.sig_xy = put_padded(self.sig_xy, b, m.signal_xy)
         self.sig_group = put_padded(self.sig_group, b, m.signal_group, (0, 1))
         self.sig_valid = put_padded(self.sig_valid, b, m.signal_valid, (0, 1))
@@ -288,19 +324,86 @@ class SceneBatch:
         for value in self.step_metrics.values():  # a new episode has no step metrics yet (others keep theirs)
             value[b] = 0
 
+    def _load_controlled(self, rows: np.ndarray) -> None:
+        """The per-episode constants of the controlled agents of `rows` (all rows when the padding changed)."""
+        st = self.state
+        self._csel = np.maximum(self.ctrl, 0)
+        t = st.num_steps
+        c = self._c
+        if not c or c["log_valid"].shape[2] != t:
+            b, a = self.B, self.A
+            c.clear()
+            c.update(size=np.zeros((b, a, 2)), log_xy=np.zeros((b, a, t, 2)), log_heading=np.zeros((b, a, t)),
+                     log_valid=np.zeros((b, a, t), bool), next_valid=np.zeros((b, a, t), np.int64),
+                     last_valid=np.zeros((b, a), np.int64), path_xy=np.zeros((b, a, t, 2)),
+                     path_s=np.zeros((b, a, t)), path_count=np.zeros((b, a), np.int64))
+            rows = np.arange(self.B)
+        bi, ci = rows[:, None], self._csel[rows]
+        for name in ("size", "log_xy", "log_heading", "log_valid"):
+            c[name][rows] = getattr(st, name)[bi, ci]
+        c["next_valid"][rows], c["last_valid"][rows] = valid_index(c["log_valid"][rows])
+        c["path_xy"][rows] = self.paths.xy[bi, ci]
+        c["path_s"][rows] = self.paths.s[bi, ci]
+        c["path_count"][rows] = self.paths.count[bi, ci]
+        self.route = cl.Route.of(c["path_xy"], c["path_s"], c["path_count"])
+        self.controlled_paths = sim_agents.LoggedPaths(c["path_xy"], c["path_s"], c["path_count"],
+                                                       take(self.paths.desired_speed, self.ctrl))
+        self.route_total = gather(c["path_s"], np.maximum(c["path_count"] - 1, 0)[..., None], -1)
+
+    def _gather_candidates(self, rows_b: np.ndarray, rows_a: np.ndarray) -> None:
+        """End points, types and prepared segments of the candidates of the controlled agents (rows_b, rows_a)."""
+        idx = self.cand[rows_b, rows_a]
+        bi = rows_b[:, None]
+        a, b = self.seg_a[bi, idx], self.seg_b[bi, idx]
+        self.cand_a[rows_b, rows_a], self.cand_b[rows_b, rows_a] = a, b
+        types = self.seg_type[bi, idx]
+        self.cand_type[rows_b, rows_a] = types
+        self.cand_lane[rows_b, rows_a] = IS_LANE[types]
+        self.cand_edge[rows_b, rows_a] = IS_ROAD_EDGE[types]
+        fields = self.map_seg[bi, :, idx]  # [R,C,5]
+        for i, name in enumerate(_SEG_FIELDS):
+            getattr(self._seg, name)[rows_b, rows_a] = fields[..., i]
+        self._now.pop("candidates", None)
+        self._now.pop("cand_distance", None)
+
     # ---- controlled-agent views -----------------------------------------------------------
+    def ctrl_at(self, name: str, offset: int = 0) -> np.ndarray:
+        """State field `name` of the controlled agents at each scene's step + offset (clipped) [B,A,...]."""
+        arr = getattr(self.state, name)
+        t = np.minimum(np.maximum(self.state.step + offset, 0), arr.shape[2] - 1)
+        return arr[self._bsel, self._csel, t[:, None]]
+
+    def ctrl_constant(self, name: str) -> np.ndarray:
+        """A per-episode constant of the controlled agents [B,A,...]: size, log_xy, log_heading, log_valid, ...;
+        a view of the engine's own array (do not write to it)."""
+        return self._c[name]
+
+    def ctrl_log_now(self) -> tuple[np.ndarray, np.ndarray]:
+        """The controlled agents' logged position [B,A,2] and validity [B,A] at each scene's current step."""
+        t = self.state.step[:, None]
+        return self._c["log_xy"][self._bsel, self._arange_a, t], self._c["log_valid"][self._bsel, self._arange_a, t]
+
     def ctrl_pose(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Current simulated (xy [B,A,2], heading [B,A], speed [B,A]) of the controlled agents."""
         pose = self._now.get("ctrl_pose")
         if pose is None:
-            pose = self._now["ctrl_pose"] = (take(self.now("xy"), self.ctrl), take(self.now("heading"), self.ctrl),
-                                             take(self.now("speed"), self.ctrl))
+            pose = self._now["ctrl_pose"] = (self.ctrl_at("xy"), self.ctrl_at("heading"), self.ctrl_at("speed"))
         return pose
 
     def _progress_at(self, rows: np.ndarray) -> np.ndarray:
-        xy = take(self.now("xy")[rows], self.ctrl[rows])
-        return cl.route_progress(xy, take(self.paths.xy[rows], self.ctrl[rows]), take(self.paths.s[rows],
-                                 self.ctrl[rows]), take(self.paths.count[rows], self.ctrl[rows]))
+        xy, _, _ = self.ctrl_pose()
+        if rows.size == self.B:
+            return cl.progress_on_route(xy, self.route)
+        return cl.route_progress(xy[rows], self.controlled_paths.xy[rows], self.controlled_paths.s[rows],
+                                 self.controlled_paths.count[rows])
+
+    def cand_distance(self) -> tuple[np.ndarray, np.ndarray]:
+        """Distance [B,A,C] from each controlled agent to its candidate segments and the closest point's fraction."""
+        hit = self._now.get("cand_distance")
+        if hit is None:
+            xy, _, _ = self.ctrl_pose()
+            hit = self._now["cand_distance"] = cl.distance_to_segments(xy[:, :, None], self._seg)
+        return hit
 
     def _refresh_candidates(self, force_rows: np.ndarray | None = None) -> None:
         """Recompute the nearest-segment candidates of agents that moved beyond the distance that keeps
@@ -314,7 +417,8 @@ class SceneBatch:
         if rows_b.size == 0:
             return
         pos = xy[rows_b, rows_a]
-        d, _ = cl.point_segment_distance(pos[:, None], self.seg_a[rows_b], self.seg_b[rows_b])
+        ms = self.map_seg[rows_b]
+        d, _ = cl.distance_to_segments(pos[:, None], cl.Segments(*(ms[:, i] for i in range(5))))
         s_count = d.shape[1]
         # A tiny index-ordered offset makes every distance unique (shared polyline vertices tie exactly),
         # so the selection does not depend on the padding or on argpartition's internals.
@@ -337,19 +441,17 @@ class SceneBatch:
             pick = np.pad(pick, ((0, 0), (0, c - s_count)))
             mask = np.pad(mask, ((0, 0), (0, c - s_count)))
             reach = np.full(rows_b.size, np.inf)
-        self._now.pop("candidates", None)
         self.cand[rows_b, rows_a] = pick
         self.cand_mask[rows_b, rows_a] = mask
         self.cand_center[rows_b, rows_a] = pos
         self.cand_reach[rows_b, rows_a] = reach
+        self._gather_candidates(rows_b, rows_a)
 
     def candidate_segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Candidate segments of each controlled agent: a, b [B,A,C,2], type [B,A,C], mask [B,A,C]."""
         hit = self._now.get("candidates")
         if hit is None:
-            bidx = np.arange(self.B)[:, None, None]
-            hit = self._now["candidates"] = (self.seg_a[bidx, self.cand], self.seg_b[bidx, self.cand],
-                                             self.seg_type[bidx, self.cand],
+            hit = self._now["candidates"] = (self.cand_a, self.cand_b, self.cand_type,
                                              self.cand_mask & self.ctrl_mask[..., None])
         return hit
 
@@ -359,8 +461,9 @@ class SceneBatch:
         st = self.state
         xy, heading, speed = self.ctrl_pose()
         pose = AgentPose(xy[..., 0], xy[..., 1], heading, speed)
-        act = expert_action(self.dynamics, pose, take(st.log_xy, self.ctrl), take(st.log_heading, self.ctrl),
-                            take(st.log_valid, self.ctrl), st.step[:, None])
+        c = self._c
+        act = expert_action(self.dynamics, pose, c["log_xy"], c["log_heading"], c["log_valid"], st.step[:, None],
+                            index=(c["next_valid"], c["last_valid"]))
         return np.where(self.active[..., None], act, 0.0).astype(np.float32)
 
     def _sim_agents_next(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -408,26 +511,26 @@ class SceneBatch:
         st, cfg = self.state, self.cfg
         self._refresh_candidates()
         xy, heading, speed = self.ctrl_pose()
-        size = take(st.size, self.ctrl)
-        collided, _ = cl.collisions(xy, heading, size, self.ctrl, self.now("xy"), self.now("heading"), st.size,
+        c = self._c
+        collided, _ = cl.collisions(xy, heading, c["size"], self.ctrl, self.now("xy"), self.now("heading"), st.size,
                                     self.now("valid"))
-        a, b, types, mask = self.candidate_segments()
-        lane = mask & IS_LANE[types]
-        edge = mask & IS_ROAD_EDGE[types]
-        off, lane_dist = cl.offroad(xy, prev_xy, a, b, lane, a, b, edge, cfg.max_lane_distance)
+        a, b, _, mask = self.candidate_segments()
+        d, _ = self.cand_distance()
+        crossed = (cl.segments_intersect(prev_xy[:, :, None], xy[:, :, None], a, b) & mask & self.cand_edge).any(-1)
+        off, lane_dist = cl.offroad_from(d, mask & self.cand_lane, crossed, cfg.max_lane_distance)
         active = self.active & scenes[:, None]
         prog = self._progress_at(np.arange(self.B))
         progress_delta = np.where(active, prog - self.progress, 0.0)
         self.progress = np.where(active, prog, self.progress)
-        log_xy = take(self.now("log_xy"), self.ctrl)
-        log_valid = take(self.now("log_valid"), self.ctrl)
-        divergence = cl.log_divergence(xy, log_xy, log_valid)
+        divergence = cl.log_divergence(xy, *self.ctrl_log_now())
         # The last four simulated steps of each controlled agent, for acceleration, curvature and jerk.
-        t_idx = np.clip(st.step[:, None] + np.arange(-3, 1)[None], 0, st.num_steps - 1)  # [B,4]
-        hist = lambda arr: take(gather(arr, t_idx[:, None, :, None] if arr.ndim == 4 else  # noqa: E731
-                                                   t_idx[:, None, :], 2), self.ctrl)
-        accel, curvature, jerk = cl.kinematics(hist(st.xy), hist(st.heading), hist(st.speed), st.dt)
-        step_dist = np.linalg.norm(xy - prev_xy, axis=-1)
+        t_idx = np.minimum(np.maximum(st.step[:, None, None] + _LAST_FOUR, 0), st.num_steps - 1)  # [B,1,4]
+        ci = self._csel[..., None]
+        bi = self._bsel[..., None]
+        accel, curvature, jerk = cl.kinematics(st.xy[bi, ci, t_idx], st.heading[bi, ci, t_idx],
+                                               st.speed[bi, ci, t_idx], st.dt)
+        dx, dy = xy[..., 0] - prev_xy[..., 0], xy[..., 1] - prev_xy[..., 1]
+        step_dist = np.sqrt(dx * dx + dy * dy)
         infeasible = cl.infeasible(accel, curvature, step_dist)
         at_goal = cl.goal_reached(xy, self.goal_xy, cfg.goal_radius)
         goal_now = at_goal & ~self.goal_given & active
@@ -439,17 +542,13 @@ class SceneBatch:
         }
         self.metrics.update(step_metrics, active)
         self.step_metrics = step_metrics
-        terms = {
-            "progress": np.clip(progress_delta, -10.0, 10.0),
-            "collision": step_metrics["collision"].astype(np.float64),
-            "offroad": step_metrics["offroad"].astype(np.float64),
-            "log_divergence": np.clip(divergence, 0.0, 100.0),
-            "comfort": np.clip(np.abs(jerk), 0.0, 50.0),
-            "goal": goal_now.astype(np.float64),
-        }
-        terms = {k: np.where(active, np.nan_to_num(v), 0.0) for k, v in terms.items()}
-        weights = cfg.reward_weights
-        reward = sum(weights[k] * terms[k] for k in terms)
+        # The terms stacked [6,B,A] (a view per name): clipped, so NaN is the only non-finite value left.
+        stacked = np.stack([np.minimum(np.maximum(progress_delta, -10.0), 10.0), step_metrics["collision"],
+                            step_metrics["offroad"], np.minimum(np.maximum(divergence, 0.0), 100.0),
+                            np.minimum(np.abs(jerk), 50.0), goal_now]).astype(np.float64)
+        stacked = np.where(active & ~np.isnan(stacked), stacked, 0.0)
+        terms = dict(zip(_TERM_ORDER, stacked))
+        reward = (self._reward_weights * stacked).sum(0)
         terminated = np.zeros_like(active)
         for name in cfg.terminate_on:
             terminated |= step_metrics["goal_reached" if name == "goal" else name]

@@ -12,6 +12,7 @@ import numpy as np
 
 from mpp_env.data.enums import IS_POLYGON, SignalState
 from mpp_env.data.scenario import Scenario
+from mpp_env.metrics.closed_loop import segments
 
 # Signal states grouped into what a driver acts on: stop, caution, go, unknown.
 SIGNAL_GROUP = np.array([3, 0, 1, 2, 0, 1, 2, 0, 1], np.int64)
@@ -28,6 +29,7 @@ class SceneMap:
     signal_xy: np.ndarray
     signal_group: np.ndarray
     signal_valid: np.ndarray
+    prepared: np.ndarray  # [5,S] closed_loop.segments' fields (ax, ay, abx, aby, ab2) stacked
 
 
 def scene_map(sc: Scenario) -> SceneMap:
@@ -50,8 +52,10 @@ def scene_map(sc: Scenario) -> SceneMap:
         a, b = pts[idx[keep]], pts[nxt[keep]]
         types = sc.polyline_type[poly[keep]].astype(np.int64)
     state = sc.signal_state.astype(np.int64)
+    seg = segments(a, b)
+    prepared = np.stack([seg.ax, seg.ay, seg.abx, seg.aby, seg.ab2])
     return SceneMap(a, b, types, sc.signal_stop_point[:, :2].astype(np.float64),
-                    SIGNAL_GROUP[np.clip(state, 0, len(SIGNAL_GROUP) - 1)], sc.signal_valid.copy())
+                    SIGNAL_GROUP[np.clip(state, 0, len(SIGNAL_GROUP) - 1)], sc.signal_valid.copy(), prepared)
 
 
 def put_padded(batch: np.ndarray, b: int, value: np.ndarray, axes: tuple[int, ...] = (0,)) -> np.ndarray:

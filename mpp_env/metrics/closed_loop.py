@@ -40,12 +40,34 @@ def boxes_overlap(
     return ~separated.any(-1)
 
 
+@dataclass(frozen=True)
+class Segments:
+    """Segments a-b prepared for repeated distance queries: a's coordinates, the vector a->b and its squared
+    length (floored at 1e-12), each [...] (what point_segment_distance would recompute per call)."""
+
+    ax: np.ndarray
+    ay: np.ndarray
+    abx: np.ndarray
+    aby: np.ndarray
+    ab2: np.ndarray
+
+
+def segments(a: np.ndarray, b: np.ndarray) -> Segments:
+    """Segments from end points a, b [..., 2]."""
+    abx, aby = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    return Segments(a[..., 0], a[..., 1], abx, aby, np.maximum(abx * abx + aby * aby, 1e-12))
+
+
+def distance_to_segments(p: np.ndarray, seg: Segments) -> tuple[np.ndarray, np.ndarray]:
+    """Distance [...] from points p [..., 2] to prepared segments (broadcast) and the closest point's fraction t."""
+    apx, apy = p[..., 0] - seg.ax, p[..., 1] - seg.ay
+    t = np.minimum(np.maximum((apx * seg.abx + apy * seg.aby) / seg.ab2, 0.0), 1.0)
+    return np.sqrt((apx - t * seg.abx) ** 2 + (apy - t * seg.aby) ** 2), t
+
+
 def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Distance [...] from points to segments a-b (broadcast) and the fraction t [...] of the closest point."""
-    abx, aby = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
-    apx, apy = p[..., 0] - a[..., 0], p[..., 1] - a[..., 1]
-    t = np.clip((apx * abx + apy * aby) / np.maximum(abx * abx + aby * aby, 1e-12), 0.0, 1.0)
-    return np.sqrt((apx - t * abx) ** 2 + (apy - t * aby) ** 2), t
+    return distance_to_segments(p, segments(a, b))
 
 
 def segments_intersect(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -96,25 +118,52 @@ def offroad(
     no lane centre nearby judge by the road edges alone. Returns (offroad, lane distance [B,A]).
     """
     d, _ = point_segment_distance(xy[:, :, None], lane_a, lane_b)
-    d = np.where(lane_mask, d, np.inf)
-    lane_dist = d.min(-1) if d.shape[-1] else np.full(xy.shape[:2], np.inf)
+    crossed = (segments_intersect(prev_xy[:, :, None], xy[:, :, None], edge_a, edge_b) & edge_mask).any(-1)
+    return offroad_from(d, lane_mask, crossed, max_lane_distance, edge_lane_distance)
+
+
+def offroad_from(lane_distance: np.ndarray, lane_mask: np.ndarray, crossed_edge: np.ndarray,
+                 max_lane_distance: float = 3.0, edge_lane_distance: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    """`offroad`'s verdict from distances to the nearby segments [B,A,C] (lanes where `lane_mask`) and whether
+    the step crossed a road edge [B,A]: for callers that already hold those distances."""
+    d = np.where(lane_mask, lane_distance, np.inf)
+    lane_dist = d.min(-1) if d.shape[-1] else np.full(crossed_edge.shape, np.inf)
     has_lanes = lane_mask.any(-1)
     far = has_lanes & (lane_dist > max_lane_distance)
-    crossed = (segments_intersect(prev_xy[:, :, None], xy[:, :, None], edge_a, edge_b) & edge_mask).any(-1)
-    crossed &= ~has_lanes | (lane_dist > edge_lane_distance)
+    crossed = crossed_edge & (~has_lanes | (lane_dist > edge_lane_distance))
     return far | crossed, np.where(has_lanes, lane_dist, 0.0)
 
 
 def route_progress(xy: np.ndarray, route_xy: np.ndarray, route_s: np.ndarray, route_count: np.ndarray) -> np.ndarray:
     """Arc length [B,A] of the projection of `xy` onto the logged route `route_xy [B,A,T,2]` (s `[B,A,T]`)."""
-    a, b = route_xy[:, :, :-1], route_xy[:, :, 1:]
-    d, t = point_segment_distance(xy[:, :, None], a, b)
-    seg_ok = np.arange(a.shape[2])[None, None] < np.maximum(route_count - 1, 1)[..., None]
-    d = np.where(seg_ok, d, np.inf)
-    i = np.argmin(d, -1)
-    s0 = np.take_along_axis(route_s[:, :, :-1], i[..., None], -1)[..., 0]
-    s1 = np.take_along_axis(route_s[:, :, 1:], i[..., None], -1)[..., 0]
-    frac = np.take_along_axis(t, i[..., None], -1)[..., 0]
+    return progress_on_route(xy, Route.of(route_xy, route_s, route_count))
+
+
+@dataclass(frozen=True)
+class Route:
+    """A logged route prepared for repeated projections: its segments [B,A,T-1], which of them are real
+    (`ok`), and the arc length at each segment's ends (`s0`, `s1`)."""
+
+    seg: Segments
+    ok: np.ndarray
+    s0: np.ndarray
+    s1: np.ndarray
+
+    @staticmethod
+    def of(route_xy: np.ndarray, route_s: np.ndarray, route_count: np.ndarray) -> Route:
+        """From `route_progress`'s arguments."""
+        seg = segments(route_xy[:, :, :-1], route_xy[:, :, 1:])
+        ok = np.arange(route_xy.shape[2] - 1)[None, None] < np.maximum(route_count - 1, 1)[..., None]
+        return Route(seg, ok, route_s[:, :, :-1], route_s[:, :, 1:])
+
+
+def progress_on_route(xy: np.ndarray, route: Route) -> np.ndarray:
+    """`route_progress` on a prepared Route."""
+    d, t = distance_to_segments(xy[:, :, None], route.seg)
+    i = np.argmin(np.where(route.ok, d, np.inf), -1)[..., None]
+    s0 = np.take_along_axis(route.s0, i, -1)[..., 0]
+    s1 = np.take_along_axis(route.s1, i, -1)[..., 0]
+    frac = np.take_along_axis(t, i, -1)[..., 0]
     return s0 + frac * (s1 - s0)
 
 

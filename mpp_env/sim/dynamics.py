@@ -174,16 +174,26 @@ def make_dynamics(name: str | Dynamics, dt: float = 0.1) -> Dynamics:
     raise ValueError(f"unknown dynamics {name!r}; use 'bicycle' or 'delta'")
 
 
-def next_valid_indices(valid: np.ndarray, step: int | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Indices [...] of the logged steps one and two after `step` (the next valid ones; the last valid if none).
-
-    `valid [..., T]`; a track with no valid step after `step` gets its last valid step (0 if never valid).
-    """
+def valid_index(valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For `valid [..., T]`: the first valid step at or after each step ([..., T], T where none) and the last
+    valid step ([...], 0 if never valid); fixed per log, so callers stepping many times compute it once."""
     t = valid.shape[-1]
-    step = np.broadcast_to(np.asarray(step), valid.shape[:-1])
     later = np.where(valid, np.arange(t), t)
     first_at_or_after = np.flip(np.minimum.accumulate(np.flip(later, -1), -1), -1)
     last_valid = np.where(valid.any(-1), t - 1 - np.argmax(np.flip(valid, -1), -1), 0)
+    return first_at_or_after, last_valid
+
+
+def next_valid_indices(valid: np.ndarray, step: int | np.ndarray,
+                       index: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Indices [...] of the logged steps one and two after `step` (the next valid ones; the last valid if none).
+
+    `valid [..., T]`; a track with no valid step after `step` gets its last valid step (0 if never valid).
+    `index`: `valid_index(valid)` when the caller has it.
+    """
+    t = valid.shape[-1]
+    step = np.broadcast_to(np.asarray(step), valid.shape[:-1])
+    first_at_or_after, last_valid = valid_index(valid) if index is None else index
 
     def pick(offset: int) -> np.ndarray:
         k = np.minimum(step + offset, t - 1)
@@ -195,30 +205,36 @@ def next_valid_indices(valid: np.ndarray, step: int | np.ndarray) -> tuple[np.nd
 
 def expert_action(
     model: Dynamics, pose: AgentPose, xy: np.ndarray, heading: np.ndarray, valid: np.ndarray, step: int | np.ndarray,
-    min_lookahead: float = 3.0, max_lookahead_steps: int = 10,
+    min_lookahead: float = 3.0, max_lookahead_steps: int = 10, index: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """The expert action [..., A] from `pose` toward logged tracks `xy [..., T, 2]`, `heading/valid [..., T]`.
 
     The bicycle steers toward the first logged point at least `min_lookahead` metres away (within
     `max_lookahead_steps`): pure pursuit of a point only a step or two ahead oscillates at low speed.
+    `index`: `valid_index(valid)` when the caller has it (saves recomputing it per step).
     """
-    j1, j2 = next_valid_indices(valid, step)
-    target1 = gather(xy, j1[..., None, None].repeat(2, -1), -2)[..., 0, :]
-    target2 = gather(xy, j2[..., None, None].repeat(2, -1), -2)[..., 0, :]
-    step = np.broadcast_to(np.asarray(step), j1.shape)
+    first_at_or_after, last_valid = valid_index(valid) if index is None else index
+    t = xy.shape[-2]
+    step = np.asarray(step)
     if isinstance(model, DeltaModel):
+        j1, j2 = next_valid_indices(valid, step, (first_at_or_after, last_valid))
+        step = np.broadcast_to(step, j1.shape)
+        target1 = gather(xy, j1[..., None, None], -2)[..., 0, :]
+        target2 = gather(xy, j2[..., None, None], -2)[..., 0, :]
         h1 = gather(heading, j1[..., None], -1)[..., 0]
         return model.track(pose, target1, target2, h1, np.maximum(j1 - step, 1))
-    t = xy.shape[-2]
-    later = np.where(valid, np.arange(t), t)
-    first_at_or_after = np.flip(np.minimum.accumulate(np.flip(later, -1), -1), -1)
-    ks = np.minimum(step[..., None] + np.arange(2, max_lookahead_steps + 1), t - 1)
-    js = gather(first_at_or_after, ks, -1)
+    # The next valid logged steps 1, 2, ..., max_lookahead_steps ahead (the last valid one past the log's end,
+    # then the two-step target past that), as next_valid_indices picks the first two.
+    ks = np.minimum(step[..., None] + np.arange(1, max(max_lookahead_steps, 2) + 1), t - 1)
+    js = gather(first_at_or_after, np.broadcast_to(ks, first_at_or_after.shape[:-1] + ks.shape[-1:]), -1)
+    j2 = np.where(js[..., 1] >= t, last_valid, js[..., 1])
     js = np.where(js >= t, j2[..., None], js)
-    pts = gather(xy, js[..., None].repeat(2, -1), -2)  # [..., L, 2]
-    far = np.hypot(pts[..., 0] - pose.x[..., None], pts[..., 1] - pose.y[..., None]) >= min_lookahead
+    pts = gather(xy, js[..., None], -2)  # [..., L, 2]
+    target1, target2, ahead = pts[..., 0, :], pts[..., 1, :], pts[..., 1:, :]
+    far = np.hypot(ahead[..., 0] - pose.x[..., None], ahead[..., 1] - pose.y[..., None]) >= min_lookahead
     pick = np.where(far.any(-1), np.argmax(far, -1), far.shape[-1] - 1)
-    aim = gather(pts, pick[..., None, None].repeat(2, -1), -2)[..., 0, :]
+    aim = gather(ahead, pick[..., None, None], -2)[..., 0, :]
+    step = np.broadcast_to(step, j2.shape)
     return model.track(pose, target1, target2, np.maximum(j2 - step, 1), aim)
 
 
