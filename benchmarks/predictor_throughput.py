@@ -6,7 +6,9 @@ separately and together, each the fastest of repeated calls. With `--reference` 
 the same run, the issue's yardstick: a straightforward width-64 network with 3-block MCGs, LSTM
 neighbour encoder, 16 neighbours, 64 road segments, one head of 6 modes (about 3,000 agents/s on
 an idle 2-core machine), so figures on a loaded machine can be read relative to it.
-Run: `python benchmarks/predictor_throughput.py [--threads 1 2] [--data STORE] [--reference]`.
+With `--breakdown` it also prints milliseconds per batch of each stage (features with and without road,
+normalisation, each encoder, decoder, trajectory, aggregation), fastest of repeated calls.
+Run: `python benchmarks/predictor_throughput.py [--threads 1 2] [--data STORE] [--reference] [--breakdown]`.
 """
 
 from __future__ import annotations
@@ -46,15 +48,21 @@ def pick_agents(scenes: list[Scenario], agents: int) -> list[np.ndarray]:
     return [np.flatnonzero(sc.valid[:, sc.current_index])[:agents] for sc in scenes]
 
 
+# "wall" (default) or "cpu": process CPU time, which on a shared, loaded machine estimates what one thread
+# takes on an idle core (with 1 thread; with more it sums the threads). Set by --clock.
+CLOCK = {"wall": time.perf_counter, "cpu": time.process_time}
+clock = CLOCK["wall"]
+
+
 def best_time(fn: Callable[[], object], repeats: int, min_seconds: float = 0.5) -> float:
     """Fastest of at least `repeats` calls and `min_seconds` (after one warm-up): the least disturbed by other load."""
     fn()
     times: list[float] = []
     start = time.perf_counter()
     while len(times) < repeats or time.perf_counter() - start < min_seconds:
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(clock() - t0)
     return float(np.min(times))
 
 
@@ -82,9 +90,41 @@ def measure(model: MultiPathPP, scenes: list[Scenario], agents: list[np.ndarray]
     return {k: rows / v for k, v in t.items()} | {"rows": rows}
 
 
+def breakdown(model: MultiPathPP, scenes: list[Scenario], agents: list[np.ndarray], repeats: int = 10
+              ) -> dict[str, float]:
+    """Milliseconds per batch of each stage of features + forward (each timed alone, fastest of repeats)."""
+    cfg, cache = model.cfg, RoadCache()
+    t: dict[str, float] = {}
+    with torch.inference_mode():
+        full = build_features(scenes, agents, None, cfg.features, cache=cache)
+        t["features (no road)"] = best_time(
+            lambda: build_features(scenes, agents, None, cfg.features, road=False, cache=cache), repeats)
+        t["features (road part)"] = best_time(
+            lambda: build_features(scenes, agents, None, cfg.features, cache=cache), repeats) - t["features (no road)"]
+        t["normalize"] = best_time(lambda: model.normalize(full), repeats)
+        nb = model.normalize(full)
+        hist = model.history_encoder
+        t["history encoder"] = best_time(lambda: hist(nb["history"], nb["history_diff"], nb["history_valid"]), repeats)
+        state = hist(nb["history"], nb["history_diff"], nb["history_valid"])
+        if model.interaction_encoder is not None:
+            t["interaction encoder"] = best_time(lambda: model.interaction_encoder(
+                state, nb["neighbors"], nb["neighbors_mask"], nb["av"]), repeats)
+        if model.road_encoder is not None:
+            t["road encoder"] = best_time(lambda: model.encode_road(nb, state), repeats)
+        embedding, _ = model.encode(full)
+        t["decoder"] = best_time(lambda: model.decoder(embedding), repeats)
+        params, _ = model.decoder(embedding)
+        speed, length = full["current_speed"], full["agent_size"][:, 0]
+        t["trajectory"] = best_time(lambda: model.trajectory(params, speed, length), repeats)
+        raw = model(full, aggregate=False)
+        t["aggregation"] = best_time(lambda: model._mix(raw, True), repeats)
+        t["forward (all)"] = best_time(lambda: model(full), repeats)
+    return {k: v * 1e3 for k, v in t.items()}
+
+
 def run(config: str = "small", threads: int = 2, shapes: tuple[tuple[int, int], ...] = ((16, 8), (16, 32)),
         scenes_fn: Callable[[int, int], list[Scenario]] | None = None, checkpoint: str | None = None,
-        reference: bool = False, verbose: bool = True) -> dict[str, dict[str, float]]:
+        reference: bool = False, verbose: bool = True, show_breakdown: bool = False) -> dict[str, dict[str, float]]:
     """Agents per second for each (scenes, agents) shape; prints a table when verbose.
 
     Keys of the result: "<config> SxA" (and "reference SxA" with reference=True), each a dict of
@@ -104,7 +144,8 @@ def run(config: str = "small", threads: int = 2, shapes: tuple[tuple[int, int], 
             results[f"{name} {s}x{a}"] = measure(m, scenes, agents)
     if verbose:
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-        print(f"agents forecast per second, {threads} threads, {os.cpu_count()} CPUs, load average {load:.1f}, "
+        kind = "CPU" if clock is CLOCK["cpu"] else "wall"
+        print(f"agents forecast per {kind} second, {threads} threads, {os.cpu_count()} CPUs, load average {load:.1f}, "
               f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")
         for name, m in models.items():
             print(f"  {name}: {m.num_parameters():,} parameters, {m.cfg.num_heads}x{m.cfg.num_anchors} modes -> "
@@ -113,6 +154,12 @@ def run(config: str = "small", threads: int = 2, shapes: tuple[tuple[int, int], 
         print(f"{'batch':>18} " + " ".join(f"{c:>15}" for c in cols))
         for key, r in results.items():
             print(f"{key:>18} " + " ".join(f"{r[c]:15,.0f}" for c in cols))
+    if show_breakdown:
+        s, a = shapes[0]
+        scenes = scenes_fn(s, a)
+        parts = breakdown(model, scenes, pick_agents(scenes, a))
+        print(f"  breakdown, {model.cfg.name} {s}x{a}, ms per batch: "
+              + ", ".join(f"{k} {v:.2f}" for k, v in parts.items()))
     return results
 
 
@@ -124,7 +171,12 @@ def main() -> None:
                         help="torch threads; several values (e.g. 1 2) time each in turn (outputs do not depend on it)")
     parser.add_argument("--data", default=None, help="a ScenarioStore to draw scenes from (default: random scenes)")
     parser.add_argument("--reference", action="store_true", help="also time the issue's straightforward network")
+    parser.add_argument("--breakdown", action="store_true", help="also print ms per batch of each stage")
+    parser.add_argument("--clock", choices=sorted(CLOCK), default="wall",
+                        help="wall time, or process CPU time (with --threads 1: an idle core's time under load)")
     args = parser.parse_args()
+    global clock
+    clock = CLOCK[args.clock]
     scenes_fn = None
     if args.data:
         from mpp_env.data.store import ScenarioStore
@@ -135,7 +187,8 @@ def main() -> None:
             return [store[i % len(store)] for i in range(count)]
 
     for threads in args.threads:
-        run(args.config, threads, scenes_fn=scenes_fn, checkpoint=args.checkpoint, reference=args.reference)
+        run(args.config, threads, scenes_fn=scenes_fn, checkpoint=args.checkpoint, reference=args.reference,
+            show_breakdown=args.breakdown)
 
 
 if __name__ == "__main__":

@@ -210,3 +210,57 @@ def test_invalid_agent_and_bad_step_raise_naming_the_scenario():
         build_features([sc], [np.array([0])], 99, CFG)
     with pytest.raises(ValueError, match="agent lists"):
         build_features([sc], [np.array([0]), np.array([1])], None, CFG)
+
+
+def _brute_closest(pos, seg, k):
+    """Reference: distances to every segment, sorted by (distance, index)."""
+    from mpp_env.predictor.features import _segment_distance2
+
+    d2, _ = _segment_distance2(pos[:, :1], pos[:, 1:], seg)
+    order = np.lexsort((np.broadcast_to(np.arange(seg.num_segments), d2.shape), d2), axis=1)[:, :k]
+    return order, np.take_along_axis(d2, order, 1)
+
+
+@pytest.mark.parametrize("points,polylines,spread", [(2000, 60, 30.0), (3000, 20, 300.0), (40, 4, 30.0),
+                                                     (600, 300, 80.0), (1, 1, 5.0)])
+def test_grid_closest_segments_equal_brute_force(points, polylines, spread):
+    """The grid candidates give exactly the P closest segments (ties to the lower index) of every agent of
+    every scene, on dense maps, sparse ones with long segments, maps with fewer than P segments, single points,
+    and agents far off the map (which fall back to all segments)."""
+    from mpp_env.predictor.features import _batch_closest
+
+    rng = np.random.default_rng(points)
+    scenes = [random_scenario(s, num_tracks=4, num_steps=12, num_map_points=points, num_polylines=polylines)
+              for s in range(3)]
+    scenes[1] = scenes[1].replace(points=scenes[1].points * np.array([40.0, 1.0, 1.0]))  # long segments
+    cache = RoadCache()
+    batch = cache.batch(scenes)
+    p_count = 64
+    pos, scene = [], []
+    for i, sc in enumerate(scenes):
+        centre = sc.points[:, :2].mean(0)
+        pos.append(centre + rng.normal(0, spread, (12, 2)))
+        pos.append(centre + np.array([[5000.0, 0.0]]))  # far off the map
+        scene += [i] * 13
+    pos = np.concatenate(pos).astype(np.float32)
+    scene = np.array(scene)
+    pick, dist = _batch_closest(pos, scene, batch, p_count, 200.0)
+    for i, sc in enumerate(scenes):
+        seg = cache.get(sc)
+        rows = scene == i
+        k = min(p_count, seg.num_segments)
+        want, want_d = _brute_closest(pos[rows], seg, k)
+        np.testing.assert_array_equal(pick[rows, :k] - batch.seg_offset[i], want)
+        np.testing.assert_array_equal(dist[rows, :k], want_d)
+        assert (pick[rows, k:] == -1).all() and np.isinf(dist[rows, k:]).all()
+
+
+def test_road_cache_keeps_batches_of_recent_scene_lists():
+    scenes = [_scene(s) for s in range(3)]
+    cache = RoadCache()
+    first = cache.batch(scenes)
+    assert cache.batch(scenes) is first
+    assert cache.batch(scenes[:2]) is not first
+    assert first.table.shape == (9, sum(cache.get(sc).num_segments for sc in scenes))
+    cache.clear()
+    assert len(cache) == 0 and cache.batch(scenes) is not first

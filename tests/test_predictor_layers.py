@@ -88,3 +88,77 @@ def test_masked_pool_all_masked_gives_zeros_and_mean_ignores_masked():
 def test_unknown_set_function_names_the_choices():
     with pytest.raises(ValueError, match="maxpool"):
         make_set_function("nope", 8, 8, 1)
+
+
+def _stacked_mcg_copies(count: int = 3, **kwargs):
+    torch.manual_seed(0)
+    copies = [MCG(8, 6, **kwargs).eval() for _ in range(count)]
+    params = {k: torch.stack([dict(c.named_parameters())[k].detach() for c in copies])
+              for k, _ in copies[0].named_parameters()}
+    return copies, params
+
+
+@pytest.mark.parametrize("pooled_only", [False, True])
+@pytest.mark.parametrize("mask_kind", ["partial", "all", "none", "empty_row"])
+def test_mcg_vmaps_over_stacked_parameters(pooled_only, mask_kind):
+    """torch.func.vmap over a stack of parameters (as torchrl's ensembles/losses do) traces an MCG block
+    (no data-dependent Python branch) and gives each copy's own outputs."""
+    copies, params = _stacked_mcg_copies(num_blocks=2, hidden=0)
+    for c in copies:
+        c.pooled_only = pooled_only
+    s, mask, ctx = _inputs(5, d=8, c=6)
+    mask = {"partial": mask, "all": torch.ones_like(mask), "none": None,
+            "empty_row": torch.cat([torch.zeros_like(mask[:1]), mask[1:]])}[mask_kind]
+
+    def run(p):
+        elems, pooled = torch.func.functional_call(copies[0], p, (s, mask, ctx))
+        return pooled if elems is None else (elems, pooled)
+
+    result = torch.func.vmap(run)(params)
+    elems, pooled = (None, result) if pooled_only else result
+    for i, c in enumerate(copies):
+        want_elems, want_pooled = c(s, mask, ctx)
+        torch.testing.assert_close(pooled[i], want_pooled)
+        if not pooled_only:
+            torch.testing.assert_close(elems[i], want_elems)
+    if mask_kind == "empty_row":  # an all-masked set: every block pools zeros, only the context remains
+        for i, c in enumerate(copies):
+            torch.testing.assert_close(pooled[i, 0], c.context_proj(ctx[:1])[0] / 3)
+
+
+def test_mcg_vmaps_over_batched_inputs_with_masks():
+    torch.manual_seed(0)
+    mcg = MCG(8, 6, num_blocks=2, hidden=1).eval()
+    s = torch.randn(4, 3, 5, 8)
+    mask = torch.rand(4, 3, 5) > 0.4
+    ctx = torch.randn(4, 3, 6)
+    _, pooled = torch.func.vmap(lambda a, m, c: mcg(a, m, c))(s, mask, ctx)
+    torch.testing.assert_close(pooled, torch.stack([mcg(s[i], mask[i], ctx[i])[1] for i in range(4)]))
+
+
+def test_mcg_masked_elements_do_not_change_outputs_of_kept_ones():
+    """The pooled-only fast path skips zeroing masked elements; kept elements and pooled values are unaffected."""
+    torch.manual_seed(0)
+    mcg = MCG(8, 6, num_blocks=3, hidden=0).eval()
+    s, mask, ctx = _inputs(6, d=8, c=6)
+    garbage = torch.where(mask.unsqueeze(-1), s, torch.full_like(s, 1e6))
+    elems, pooled = mcg(s, mask, ctx)
+    elems_g, pooled_g = mcg(garbage, mask, ctx)
+    torch.testing.assert_close(pooled_g, pooled)
+    torch.testing.assert_close(elems_g[mask], elems[mask])
+    mcg.pooled_only = True
+    _, pooled_fast = mcg(garbage, mask, ctx)
+    torch.testing.assert_close(pooled_fast, pooled)
+
+
+def test_mcg_shared_elements_equal_expanded_elements():
+    """The decoder passes its anchors [L, W] once for all rows: same outputs as expanding them per row."""
+    torch.manual_seed(0)
+    mcg = MCG(8, 6, num_blocks=2, hidden=0).eval()
+    anchors, ctx = torch.randn(5, 8), torch.randn(4, 6)
+    shared, pooled = mcg(anchors, None, ctx)
+    expanded, pooled_e = mcg(anchors.unsqueeze(0).expand(4, -1, -1), None, ctx)
+    torch.testing.assert_close(shared, expanded)
+    torch.testing.assert_close(pooled, pooled_e)
+    with pytest.raises(ValueError, match="context"):
+        mcg(anchors, None, None)

@@ -108,3 +108,23 @@ def test_encoders_mark_only_discarded_sets_pooled_only():
     assert model.road_encoder.set.pooled_only and model.interaction_encoder.set.pooled_only
     assert model.history_encoder.point_set.pooled_only
     assert not any(s.pooled_only for s in model.decoder.sets)  # the decoder needs the anchors' outputs
+
+
+def test_elu_plus_one_equals_elu():
+    from torch.nn import functional as F
+
+    from mpp_env.predictor.trajectory import _elu_plus_one
+
+    x = torch.linspace(-30, 30, 10_001)
+    torch.testing.assert_close(_elu_plus_one(x), F.elu(x) + 1, atol=1e-7, rtol=1e-6)
+    assert (_elu_plus_one(x) > 0).all()
+
+
+def test_aggregation_in_float64_matches_float64_inputs():
+    """float32 inputs are aggregated in float64 internally: the same result as handing it float64 inputs."""
+    means, sx, sy, rho, logw, heads = _inputs(3)
+    out32 = aggregate_gmm(means, sx, sy, rho, logw, 6, 2.0, 2, heads)
+    out64 = aggregate_gmm(*(t.double() for t in (means, sx, sy, rho, logw)), 6, 2.0, 2, heads.double())
+    for a, b in zip(out32, out64):
+        assert a.dtype == torch.float32
+        torch.testing.assert_close(a.double(), b, atol=1e-5, rtol=1e-6)

@@ -220,7 +220,7 @@ class Forecaster:
             keys += [(b, int(self.episode[b]), int(a)) for a in ags]
         step_per_row = [s for s, a in zip(steps, agents) for _ in a]
         fcfg = self.model.cfg.features
-        with torch.no_grad():
+        with torch.inference_mode():  # cheaper than no_grad; outputs leave as numpy, encodings stay inside
             if self.model.road_encoder is None:
                 batch = self.build_features(views, agents, steps, fcfg, road=False, cache=self.road_cache)
                 out = self.model(batch)
@@ -266,14 +266,10 @@ class Forecaster:
         if not all(fresh):
             miss = np.logical_not(fresh)
             ends = np.cumsum([len(a) for a in agents])
-            sub_views, sub_agents, sub_steps = [], [], []
-            for i, (view, ags) in enumerate(zip(views, agents)):
-                m = miss[ends[i] - len(ags): ends[i]]
-                if m.any():
-                    sub_views.append(view)
-                    sub_agents.append(ags[m])
-                    sub_steps.append(steps[i])
-            sub = self.build_features(sub_views, sub_agents, sub_steps, self.model.cfg.features, cache=self.road_cache)
+            # Every scene stays in the call (with no agents where nothing is stale): the scene list, and so the
+            # road cache's concatenated segment grids, is then the same from step to step.
+            sub_agents = [ags[miss[ends[i] - len(ags): ends[i]]] for i, ags in enumerate(agents)]
+            sub = self.build_features(views, sub_agents, steps, self.model.cfg.features, cache=self.road_cache)
             nb = self.model.normalize(sub)
             state = self.model.history_encoder(nb["history"], nb["history_diff"], nb["history_valid"])
             enc = self.model.encode_road(nb, state)

@@ -21,6 +21,12 @@ __all__ = ["aggregate_gmm", "aggregate_mixture", "greedy_coverage_centroids", "t
 _JITTER = 1e-4  # m^2 added to every fitted variance
 
 
+def _softmax_last(a: torch.Tensor) -> torch.Tensor:
+    """Softmax over a short last axis: torch.softmax is slow on CPU for a few entries per row (same values)."""
+    e = (a - a.amax(-1, keepdim=True)).exp()
+    return e / e.sum(-1, keepdim=True)
+
+
 def trajectory_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Root-mean-square over steps of the Euclidean distance between a [B,n,H,2] and b [B,m,H,2] -> [B,n,m]."""
     fa, fb = a.flatten(2), b.flatten(2)
@@ -38,7 +44,11 @@ def greedy_coverage_centroids(
     b, n = weights.shape
     m = min(num_modes, n)
     with torch.no_grad():
-        within = trajectory_distance(means, means) <= tau  # [B, i, candidate]
+        # trajectory_distance(means, means) <= tau, without its square root and division
+        fa = means.flatten(2)
+        sq = fa.square().sum(-1)
+        d2 = torch.baddbmm(sq.unsqueeze(-1) + sq.unsqueeze(1), fa, fa.transpose(1, 2), alpha=-2.0)
+        within = d2 <= tau * tau * means.shape[2]  # [B, i, candidate]
         within_f = within.to(weights.dtype)
         free = weights.clone()
         taken = torch.zeros_like(weights, dtype=torch.bool)
@@ -71,20 +81,26 @@ def aggregate_gmm(
     """Aggregate a GMM given as means [B,n,H,2], sigma_x/sigma_y/rho [B,n,H], log_weights [B,n] into min(M, n).
 
     Returns (means [B,M',H,2], sigma_x, sigma_y, rho [B,M',H], log_weights [B,M'] normalised, headings or None);
-    headings [B,n,H] are averaged on the circle with the same responsibilities.
+    headings [B,n,H] are averaged on the circle with the same responsibilities. Computed in float64 whatever the
+    input dtype (results in it): the expanded quadratic forms and second moments cancel catastrophically in
+    float32 (errors up to 5e-4 in sigma and 2e-3 in rho on the shipped checkpoint's forecasts).
     """
-    h = means.shape[2]
-    p = torch.softmax(log_weights, -1)
-    centre = means.detach().mean(1, keepdim=True)  # work relative to the mixture's centre (precision)
-    mu = means - centre
+    dtype, h = means.dtype, means.shape[2]
+    work = torch.float64
+    p = torch.softmax(log_weights.to(work), -1)
+    mu = means.to(work)
+    centre = mu.detach().mean(1, keepdim=True)  # work relative to the mixture's centre (precision)
+    mu = mu - centre
     chosen, gains = greedy_coverage_centroids(mu, p, num_modes, tau)
     x, y = mu[..., 0].contiguous(), mu[..., 1].contiguous()  # contiguous: strided elementwise ops are ~4x slower
-    cxx, cyy, cxy = sigma_x * sigma_x, sigma_y * sigma_y, rho * sigma_x * sigma_y
-    xx, xy, yy = x * x, x * y, y * y  # shared by both tables (2 * xy is exact)
-    # Per input: [x, y, x^2 + cxx, xy + cxy, y^2 + cyy] over steps: the M-step is one matmul with it.
-    moments = torch.cat([x, y, xx + cxx, xy + cxy, yy + cyy], -1)  # [B, n, 5H]
-    # Per input for the E-step quadratic form: [x^2, 2xy, y^2, x, y] over steps.
-    quad = torch.cat([xx, 2 * xy, yy, x, y], -1)  # [B, n, 5H]
+    # The input covariances need no float64 (nothing cancels in them): computed in the input dtype, then widened.
+    cxx, cyy = (sigma_x * sigma_x).to(work), (sigma_y * sigma_y).to(work)
+    cxy = (rho * sigma_x * sigma_y).to(work)
+    # One table per input over steps: [x^2 + cxx, xy + cxy, y^2 + cyy | x, y | x^2, xy, y^2]. Its first five
+    # blocks are the moments the M-step averages, its last five the terms of the E-step's quadratic form.
+    xx, xy, yy = x * x, x * y, y * y
+    table = torch.cat([xx + cxx, xy + cxy, yy + cyy, x, y, xx, xy, yy], -1)  # [B, n, 8H]
+    moments, quad = table[..., : 5 * h], table[..., 3 * h:]
 
     rows = torch.arange(means.shape[0], device=means.device).unsqueeze(1)
 
@@ -93,23 +109,23 @@ def aggregate_gmm(
 
     mx, my, vxx, vxy, vyy = pick(x), pick(y), pick(cxx), pick(cxy), pick(cyy)
     log_q = (gains.clamp(min=1e-6) / gains.clamp(min=1e-6).sum(-1, keepdim=True)).log()
+    const0 = 2 * h * math.log(2 * math.pi)
     resp = None
     for _ in range(max(em_iters, 0)):
         # E-step: log N(mu_i; m_j, S_j) summed over steps, as quad_i . coeffs_j + const_j.
         det = (vxx * vyy - vxy * vxy).clamp(min=1e-12)
-        pxx, pxy, pyy = vyy / det, -vxy / det, vxx / det
+        inv = 1.0 / det
+        pxx, pxy, pyy = vyy * inv, -vxy * inv, vxx * inv
         lin_x, lin_y = pxx * mx + pxy * my, pxy * mx + pyy * my
-        coeffs = torch.cat([pxx, pxy, pyy, -2 * lin_x, -2 * lin_y], -1)  # [B, M', 5H]
-        const = (mx * lin_x + my * lin_y + det.log()).sum(-1) + 2 * h * math.log(2 * math.pi)
+        coeffs = torch.cat([-2 * lin_x, -2 * lin_y, pxx, 2 * pxy, pyy], -1)  # [B, M', 5H], matching quad's blocks
+        const = (mx * lin_x + my * lin_y + det.log()).sum(-1) + const0
         maha_plus = torch.baddbmm(const.unsqueeze(1), quad, coeffs.transpose(1, 2))  # [B, n, M']
-        # (softmax over the innermost M' is slow on CPU, but a transposed one differs by an ulp, and EM amplifies
-        # that past 1e-4 m on some rows of the shipped checkpoint: keep the reference's exact arithmetic)
-        resp = torch.softmax(log_q.unsqueeze(1) - 0.5 * maha_plus, -1)
+        resp = _softmax_last(log_q.unsqueeze(1) - 0.5 * maha_plus)
         # M-step: q_j, and the weighted first and second moments of the inputs.
         w = p.unsqueeze(-1) * resp
         q = w.sum(1).clamp(min=1e-12)
         mom = (w / q.unsqueeze(1)).transpose(1, 2) @ moments  # [B, M', 5H]
-        mx, my, sxx, sxy, syy = mom.split(h, -1)
+        sxx, sxy, syy, mx, my = mom.split(h, -1)
         vxx = (sxx - mx * mx).clamp(min=0) + _JITTER
         vyy = (syy - my * my).clamp(min=0) + _JITTER
         vxy = sxy - mx * my
@@ -117,7 +133,7 @@ def aggregate_gmm(
         lim = 0.999 * (vxx * vyy).sqrt()
         vxy = torch.maximum(torch.minimum(vxy, lim), -lim)
         log_q = q.log() - q.sum(-1, keepdim=True).log()
-    out_means = torch.stack([mx, my], -1) + centre
+    out_means = (torch.stack([mx, my], -1) + centre).to(dtype)
     sx, sy = vxx.sqrt(), vyy.sqrt()
     out_rho = vxy / (sx * sy)
     out_headings = None
@@ -126,8 +142,9 @@ def aggregate_gmm(
             out_headings = pick(headings)
         else:
             w = (p.unsqueeze(-1) * resp).transpose(1, 2)
-            out_headings = torch.atan2(w @ torch.sin(headings), w @ torch.cos(headings) + 1e-12)
-    return out_means, sx, sy, out_rho, log_q, out_headings
+            hd = headings.to(work)
+            out_headings = torch.atan2(w @ torch.sin(hd), w @ torch.cos(hd) + 1e-12).to(headings.dtype)
+    return out_means, sx.to(dtype), sy.to(dtype), out_rho.to(dtype), log_q.to(dtype), out_headings
 
 
 def aggregate_mixture(

@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from mpp_env.predictor.config import PredictorConfig
-from mpp_env.predictor.layers import MLP, make_set_function
+from mpp_env.predictor.layers import MCG, MLP, make_set_function
 
 __all__ = ["AnchorDecoder", "kmeans_anchors"]
 
@@ -51,7 +51,9 @@ class AnchorDecoder(nn.Module):
         anchors = self.anchor_embeddings()
         outs = []
         for head, (set_fn, out) in enumerate(zip(self.sets, self.outs)):
-            s, _ = set_fn(anchors[head].unsqueeze(0).expand(b, -1, -1), None, embedding)
+            # An MCG takes the anchors [L, W] shared by all rows (its first element MLP then runs once).
+            elems = anchors[head] if isinstance(set_fn, MCG) else anchors[head].unsqueeze(0).expand(b, -1, -1)
+            s, _ = set_fn(elems, None, embedding)
             outs.append(out(s))
         raw = torch.stack(outs, 1)  # [B, E, L, P + 1]
         return raw[..., :-1], raw[..., -1]

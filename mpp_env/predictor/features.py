@@ -26,7 +26,9 @@ __all__ = [
     "STATE_DIM",
     "FeatureConfig",
     "RoadCache",
+    "BatchRoad",
     "RoadSegments",
+    "SegmentGrid",
     "build_features",
     "future_targets",
     "road_segments",
@@ -45,6 +47,7 @@ STATE_CATEGORICAL = tuple(range(8, STATE_DIM))
 DIFF_CATEGORICAL = (6,)
 ROAD_CATEGORICAL = tuple(range(9, ROAD_DIM))
 _EPS = 1e-6
+_DISTANCE_ROWS = [0, 1, 6, 7, 8]  # a, ab, inv_len2 in the [9, S] segment table
 
 
 # ---- road segments ---------------------------------------------------------------------------
@@ -72,6 +75,144 @@ class RoadSegments:
     @property
     def num_segments(self) -> int:
         return int(self.a.shape[0])
+
+    @property
+    def grid(self) -> SegmentGrid:
+        """The segments bucketed by midpoint (built on first use, kept with the cached segments)."""
+        grid = self.__dict__.get("_grid")
+        if grid is None:
+            grid = SegmentGrid.build(self)
+            object.__setattr__(self, "_grid", grid)
+        return grid
+
+    @property
+    def table(self) -> np.ndarray:
+        """[S, 9] float32 rows (a, b, tangent, ab, inv_len2): one gather fetches everything the features use."""
+        table = self.__dict__.get("_table")
+        if table is None:
+            table = np.concatenate([self.a, self.b, self.tangent, self.ab, self.inv_len2[:, None]], 1)
+            object.__setattr__(self, "_table", np.ascontiguousarray(table, np.float32))
+        return table
+
+
+@dataclass(frozen=True)
+class SegmentGrid:
+    """Segments bucketed by the square cell of their midpoint (CSR), plus the long ones kept apart.
+
+    A short segment whose midpoint is outside the 3x3 cells around a point is at least the block's margin
+    less a quarter cell away from it (`BatchRoad.candidates`), so the P closest among the candidates are the
+    P closest overall whenever the P-th is nearer than that.
+    """
+
+    origin: np.ndarray  # [2] lower-left corner of cell (0, 0)
+    cell: float  # cell side, metres
+    shape: tuple[int, int]  # cells along x and y
+    starts: np.ndarray  # [nx * ny + 1] CSR offsets into `order`
+    order: np.ndarray  # [S_short] segment indices sorted by cell
+    long: np.ndarray  # segments longer than cell / 2: candidates of every point
+
+    @staticmethod
+    def build(seg: RoadSegments, cell: float = 16.0, max_cells: int = 250_000) -> SegmentGrid:
+        mid = 0.5 * (seg.a.astype(np.float64) + seg.b)
+        length = np.sqrt((seg.ab.astype(np.float64) ** 2).sum(-1))
+        if mid.shape[0] == 0:
+            empty = np.zeros(0, np.int64)
+            return SegmentGrid(np.zeros(2), cell, (1, 1), np.zeros(2, np.int64), empty, empty)
+        lo, hi = mid.min(0), mid.max(0)
+        while np.prod(np.floor((hi - lo) / cell) + 1) > max_cells:  # huge maps: coarser cells
+            cell *= 2.0
+        shape = tuple(int(v) for v in np.floor((hi - lo) / cell) + 1)
+        long = np.flatnonzero(length > cell / 2)
+        short = np.flatnonzero(length <= cell / 2)
+        ij = np.floor((mid[short] - lo) / cell).astype(np.int64)
+        flat = ij[:, 0] * shape[1] + ij[:, 1]
+        order_in = np.argsort(flat, kind="stable")
+        counts = np.bincount(flat, minlength=shape[0] * shape[1])
+        starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        return SegmentGrid(lo, cell, shape, starts, short[order_in], long)
+
+
+@dataclass(frozen=True)
+class BatchRoad:
+    """The segments and grids of a list of scenes concatenated, so one vectorised pass serves every agent.
+
+    Cells of scene i are numbered from cell_base[i]; each scene's segments longer than half a cell sit in
+    one extra cell of its own (cell_base[i] + nx*ny), a candidate of every agent of that scene.
+    """
+
+    segments: list[RoadSegments]
+    seg_offset: np.ndarray  # [scenes] index of each scene's first segment in the concatenation
+    table: np.ndarray  # [9, S_total] float32: a, b, tangent, ab, inv_len2 (components first: contiguous rows)
+    type: np.ndarray  # [S_total]
+    signal_column: np.ndarray  # [S_total]
+    origin: np.ndarray  # [scenes, 2]
+    cell: np.ndarray  # [scenes]
+    shape: np.ndarray  # [scenes, 2]
+    cell_base: np.ndarray  # [scenes]
+    starts: np.ndarray  # [cells_total + 1] CSR offsets into order
+    order: np.ndarray  # global segment indices sorted by global cell
+
+    @staticmethod
+    def build(segments: list[RoadSegments]) -> BatchRoad:
+        counts = np.array([sg.num_segments for sg in segments], np.int64)
+        seg_offset = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        grids = [sg.grid for sg in segments]
+        cells = np.array([g.shape[0] * g.shape[1] + 1 for g in grids], np.int64)  # + the long-segment cell
+        cell_base = np.concatenate([[0], np.cumsum(cells)[:-1]]).astype(np.int64)
+        runs, orders = [np.zeros(1, np.int64)], []
+        for g, off in zip(grids, seg_offset):
+            per_cell = np.diff(g.starts)
+            runs.append(np.concatenate([per_cell, [g.long.size]]))
+            orders += [g.order + off, g.long + off]
+        starts = np.cumsum(np.concatenate(runs)).astype(np.int64)
+        cat = np.concatenate
+        return BatchRoad(
+            segments, seg_offset, np.ascontiguousarray(cat([sg.table for sg in segments]).T),
+            cat([sg.type for sg in segments]), cat([sg.signal_column for sg in segments]),
+            np.array([g.origin for g in grids], np.float64).reshape(-1, 2), np.array([g.cell for g in grids]),
+            np.array([g.shape for g in grids], np.int64).reshape(-1, 2), cell_base, starts,
+            cat(orders).astype(np.int64) if orders else np.zeros(0, np.int64))
+
+    @property
+    def distance_table(self) -> np.ndarray:
+        """[5, S_total] rows a, ab, inv_len2 of `table`: all the distance computation reads."""
+        dt = self.__dict__.get("_distance_table")
+        if dt is None:
+            dt = np.ascontiguousarray(self.table[_DISTANCE_ROWS])
+            object.__setattr__(self, "_distance_table", dt)
+        return dt
+
+    def candidates(self, pos: np.ndarray, scene: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Candidate global segment indices [n, C] (-1 padded) of points pos [n, 2] of scenes `scene` [n], and
+        the distance [n] within which no other segment of the scene can lie (the 3x3 block's margin less a
+        quarter cell: a short segment outside the block has its midpoint outside it)."""
+        cell, shape = self.cell[scene], self.shape[scene]
+        rel = (pos.astype(np.float64) - self.origin[scene]) / cell[:, None]
+        ci = np.floor(rel).astype(np.int64)
+        di = np.repeat(np.arange(-1, 2), 3)
+        dj = np.tile(np.arange(-1, 2), 3)
+        cx, cy = ci[:, :1] + di, ci[:, 1:] + dj  # [n, 9]
+        nx, ny = shape[:, :1], shape[:, 1:]
+        inside = (cx >= 0) & (cx < nx) & (cy >= 0) & (cy < ny)
+        long_cell = self.cell_base[scene] + shape[:, 0] * shape[:, 1]
+        flat = np.concatenate([np.where(inside, self.cell_base[scene, None] + cx * ny + cy, 0), long_cell[:, None]],
+                              1)  # [n, 10]
+        begin = self.starts[flat]
+        count = self.starts[flat + 1] - begin
+        count[:, :9] *= inside
+        per_point = count.sum(1)
+        out = np.full((pos.shape[0], max(int(per_point.max(initial=0)), 1)), -1, np.int64)
+        total = int(per_point.sum())
+        if total:
+            cf = count.ravel()
+            run_start = np.cumsum(cf) - cf
+            within = np.arange(total) - np.repeat(run_start, cf)
+            row = np.repeat(np.arange(pos.shape[0]), per_point)
+            slot = np.repeat((np.cumsum(count, 1) - count).ravel(), cf) + within
+            out[row, slot] = self.order[np.repeat(begin.ravel(), cf) + within]
+        frac = rel - ci
+        margin = (1.0 + np.minimum(frac, 1.0 - frac).min(1)) * cell - cell / 4
+        return out, margin
 
 
 def road_segments(scenario: Scenario) -> RoadSegments:
@@ -118,6 +259,7 @@ class RoadCache:
     def __init__(self, max_scenes: int = 512) -> None:
         self.max_scenes = max_scenes
         self._cache: OrderedDict[tuple, RoadSegments] = OrderedDict()
+        self._batches: OrderedDict[tuple, BatchRoad] = OrderedDict()
 
     def get(self, scenario: Scenario) -> RoadSegments:
         key = (scenario.scenario_id, scenario.num_map_points, scenario.num_polylines)
@@ -131,8 +273,23 @@ class RoadCache:
             self._cache.popitem(last=False)
         return segments
 
+    def batch(self, scenarios: Sequence[Scenario]) -> BatchRoad:
+        """The scenes' segments concatenated with their grids; the last few scene lists are kept (an env
+        forecasts the same scenes step after step)."""
+        key = tuple((sc.scenario_id, sc.num_map_points, sc.num_polylines) for sc in scenarios)
+        hit = self._batches.get(key)
+        if hit is not None:
+            self._batches.move_to_end(key)
+            return hit
+        batch = BatchRoad.build([self.get(sc) for sc in scenarios])
+        self._batches[key] = batch
+        if len(self._batches) > 4:
+            self._batches.popitem(last=False)
+        return batch
+
     def clear(self) -> None:
         self._cache.clear()
+        self._batches.clear()
 
     def __len__(self) -> int:
         return len(self._cache)
@@ -200,25 +357,29 @@ def _stack_tracks(scenarios: Sequence[Scenario], steps: np.ndarray, history: int
         out["size"][i, :n] = sc.size[:, win, :2]
         out["valid"][i, :n] = sc.valid[:, win] & inside
         out["type"][i, :n] = sc.object_type
+    out["cos"], out["sin"] = np.cos(out["heading"]), np.sin(out["heading"])  # once per track step, not per viewer
     return out
 
 
 def _state_features(
-    xy: np.ndarray, vel: np.ndarray, heading: np.ndarray, size: np.ndarray, valid: np.ndarray, otype: np.ndarray,
-    frame: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    xy: np.ndarray, vel: np.ndarray, cos_h: np.ndarray, sin_h: np.ndarray, size: np.ndarray, valid: np.ndarray,
+    otype: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
 ) -> np.ndarray:
-    """[..., W, STATE_DIM] states in the frames (x0, y0, cos0, sin0) broadcast over the leading axes."""
+    """[..., W, STATE_DIM] states in the frames (x0, y0, cos0, sin0) broadcast over the leading axes; written
+    column by column into one preallocated array (no concatenation, one-hot set by index)."""
     x0, y0, c0, s0 = frame
-    px, py = _rotate(xy[..., 0] - x0, xy[..., 1] - y0, c0, -s0)
-    vx, vy = _rotate(vel[..., 0], vel[..., 1], c0, -s0)
-    hc, hs = np.cos(heading), np.sin(heading)
-    rc, rs = hc * c0 + hs * s0, hs * c0 - hc * s0  # cos/sin of heading - heading0
-    onehot = np.eye(NUM_OBJECT_TYPES, dtype=np.float32)[otype]
-    onehot = np.broadcast_to(onehot[..., None, :], valid.shape + (NUM_OBJECT_TYPES,))
-    feats = np.concatenate(
-        [np.stack([px, py, vx, vy, rc, rs], -1).astype(np.float32), size.astype(np.float32), onehot,
-         valid[..., None].astype(np.float32)], -1)
-    return np.where(valid[..., None], feats, np.float32(0.0))
+    out = np.zeros(valid.shape + (STATE_DIM,), np.float32)
+    dx, dy = xy[..., 0] - x0, xy[..., 1] - y0
+    out[..., 0], out[..., 1] = _rotate(dx, dy, c0, -s0)
+    out[..., 2], out[..., 3] = _rotate(vel[..., 0], vel[..., 1], c0, -s0)
+    out[..., 4] = cos_h * c0 + sin_h * s0  # cos/sin of heading - heading0
+    out[..., 5] = sin_h * c0 - cos_h * s0
+    out[..., 6:8] = size
+    lead = np.nonzero(valid)
+    out[lead + (8 + np.broadcast_to(otype[..., None], valid.shape)[lead],)] = 1.0
+    out[..., STATE_DIM - 1] = valid
+    out[~valid] = 0.0
+    return out
 
 
 def _diff_features(states: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -240,6 +401,62 @@ def _segment_distance2(px: np.ndarray, py: np.ndarray, seg: RoadSegments) -> tup
     return dx * dx + dy * dy, t
 
 
+def _candidate_distance2(pos: np.ndarray, table: np.ndarray, cand: np.ndarray) -> np.ndarray:
+    """Squared distance [n, C] from points pos [n, 2] to candidate segments cand [n, C] (-1: none, inf) of the
+    [9, S] segment table: the same float32 arithmetic, element for element, as `_segment_distance2`."""
+    ax, ay, abx, aby, inv = table[_DISTANCE_ROWS][:, np.maximum(cand, 0)] if table.shape[0] == 9 else \
+        table[:, np.maximum(cand, 0)]
+    dx, dy = pos[:, :1] - ax, pos[:, 1:] - ay
+    t = (dx * abx + dy * aby) * inv
+    np.clip(t, 0.0, 1.0, out=t)
+    dx -= t * abx
+    dy -= t * aby
+    d2 = dx * dx + dy * dy
+    d2[cand < 0] = np.inf
+    return d2
+
+
+def _closest(dist2: np.ndarray, index: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k smallest of each row of dist2 [n, C] (float32 >= 0, k <= C) as (segment indices, distances),
+    nearest first, ties to the lower segment index; `index` [n, C] or [C] maps columns to segment indices
+    (-1: none). Each entry becomes one uint64 key (distance bits, then index): non-negative float32 bits order
+    like the floats, so one partition and one sort of unique keys give exactly that order, ties included."""
+    bits = np.ascontiguousarray(dist2, np.float32).view(np.uint32).astype(np.uint64) << np.uint64(32)
+    keys = bits | np.broadcast_to(index, dist2.shape).astype(np.uint64) & np.uint64(0xFFFFFFFF)
+    if k < keys.shape[1]:
+        keys = np.partition(keys, k - 1, axis=1)[:, :k]
+    keys = np.sort(keys, axis=1)
+    seg = (keys & np.uint64(0xFFFFFFFF)).astype(np.int64)
+    seg[seg == 0xFFFFFFFF] = -1
+    return seg, (keys >> np.uint64(32)).astype(np.uint32).view(np.float32)
+
+
+def _batch_closest(pos: np.ndarray, scene: np.ndarray, batch: BatchRoad, p_count: int, radius: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Global indices [n, P] (-1 past a scene's segment count) and squared distances (inf there) of the P
+    closest segments of each point's scene, nearest first. Candidates come from the grids; rows whose P-th
+    candidate is not provably the P-th overall (and could lie within `radius`, past which segments are
+    masked anyway) are redone against all of their scene's segments."""
+    n = pos.shape[0]
+    cand, margin = batch.candidates(pos, scene)
+    if cand.shape[1] < p_count:
+        cand = np.concatenate([cand, np.full((n, p_count - cand.shape[1]), -1, np.int64)], 1)
+    pick, dist = _closest(_candidate_distance2(pos, batch.distance_table, cand), cand, p_count)
+    margin2 = np.square(margin) * (1 - 1e-4)  # slack for float32 rounding of the computed distances
+    ok = (dist[:, -1] < margin2) | (radius**2 < margin2)
+    for i in np.unique(scene[~ok]):  # rare: sparse maps, agents off the map, scenes with fewer than P segments
+        rows = np.flatnonzero(~ok & (scene == i))
+        seg = batch.segments[i]
+        pick[rows], dist[rows] = -1, np.inf
+        if seg.num_segments == 0:
+            continue
+        k = min(p_count, seg.num_segments)
+        d2, _ = _segment_distance2(pos[rows, :1], pos[rows, 1:], seg)
+        sub, dsub = _closest(d2, np.arange(seg.num_segments) + batch.seg_offset[i], k)
+        pick[rows, :k], dist[rows, :k] = sub, dsub
+    return pick, dist
+
+
 def _road_features(
     scenarios: Sequence[Scenario], agent_arrs: list[np.ndarray], steps: np.ndarray, poses: np.ndarray,
     cfg: FeatureConfig, cache: RoadCache,
@@ -248,74 +465,48 @@ def _road_features(
     p_count = cfg.num_road_segments
     total = sum(a.size for a in agent_arrs)
     feats = np.zeros((total, p_count, ROAD_DIM), np.float32)
-    mask = np.zeros((total, p_count), bool)
-    rows = np.zeros(total, bool)
-    pick_all = np.zeros((total, p_count), np.int64)
-    offset, types, signal, starts = 0, [], [], []
-    row = 0
-    # Per scene (segment counts differ): the P closest segments of each agent, then one batched feature pass.
-    for sc, ag, st in zip(scenarios, agent_arrs, steps):
-        n = ag.size
-        seg = cache.get(sc)
-        if n == 0 or seg.num_segments == 0:
-            row += n
-            continue
-        pos = poses[row:row + n, :2].astype(np.float32)
-        dist2, _ = _segment_distance2(pos[:, :1], pos[:, 1:], seg)
-        k = min(p_count, seg.num_segments)
-        if k < seg.num_segments:
-            pick = np.sort(np.argpartition(dist2, k - 1, axis=1)[:, :k], axis=1)
-        else:
-            pick = np.broadcast_to(np.arange(k), (n, k))
-        # Ties (segments sharing the closest vertex) go to the lower segment index.
-        pick = np.take_along_axis(pick, np.take_along_axis(dist2, pick, 1).argsort(1, kind="stable"), 1)
-        mask[row:row + n, :k] = np.take_along_axis(dist2, pick, 1) <= cfg.road_radius**2
-        pick_all[row:row + n, :k] = pick + offset
-        rows[row:row + n] = True
-        col = seg.signal_column[pick]
-        if sc.signal_state.shape[1] > 0:
-            c = np.maximum(col, 0)
-            state = np.where((col >= 0) & sc.signal_valid[st][c], sc.signal_state[st][c], SignalState.UNKNOWN)
-        else:
-            state = np.zeros_like(col)
-        signal.append((row, n, k, state))
-        starts.append(seg)
-        offset += seg.num_segments
-        row += n
-    if not starts:
-        return feats, mask
-    cat = np.concatenate
-    a, b, tangent = cat([s.a for s in starts]), cat([s.b for s in starts]), cat([s.tangent for s in starts])
-    ab_all, inv_all = cat([s.ab for s in starts]), cat([s.inv_len2 for s in starts])
-    types = cat([s.type for s in starts])
-    sel = np.flatnonzero(rows)
-    pick = pick_all[sel]  # [R, P] global segment indices (padding rows point at segment 0, masked below)
-    pos = poses[sel, None, :2].astype(np.float32)
-    pa, pb, pt, ab = a[pick], b[pick], tangent[pick], ab_all[pick]
-    t = np.clip(((pos - pa) * ab).sum(-1) * inv_all[pick], 0.0, 1.0)
-    closest = np.where(t[..., None] >= 1.0, pb, pa + t[..., None] * ab)  # endpoints exactly
-    r = closest - pos
-    c0 = np.cos(poses[sel, 2]).astype(np.float32)[:, None]
-    s0 = np.sin(poses[sel, 2]).astype(np.float32)[:, None]
-    rx, ry = _rotate(r[..., 0], r[..., 1], c0, -s0)
-    abx, aby = _rotate(ab[..., 0], ab[..., 1], c0, -s0)
-    tx, ty = _rotate(pt[..., 0], pt[..., 1], c0, -s0)
+    batch = cache.batch(scenarios)
+    if total == 0 or batch.type.size == 0:
+        return feats, np.zeros((total, p_count), bool)
+    scene = np.repeat(np.arange(len(scenarios)), [a.size for a in agent_arrs])
+    pos = poses[:, :2].astype(np.float32)
+    pick, dist = _batch_closest(pos, scene, batch, p_count, cfg.road_radius)
+    mask = dist <= cfg.road_radius**2  # inf (no segment) is never within
+    g = batch.table[:, np.maximum(pick, 0)]  # [9, B, P]
+    pax, pay, pbx, pby, ptx, pty, abx, aby, inv = g
+    px, py = pos[:, :1], pos[:, 1:]
+    t = np.clip(((px - pax) * abx + (py - pay) * aby) * inv, 0.0, 1.0)
+    end = t >= 1.0
+    cx, cy = np.where(end, pbx, pax + t * abx), np.where(end, pby, pay + t * aby)  # endpoints exactly
+    c0 = np.cos(poses[:, 2]).astype(np.float32)[:, None]
+    s0 = np.sin(poses[:, 2]).astype(np.float32)[:, None]
+    rx, ry = _rotate(cx - px, cy - py, c0, -s0)
+    abx, aby = _rotate(abx, aby, c0, -s0)
+    tx, ty = _rotate(ptx, pty, c0, -s0)
     r_norm = np.hypot(rx, ry)
     ab_norm = np.hypot(abx, aby)
-    br_norm = np.hypot(pb[..., 0] - closest[..., 0], pb[..., 1] - closest[..., 1])
+    br_norm = np.hypot(pbx - cx, pby - cy)
     safe_r, safe_ab = np.maximum(r_norm, _EPS), np.maximum(ab_norm, _EPS)
     # Zero-length pieces: unit vectors fall back to the tangent (segment) or zero (agent on the segment).
     ux, uy = np.where(ab_norm > _EPS, abx / safe_ab, tx), np.where(ab_norm > _EPS, aby / safe_ab, ty)
     dx, dy = np.where(r_norm > _EPS, rx / safe_r, 0.0), np.where(r_norm > _EPS, ry / safe_r, 0.0)
-    block = np.zeros((sel.size, p_count, ROAD_DIM), np.float32)
-    block[..., :9] = np.stack([r_norm, dx, dy, ux, uy, ab_norm, br_norm, tx, ty], -1)
-    block[..., 9:9 + NUM_POLYLINE_TYPES] = np.eye(NUM_POLYLINE_TYPES, dtype=np.float32)[types[pick]]
-    sig = np.zeros((total, p_count), np.int64)
-    for r0, n, k, state in signal:
-        sig[r0:r0 + n, :k] = state
-    block[..., 9 + NUM_POLYLINE_TYPES:] = np.eye(NUM_SIGNAL_STATES, dtype=np.float32)[sig[sel]]
-    feats[sel] = block
+    for j, v in enumerate((r_norm, dx, dy, ux, uy, ab_norm, br_norm, tx, ty)):
+        feats[..., j] = v
+    # Type and signal one-hots: one write per used slot (not a [B, P, types] gather).
+    safe_pick = np.maximum(pick, 0)
+    signal = np.full(pick.shape, int(SignalState.UNKNOWN), np.int64)
+    for i, (sc, st) in enumerate(zip(scenarios, steps)):
+        if sc.signal_state.shape[1] == 0:
+            continue
+        rows = scene == i
+        col = batch.signal_column[safe_pick[rows]]
+        c = np.maximum(col, 0)
+        signal[rows] = np.where((col >= 0) & sc.signal_valid[st][c], sc.signal_state[st][c], SignalState.UNKNOWN)
     feats[~mask] = 0.0
+    b_idx, p_idx = np.nonzero(mask)
+    used = safe_pick[b_idx, p_idx]
+    feats[b_idx, p_idx, 9 + batch.type[used]] = 1.0
+    feats[b_idx, p_idx, 9 + NUM_POLYLINE_TYPES + signal[b_idx, p_idx]] = 1.0
     return feats, mask
 
 
@@ -361,13 +552,12 @@ def build_features(
         return tuple(v.reshape(shape) for v in (x0, y0, c0, s0))
 
     def gather(scene_idx: np.ndarray, track_idx: np.ndarray) -> tuple[np.ndarray, ...]:
-        return (tracks["xy"][scene_idx, track_idx], tracks["vel"][scene_idx, track_idx],
-                tracks["heading"][scene_idx, track_idx], tracks["size"][scene_idx, track_idx],
-                tracks["valid"][scene_idx, track_idx], tracks["type"][scene_idx, track_idx])
+        """(xy, vel, cos, sin, size, valid, type) of the given tracks over the window."""
+        return tuple(tracks[k][scene_idx, track_idx] for k in ("xy", "vel", "cos", "sin", "size", "valid", "type"))
 
     own = gather(scene_index, agent_index)
     history = _state_features(*own, frame(1))
-    history_valid = own[4]
+    history_valid = own[5]
 
     # K nearest neighbours valid at the step, within the radius, excluding the agent itself.
     n_max = tracks["xy"].shape[1]
@@ -385,17 +575,17 @@ def build_features(
     neighbor_mask = np.zeros((b_count, k_count), bool)
     neighbor_mask[:, :k] = np.isfinite(np.take_along_axis(dist2, pick, 1))
     nb = gather(scene_index[:, None], pick)
-    nb_valid = nb[4] & neighbor_mask[:, :k, None]
+    nb_valid = nb[5] & neighbor_mask[:, :k, None]
     neighbors = np.zeros((b_count, k_count, h + 1, STATE_DIM), np.float32)
-    neighbors[:, :k] = _state_features(*nb[:4], nb_valid, nb[5], frame(2))
+    neighbors[:, :k] = _state_features(*nb[:5], nb_valid, nb[6], frame(2))
     neighbors_valid = np.zeros((b_count, k_count, h + 1), bool)
     neighbors_valid[:, :k] = nb_valid
 
     # The AV's (sdc's) history in the agent frame; all-invalid when the scene has no sdc.
     sdc = np.array([sc.sdc_index for sc in scenarios], np.int64)[scene_index]
     av_raw = gather(scene_index, np.maximum(sdc, 0))
-    av_valid = av_raw[4] & (sdc >= 0)[:, None] & cfg.include_av
-    av = _state_features(*av_raw[:4], av_valid, av_raw[5], frame(1))
+    av_valid = av_raw[5] & (sdc >= 0)[:, None] & cfg.include_av
+    av = _state_features(*av_raw[:5], av_valid, av_raw[6], frame(1))
 
     # Global poses: origin + R(frame_heading) @ local, heading + frame_heading.
     origin = np.stack([sc.origin for sc in scenarios])[scene_index]
@@ -422,8 +612,8 @@ def build_features(
         scene_index=torch.from_numpy(scene_index),
         agent_index=torch.from_numpy(agent_index),
         step=torch.from_numpy(step_arr[scene_index]),
-        agent_type=torch.from_numpy(own[5].astype(np.int64)),
-        agent_size=torch.from_numpy(np.ascontiguousarray(own[3][:, -1])),
+        agent_type=torch.from_numpy(own[6].astype(np.int64)),
+        agent_size=torch.from_numpy(np.ascontiguousarray(own[4][:, -1])),
         current_speed=torch.from_numpy(np.hypot(own[1][:, -1, 0], own[1][:, -1, 1]).astype(np.float32)),
         is_av=torch.from_numpy(agent_index == sdc),
     )

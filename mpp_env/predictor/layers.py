@@ -31,15 +31,29 @@ class MLP(nn.Sequential):
 
 
 def masked_pool(x: torch.Tensor, mask: torch.Tensor | None, mode: str = "max") -> torch.Tensor:
-    """Pool [B, N, D] over N ignoring masked elements; all-masked sets pool to zeros."""
-    if mask is None or bool(mask.all()):
+    """Pool [B, N, D] over N ignoring masked elements; all-masked sets pool to zeros.
+
+    No data-dependent Python branches (torch.func.vmap traces it): a mask is always applied when given.
+    """
+    if mask is None:
         return x.amax(1) if mode == "max" else x.mean(1)
-    m = mask.unsqueeze(-1)
     if mode == "max":
-        pooled = x.masked_fill(~m, torch.finfo(x.dtype).min).amax(1)
-        return torch.where(mask.any(1, keepdim=True), pooled, torch.zeros_like(pooled))
+        return _masked_max(x, mask, _mask_bias(mask, x.dtype))
+    m = mask.unsqueeze(-1)
     total = (x * m).sum(1)
     return total / m.sum(1).clamp(min=1)
+
+
+def _mask_bias(mask: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """[B, N, 1]: 0 for kept elements, the dtype's lowest value for masked ones (added before a max: one fast
+    elementwise add, where `where`/`masked_fill` with a broadcast mask are ~6x slower on CPU)."""
+    return (~mask).unsqueeze(-1).to(dtype) * torch.finfo(dtype).min
+
+
+def _masked_max(x: torch.Tensor, mask: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """Max over N of [B, N, D] skipping masked elements (bias from `_mask_bias`); all-masked rows give zeros."""
+    pooled = (x + bias).amax(1)
+    return pooled * mask.any(1, keepdim=True).to(x.dtype)
 
 
 class CGBlock(nn.Module):
@@ -58,10 +72,8 @@ class CGBlock(nn.Module):
         if c is None:  # no context: the paper's all-ones context
             c = s.new_ones(s.shape[0], self.context_mlp[0].in_features)
         gated = self.element_mlp(s) * self.context_mlp(c).unsqueeze(1)
-        if mask is not None and not bool(mask.all()):
+        if mask is not None:  # masked elements output zeros and never reach the pooled output
             gated = gated * mask.unsqueeze(-1)
-        else:
-            mask = None
         return gated, masked_pool(gated, mask, self.pool)
 
 
@@ -69,6 +81,8 @@ class MCG(nn.Module):
     """MCG_N: N CG blocks, each fed the running average of all previous outputs (the paper's skips).
 
     With `pooled_only` set, forward returns (None, pooled) and skips the last elements' average.
+    Elements `s` may be [N, D], shared by every row of the context (the decoder's anchors): the first
+    block's element MLP then runs once instead of once per row (same values, broadcast).
     """
 
     def __init__(self, dim: int, context_dim: int | None = None, num_blocks: int = 3, hidden: int = 1,
@@ -88,14 +102,20 @@ class MCG(nn.Module):
         self, s: torch.Tensor, mask: torch.Tensor | None, c: torch.Tensor | None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         if c is None:
+            if s.dim() == 2:
+                raise ValueError("MCG: shared elements [N, D] need a context [B, C]")
             c = s.new_ones(s.shape[0], self.blocks[0].context_mlp[0].in_features)
-        if mask is not None and bool(mask.all()):
-            mask = None  # nothing to mask: skip the masking work in every block
         s_sum, c_sum = s, self.context_proj(c)
         s_avg, c_avg, c_in = s, c_sum, c
         last = len(self.blocks) - 1
+        m = bias = None
+        if mask is not None:
+            m, bias = mask.unsqueeze(-1).to(s.dtype), _mask_bias(mask, s.dtype)
         for k, block in enumerate(self.blocks):
-            s_new, c_new = block(s_avg, mask, c_in)
+            if m is not None and block.pool == "max":
+                s_new, c_new = self._masked_max_block(block, s_avg, mask, m, bias, c_in)
+            else:
+                s_new, c_new = block(s_avg, mask, c_in)
             c_sum = c_sum + c_new
             c_avg = c_sum * (1.0 / (k + 2))
             c_in = c_avg
@@ -105,6 +125,15 @@ class MCG(nn.Module):
             else:
                 s_avg = None
         return s_avg, c_avg
+
+    def _masked_max_block(self, block: CGBlock, s: torch.Tensor, mask: torch.Tensor, m: torch.Tensor,
+                          bias: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`block(s, mask, c)` with max pooling, minus work the MCG does not need: with `pooled_only` the
+        masked elements are never zeroed (elements interact only through the pooling, which skips them, so
+        the pooled outputs are identical), and the mask is applied as a precomputed additive bias."""
+        gated = block.element_mlp(s) * block.context_mlp(c).unsqueeze(1)
+        pooled = _masked_max(gated, mask, bias)
+        return (gated if self.pooled_only else gated * m), pooled
 
 
 class MaxPoolSet(nn.Module):

@@ -21,6 +21,11 @@ ACCEL_SCALE = 4.0  # m/s^2 per unit of network output
 YAW_RATE_SCALE = 0.5  # rad/s per unit of network output
 
 
+def _elu_plus_one(x: torch.Tensor) -> torch.Tensor:
+    """elu(x) + 1 as relu(x) + exp(min(x, 0)): the same values, ~2.5x faster on CPU than F.elu (expm1)."""
+    return F.relu(x) + torch.exp(x.clamp(max=0))
+
+
 def wheelbase_from_length(length: torch.Tensor) -> torch.Tensor:
     """Wheelbase assumed from the vehicle length (60 %, at least 0.5 m), centred on the box."""
     return (0.6 * length).clamp(min=0.5)
@@ -104,10 +109,10 @@ class TrajectoryDecoder(nn.Module):
             x, y, headings = integrate_controls(ctrl[..., 0] * ACCEL_SCALE, ctrl[..., 1] * YAW_RATE_SCALE, s0, ln,
                                                 self.dt)
             means = torch.stack([x, y], -1)
-        cov = cov.reshape(*lead, h, 3)
+        # One copy to [3, ..., H] makes every per-entry op below contiguous (strided ones are ~3x slower on CPU).
+        cx, cy, r = cov.reshape(*lead, h, 3).movedim(-1, 0).contiguous()
         # elu + 1 > 0 and x / sqrt(1 + x^2) in (-1, 1): smooth, cheap on CPU, always a valid covariance
-        sigma_x = (self.min_sigma + 1) + F.elu(cov[..., 0])
-        sigma_y = (self.min_sigma + 1) + F.elu(cov[..., 1])
-        r = cov[..., 2]
+        sigma_x = self.min_sigma + _elu_plus_one(cx)
+        sigma_y = self.min_sigma + _elu_plus_one(cy)
         rho = self.max_rho * r * torch.rsqrt(1 + r * r)
         return {"means": means, "sigma_x": sigma_x, "sigma_y": sigma_y, "rho": rho, "headings": headings}
