@@ -121,8 +121,6 @@ def test_cached_first_observations_and_forecasts_equal_built_ones(scenes):
             for _ in range(2)]
     envs[1].reset_obs_size = 0
     envs[1].forecaster.reset_cache_size = 0
-    for env in envs:  # road encodings reused across steps are an approximation: recompute them every refresh
-        env.forecaster.road_refresh = 1
     outs = [env.reset(seed=3) for env in envs]
     rng = np.random.default_rng(0)
     resets = 0
@@ -140,6 +138,29 @@ def test_cached_first_observations_and_forecasts_equal_built_ones(scenes):
         assert (info_a["metric_steps"] == info_b["metric_steps"]).all()
     assert resets > 5 and envs[0].reset_obs_hits > 0 and envs[0].forecaster.reset_hits > 0
     assert envs[1].reset_obs_hits == 0 and envs[1].forecaster.reset_hits == 0
+
+
+def test_an_episode_driven_twice_on_one_env_repeats_exactly(scenes):
+    """The second drive serves its first forecast from the reset cache; road encodings reused between refreshes
+    must then be the same ones as in the first drive, or the forecasts (and a policy's actions) drift."""
+    from mpp_env.predictor import MultiPathPP, PredictorConfig
+
+    cfg = dataclasses.replace(PredictorConfig.preset("small"), num_heads=1, num_anchors=6, aggregation="topk",
+                              horizon=10)
+    vec = mpp_env.make_vec(2, data=scenes, predictor=MultiPathPP(cfg).eval(), forecast_horizon=10, max_agents=4,
+                           terminate_on=(), autoreset_mode="Disabled")
+    ids = [scenes[0].scenario_id, scenes[1].scenario_id]
+
+    def drive() -> list[np.ndarray]:
+        vec.reset(options={"scenarios": ids})
+        steps = vec.forecaster.road_refresh + 5
+        return [vec.step(np.full((2, 2), 0.3))[0]["prediction"]["means"] for _ in range(steps)]
+
+    first, hits = drive(), vec.forecaster.reset_hits
+    second = drive()
+    assert vec.forecaster.reset_hits > hits
+    for a, b in zip(first, second):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_first_step_forecast_cache_follows_the_weights(scenes):

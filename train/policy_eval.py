@@ -87,22 +87,30 @@ def evaluate(env: MPPVectorEnv, controller: Controller, scenario_ids: Sequence[s
         chunk = ids[start : start + n]
         padded = chunk + [chunk[-1]] * (n - len(chunk))  # fill idle slots; their results are dropped
         obs, info = reset_to(env, padded)
-        ended = np.zeros(n, bool)
-        returns = np.zeros(n)
-        final: list[dict[str, float] | None] = [None] * n
-        while not ended[: len(chunk)].all():
-            obs, reward, terminated, truncated, info = env.step(controller(obs, info))
-            returns += np.where(ended, 0.0, reward)
-            now = (terminated | truncated) & ~ended
-            for b in np.nonzero(now)[0]:
-                final[b] = {k: float(np.asarray(info[f"metric_{k}"])[b]) for k in SUMMARY if f"metric_{k}" in info}
-                final[b]["return"] = float(returns[b])
-            ended |= now
-        rows += [r for r in final[: len(chunk)] if r is not None]
+        rows += drive_until_done(env, controller, obs, info, len(chunk))
     keys = rows[0].keys() if rows else ()
     out = {k: float(np.mean([r[k] for r in rows])) for k in keys}
     out["episodes"] = float(len(rows))
     return out
+
+
+def drive_until_done(env: MPPVectorEnv, controller: Controller, obs: dict[str, Any], info: dict[str, Any],
+                     live: int) -> list[dict[str, float]]:
+    """Step every scene with `controller` until the first `live` scenes have ended once: their final metrics
+    and return (scenes beyond `live` are padding, driven but not reported)."""
+    n = env.num_envs
+    ended = np.zeros(n, bool)
+    returns = np.zeros(n)
+    final: list[dict[str, float] | None] = [None] * n
+    while not ended[:live].all():
+        obs, reward, terminated, truncated, info = env.step(controller(obs, info))
+        returns += np.where(ended, 0.0, reward)
+        now = (terminated | truncated) & ~ended
+        for b in np.nonzero(now)[0]:
+            final[b] = {k: float(np.asarray(info[f"metric_{k}"])[b]) for k in SUMMARY if f"metric_{k}" in info}
+            final[b]["return"] = float(returns[b])
+        ended |= now
+    return [r for r in final[:live] if r is not None]
 
 
 Episode = tuple[str, int]  # (scenario id, index of the controlled track)
@@ -138,12 +146,6 @@ def episode_rows(env: MPPVectorEnv, controller: Controller, episodes: Sequence[E
     """
     from mpp_env.envs.observation import build_observation
 
-    if env.forecaster is not None:
-        # A first-step forecast served from the forecaster's reset cache skips that step's road encoding, which
-        # shifts when the (approximate, refreshed every few steps) road encodings are recomputed: the same
-        # episode then drives differently the second time. Without the cache, an evaluation repeats exactly.
-        env.forecaster.reset_cache_size = 0
-        env.forecaster._reset_cache.clear()
     n = env.num_envs
     rows: list[dict[str, float]] = []
     for start in range(0, len(episodes), n):
@@ -156,18 +158,7 @@ def episode_rows(env: MPPVectorEnv, controller: Controller, episodes: Sequence[E
         env.engine.load(list(range(n)), scenarios, ctrl)
         obs = _first_agent(build_observation(env.engine, env.with_prediction))
         info: dict[str, Any] = {"expert_action": env.engine.expert_action()[:, 0]}
-        ended = np.zeros(n, bool)
-        returns = np.zeros(n)
-        final: list[dict[str, float] | None] = [None] * n
-        while not ended[: len(chunk)].all():
-            obs, reward, terminated, truncated, info = env.step(controller(obs, info))
-            returns += np.where(ended, 0.0, reward)
-            now = (terminated | truncated) & ~ended
-            for b in np.nonzero(now)[0]:
-                final[b] = {k: float(np.asarray(info[f"metric_{k}"])[b]) for k in SUMMARY if f"metric_{k}" in info}
-                final[b]["return"] = float(returns[b])
-            ended |= now
-        rows += [r for r in final[: len(chunk)] if r is not None]
+        rows += drive_until_done(env, controller, obs, info, len(chunk))
     return rows
 
 

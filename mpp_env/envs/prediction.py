@@ -161,7 +161,9 @@ class Forecaster:
             if hit is None:
                 continue
             self._reset_cache.move_to_end((version, self.reset_keys[b]))
-            agents, means, covs, probs, emb = hit
+            agents, means, covs, probs, emb, roads = hit
+            for a, road in roads:  # the road encodings of that first step: later refreshes stay on the same steps
+                self._road_store[(int(b), int(self.episode[b]), a)] = road
             self.has[b] = False
             self.means[b, agents], self.covs[b, agents], self.probs[b, agents] = means, covs, probs
             self.embedding[b, agents] = emb
@@ -189,9 +191,12 @@ class Forecaster:
             self.fresh[b] = False
             version = version or self._model_version(engine)
             agents = np.unique(agents)
+            episode = int(self.episode[b])
+            roads = [(int(a), self._road_store[(b, episode, int(a))]) for a in agents
+                     if (b, episode, int(a)) in self._road_store]
             self._reset_cache[(version, self.reset_keys[b])] = (
                 agents, self.means[b, agents].copy(), self.covs[b, agents].copy(), self.probs[b, agents].copy(),
-                self.embedding[b, agents].copy())
+                self.embedding[b, agents].copy(), roads)
             if len(self._reset_cache) > self.reset_cache_size:
                 self._reset_cache.popitem(last=False)
 
