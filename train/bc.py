@@ -128,9 +128,8 @@ def run(cfg: Config) -> dict[str, Any]:
     """Collect, train for `cfg.minutes`, evaluate; returns the final metrics (also in out/metrics.json)."""
     import json
 
-    from mpp_env.data.store import ScenarioStore
     from policies import make_actor_critic, save_policy
-    from train.common import RunLogger, seed_everything, split_store
+    from train.common import open_run
     from train.policy_eval import (
         constant_velocity_controller,
         evaluate,
@@ -139,15 +138,7 @@ def run(cfg: Config) -> dict[str, Any]:
         policy_controller,
     )
 
-    seed_everything(cfg.seed)
-    torch.set_num_threads(cfg.threads)
-    out = Path(cfg.out)
-    logger = RunLogger(out, cfg)
-    store = ScenarioStore(cfg.data)
-    train_ids, heldout_ids = split_store(store, cfg.holdout_fraction, cfg.holdout_seeds_from)
-    if cfg.max_train_scenarios:
-        train_ids = train_ids[: cfg.max_train_scenarios]
-    eval_ids = heldout_ids[: cfg.max_eval_scenarios] if cfg.max_eval_scenarios else heldout_ids
+    out, logger, store, train_ids, eval_ids = open_run(cfg)
     kwargs = env_kwargs(cfg)
     rng = np.random.default_rng(cfg.seed)
 

@@ -10,7 +10,7 @@ import random
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
 import torch
@@ -70,6 +70,34 @@ def split_store(store: Any, holdout_fraction: float, holdout_seeds_from: int = -
     train = [sid for sid, s in zip(store.ids, seeds) if s < holdout_seeds_from]
     held = [sid for sid, s in zip(store.ids, seeds) if s >= holdout_seeds_from]
     return train, held
+
+
+class RunStart(NamedTuple):
+    """What every trainer opens first: its output folder and logger, the store, and the train/held-out ids."""
+
+    out: Path
+    logger: RunLogger
+    store: Any
+    train_ids: list[str]
+    eval_ids: list[str]
+
+
+def open_run(cfg: Any) -> RunStart:
+    """Seed, set torch's threads, open the logger and the store of `cfg`, and split it (cfg's fields `seed`,
+    `threads`, `out`, `data`, `holdout_fraction`, `holdout_seeds_from`, `max_train_scenarios`,
+    `max_eval_scenarios`)."""
+    from mpp_env.data.store import ScenarioStore
+
+    seed_everything(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    logger = RunLogger(out, cfg)
+    store = ScenarioStore(cfg.data)
+    train_ids, heldout_ids = split_store(store, cfg.holdout_fraction, cfg.holdout_seeds_from)
+    if cfg.max_train_scenarios:
+        train_ids = train_ids[: cfg.max_train_scenarios]
+    eval_ids = heldout_ids[: cfg.max_eval_scenarios] if cfg.max_eval_scenarios else heldout_ids
+    return RunStart(out, logger, store, train_ids, eval_ids)
 
 
 class RunLogger:

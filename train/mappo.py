@@ -26,7 +26,6 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -266,19 +265,10 @@ def run(cfg: Config) -> dict[str, Any]:
     from torchrl.objectives import ClipPPOLoss
 
     import mpp_env
-    from mpp_env.data.store import ScenarioStore
     from policies import load_policy, make_actor_critic, save_policy
-    from train.common import RunLogger, seed_everything, split_store
+    from train.common import open_run
 
-    seed_everything(cfg.seed)
-    torch.set_num_threads(cfg.threads)
-    out = Path(cfg.out)
-    logger = RunLogger(out, cfg)
-    store = ScenarioStore(cfg.data)
-    train_ids, heldout_ids = split_store(store, cfg.holdout_fraction, cfg.holdout_seeds_from)
-    if cfg.max_train_scenarios:
-        train_ids = train_ids[: cfg.max_train_scenarios]
-    eval_ids = heldout_ids[: cfg.max_eval_scenarios] if cfg.max_eval_scenarios else heldout_ids
+    out, logger, store, train_ids, eval_ids = open_run(cfg)
 
     if cfg.init:
         actor, critic, _ = load_policy(cfg.init)

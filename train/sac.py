@@ -81,23 +81,14 @@ def run(cfg: Config) -> dict[str, Any]:
     from torchrl.data import LazyTensorStorage, ReplayBuffer
     from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
 
-    from mpp_env.data.store import ScenarioStore
     from policies import load_policy, make_actor_critic
     from policies.qvalue import copy_actor_encoder, qvalue_network
-    from train.common import RunLogger, seed_everything, split_store
+    from train.common import open_run
     from train.policy_eval import constant_velocity_controller, evaluate, evaluation_env, policy_controller
     from train.ppo import env_kwargs, plot_curves
     from train.torchrl_env import MPPTorchEnv
 
-    seed_everything(cfg.seed)
-    torch.set_num_threads(cfg.threads)
-    out = Path(cfg.out)
-    logger = RunLogger(out, cfg)
-    store = ScenarioStore(cfg.data)
-    train_ids, heldout_ids = split_store(store, cfg.holdout_fraction, cfg.holdout_seeds_from)
-    if cfg.max_train_scenarios:
-        train_ids = train_ids[: cfg.max_train_scenarios]
-    eval_ids = heldout_ids[: cfg.max_eval_scenarios] if cfg.max_eval_scenarios else heldout_ids
+    out, logger, store, train_ids, eval_ids = open_run(cfg)
 
     if cfg.init:
         actor, _, _ = load_policy(cfg.init)
