@@ -35,6 +35,17 @@ def rotate_covariance(vxx: np.ndarray, vxy: np.ndarray, vyy: np.ndarray, c: np.n
     return np.stack([out_xx, out_xy, out_yy], -1)
 
 
+def simulated_scenario(engine: SceneBatch, b: int) -> Any:
+    """Scene slot b's scenario with the SIMULATED tracks in place of the logged ones: what the predictor is fed
+    (velocity from the simulated speed and heading)."""
+    st, sc = engine.state, engine.scenarios[b]
+    n, t = sc.num_tracks, sc.num_steps
+    hd = st.heading[b, :n, :t]
+    vel = np.stack([np.cos(hd), np.sin(hd)], -1) * st.speed[b, :n, :t, None]
+    return sc.replace(xy=st.xy[b, :n, :t].astype(np.float32), heading=hd.astype(np.float32),
+                      velocity=vel.astype(np.float32), valid=st.valid[b, :n, :t].copy())
+
+
 RESET_CACHE_SIZE = 512  # first-step forecasts kept (about 0.1 MB each)
 
 
@@ -212,14 +223,8 @@ class Forecaster:
             return
         views, agents, steps, keys = [], [], [], []
         for b, ags in rows:
-            sc = engine.scenarios[b]
-            n, t = sc.num_tracks, sc.num_steps
-            ags = ags[ags < n]
-            hd = st.heading[b, :n, :t]
-            vel = np.stack([np.cos(hd), np.sin(hd)], -1) * st.speed[b, :n, :t, None]
-            views.append(sc.replace(xy=st.xy[b, :n, :t].astype(np.float32),
-                                    heading=st.heading[b, :n, :t].astype(np.float32),
-                                    velocity=vel.astype(np.float32), valid=st.valid[b, :n, :t].copy()))
+            ags = ags[ags < engine.scenarios[b].num_tracks]
+            views.append(simulated_scenario(engine, b))
             agents.append(ags)
             steps.append(int(st.step[b]))
             keys += [(b, int(self.episode[b]), int(a)) for a in ags]
