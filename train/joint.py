@@ -213,8 +213,7 @@ def run(cfg: Config) -> dict[str, Any]:
     before = run_eval(0)
     collector = Collector(env, actor, frames_per_batch=base.num_envs * cfg.rollout_steps, total_frames=-1,
                           device=cfg.device, auto_register_policy_transforms=False)
-    advantage = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False,
-                    deactivate_vmap=True)
+    advantage = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
     loss_module = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_bonus=cfg.entropy_coeff > 0,
                               entropy_coeff=cfg.entropy_coeff, critic_coeff=cfg.critic_coeff,
                               loss_critic_type="l2", normalize_advantage=True)

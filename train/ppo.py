@@ -246,9 +246,7 @@ def run(cfg: Config) -> dict[str, Any]:
 
     frames_per_batch = workers * min(cfg.num_envs, len(train_ids)) * cfg.rollout_steps
     collector = make_collector(cfg, env_fn, actor, frames_per_batch)
-    # No vmap over the critic: the MCG layers branch on their masks, which vmap cannot trace.
-    advantage = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False,
-                    deactivate_vmap=True)
+    advantage = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
     loss_module = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_bonus=cfg.entropy_coeff > 0,
                               entropy_coeff=cfg.entropy_coeff, critic_coeff=cfg.critic_coeff,
                               loss_critic_type="l2", normalize_advantage=True)

@@ -133,8 +133,7 @@ def run(cfg: Config) -> dict[str, Any]:
     logger.log(0, {f"baseline_constant_velocity/{k}": v for k, v in baseline.items()})
     before = run_eval(0)
 
-    # SACLoss vmaps over the stacked Q parameters only (in_dims (None, 0)): the batch is not vmapped, so the
-    # MCG layers' data-dependent branches on their masks trace fine; `vmap_q false` is the plain loop.
+    # SACLoss vmaps over the stacked Q parameters (the MCG layers are vmap-safe); `vmap_q false` is the plain loop.
     loss_module = SACLoss(actor, qnets, num_qvalue_nets=2, loss_function="l2", alpha_init=cfg.alpha_init,
                           target_entropy=-float(config.action["dim"]), deactivate_vmap=not cfg.vmap_q)
     loss_module.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
