@@ -22,7 +22,10 @@ When it helps (default store, set_aware init, seed 0, 1 thread on a CPU shared b
 48 held-out scenes in closed loop, 400 held-out predictor windows; one seed, so policy figures are noisy):
 - lambda 0 (the policy loss alone trains the predictor) degrades it: minFDE6 0.957 -> 1.112 (ego, 30 iterations),
   held-out NLL -52.8 -> -40.2; with `all` rows, NLL -52.8 -> +1825 after two critic-only iterations.
-- lambda 1 keeps it close but not better: minFDE6 0.957 -> 0.978 (ego, 30 iterations), 0.988 (all, 2).
+- lambda 1 with --predictor-lr 1e-4 keeps it close but not better: minFDE6 0.957 -> 0.978 (ego, 30 iterations),
+  0.988 (all, 2). With --predictor-lr 2e-5 (the default now) and --lr 3e-5, 83 iterations / 42,496 frames on a
+  quieter machine: minFDE6 0.959 -> 0.946, minADE6 0.381 -> 0.383: the forecasts do not get worse while the
+  policy trains (closed loop return 5.68 -> 5.89, collision 0.083 -> 0.104 on 48 episodes: within noise).
 - a frozen predictor is exact by construction and the cheapest. On this synthetic data, with a predictor pretrained
   on the same distribution, joint training does not improve the forecasts within minutes, and no policy gain
   could be told apart from PPO's run-to-run noise. Use it when the predictor was pretrained on other data than
@@ -64,7 +67,7 @@ class Config:
     lambda_nll: float = 1.0  # weight of the predictor's NLL on replayed log windows
     freeze_predictor: bool = False  # keep the predictor fixed (no gradient, no NLL)
     policy_grad: str = "ego"  # forecasts the policy loss recomputes with gradients: ego (embedding) | all (~9x cost)
-    predictor_lr: float = 1e-4
+    predictor_lr: float = 2e-5  # 1e-4 drifted the forecasts (minFDE6 +2% in 10 minutes); 2e-5 did not
     predictor_batch_size: int = 64  # predictor windows per PPO minibatch
     predictor_grad_clip: float = 5.0
     window_stride: int = 10  # sliding windows over the logs (train/predictor.py)
@@ -80,7 +83,7 @@ class Config:
     rollout_steps: int = 64
     epochs: int = 4
     minibatch_size: int = 256
-    lr: float = 1e-4
+    lr: float = 3e-5  # fine-tuning from a BC policy (as train.ppo's measured runs)
     critic_lr: float = 5e-4
     gamma: float = 0.99
     gae_lambda: float = 0.95
