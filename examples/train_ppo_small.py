@@ -33,11 +33,13 @@ def small_config(init: str, minutes: float, out: str, seed: int, quick: bool) ->
     path = INITS[init]
     cfg = Config(out=out, seed=seed, minutes=minutes, init=str(path) if path else "", kind="set",
                  use_prediction=True, num_envs=8, rollout_steps=64, epochs=4, minibatch_size=256,
-                 max_eval_scenarios=16, eval_every=5)
+                 max_eval_scenarios=16, max_val_scenarios=16, eval_per_scene=2, eval_every=5,
+                 holdout_seeds_from=192, val_seeds_from=168)
     if quick:
         cfg.minutes, cfg.max_iters = 0.5, 1
         cfg.num_envs, cfg.rollout_steps, cfg.epochs, cfg.minibatch_size = 2, 8, 1, 16
         cfg.max_train_scenarios, cfg.max_eval_scenarios, cfg.critic_warmup_iters = 4, 2, 0
+        cfg.max_val_scenarios, cfg.eval_per_scene = 2, 1
         cfg.width, cfg.num_blocks = (cfg.width, cfg.num_blocks) if path else (16, 1)
     return cfg
 

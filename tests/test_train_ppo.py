@@ -175,7 +175,7 @@ def test_summarize_and_paired_difference():
 def test_best_checkpoint_selection_rule():
     initial = {"return": 1.0, "collision": 0.1}
     riskier = {"return": 3.0, "collision": 0.2}
-    assert is_better(riskier, initial, initial, Config())
+    assert is_better(riskier, initial, initial, Config(collision_guard=False))
     assert not is_better(riskier, initial, initial, Config(collision_guard=True))
     assert is_better({"return": 2.0, "collision": 0.1}, initial, initial, Config(collision_guard=True))
     assert not is_better({"return": 0.5, "collision": 0.0}, initial, initial, Config(collision_guard=True))

@@ -57,19 +57,19 @@ class Config:
     max_train_scenarios: int = 0
     max_eval_scenarios: int = 48  # test scenes (0 = all held out)
     max_val_scenarios: int = 24  # (0 = all; never more than max_eval_scenarios)
-    eval_per_scene: int = 6  # episodes per held-out scene: the sdc, then other logged vehicles
+    eval_per_scene: int = 4  # episodes per held-out scene: the sdc, then other logged vehicles
     eval_seed: int = 0  # draws those vehicles (the same episodes before and after)
     eval_envs: int = 16
     test_final: bool = True  # also test the last weights (besides the best validated ones)
     select_on: str = "return"  # validation metric (higher is better) that picks policy_best.pt
-    collision_guard: bool = False  # only checkpoints whose validation collision rate is <= the initial one's
+    collision_guard: bool = True  # only checkpoints whose validation collision rate is <= the initial one's
     collector_kind: str = "auto"  # single | multi | distributed (auto: single for 1 worker, else multi)
     collector_workers: int = 1  # collection processes (multi / distributed), num_envs scenes each
     num_envs: int = 8
     rollout_steps: int = 64  # steps per env per iteration: frames_per_batch = num_envs x rollout_steps
     epochs: int = 4
     minibatch_size: int = 256
-    lr: float = 1e-4
+    lr: float = 3e-5  # fine-tuning a BC policy: 1e-4 traded collisions for speed in the measured runs
     critic_lr: float = 5e-4
     gamma: float = 0.99
     gae_lambda: float = 0.95
@@ -78,8 +78,8 @@ class Config:
     critic_coeff: float = 0.5
     max_grad_norm: float = 0.5
     target_kl: float = 0.02  # stop an iteration's epochs once the mean approximate KL exceeds this (0 = off)
-    critic_warmup_iters: int = 2  # with --init: iterations fitting only the critic
-    eval_every: int = 10  # iterations between closed-loop evaluations
+    critic_warmup_iters: int = 5  # with --init: iterations fitting only the critic
+    eval_every: int = 5  # iterations between closed-loop evaluations
     width: int = 64
     num_blocks: int = 2
 
