@@ -25,7 +25,7 @@ from torchrl.envs import Transform
 
 from mpp_env.envs.batch import SceneBatch, to_frame
 from mpp_env.envs.observation import OBS_LIMIT, nearest_agents
-from mpp_env.envs.prediction import simulated_scenario
+from mpp_env.envs.prediction import rotated_covariance_entries, simulated_scenario
 from mpp_env.predictor.config import FeatureConfig
 from mpp_env.predictor.features import RoadCache, build_features
 from train.torchrl_env import MPPTorchEnv
@@ -104,13 +104,6 @@ def _finite(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return torch.where(keep, x.clamp(-OBS_LIMIT, OBS_LIMIT), torch.zeros((), dtype=x.dtype)).to(torch.float32)
 
 
-def rotate_covariance(vxx: torch.Tensor, vxy: torch.Tensor, vyy: torch.Tensor, c: torch.Tensor, s: torch.Tensor
-                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """R Sigma R^T by unique entries (torch twin of mpp_env.envs.prediction.rotate_covariance, differentiable)."""
-    cc, ss, cs = c * c, s * s, c * s
-    return (cc * vxx - 2 * cs * vxy + ss * vyy, cs * (vxx - vyy) + (cc - ss) * vxy, ss * vxx + 2 * cs * vxy + cc * vyy)
-
-
 class PredictionTransform(Transform):
     """Runs a MultiPathPP on ("predictor_features", ...) and writes ("prediction", ...) as MPPReplay observes it.
 
@@ -167,7 +160,7 @@ class PredictionTransform(Transform):
                              s * mu[..., 0] + c * mu[..., 1] + pose[:, None, None, 1]], -1)
         sx, sy = out.sigma_x[:, :, :h].to(torch.float64), out.sigma_y[:, :, :h].to(torch.float64)
         rho = out.rho[:, :, :h].to(torch.float64)
-        vxx, vxy, vyy = rotate_covariance(sx**2, rho * sx * sy, sy**2, c, s)
+        vxx, vxy, vyy = rotated_covariance_entries(sx**2, rho * sx * sy, sy**2, c, s)
         sx2, sy2 = vxx.clamp(min=1e-12).sqrt(), vyy.clamp(min=1e-12).sqrt()
         cov = torch.stack([sx2, sy2, (vxy / (sx2 * sy2)).clamp(-0.999, 0.999)], -1)
         probs = out.log_probs.to(torch.float64).exp()

@@ -25,14 +25,17 @@ from mpp_env.envs.config import EnvConfig
 from mpp_env.sim.arrays import gather
 
 
+def rotated_covariance_entries(vxx: Any, vxy: Any, vyy: Any, c: Any, s: Any) -> tuple[Any, Any, Any]:
+    """(xx, xy, yy) of R Sigma R^T for 2x2 covariances given by their unique entries, R the rotation (c, s).
+    Plain arithmetic: works on numpy arrays and (differentiably) on torch tensors alike."""
+    cc, ss, cs = c * c, s * s, c * s
+    return (cc * vxx - 2 * cs * vxy + ss * vyy, cs * (vxx - vyy) + (cc - ss) * vxy, ss * vxx + 2 * cs * vxy + cc * vyy)
+
+
 def rotate_covariance(vxx: np.ndarray, vxy: np.ndarray, vyy: np.ndarray, c: np.ndarray, s: np.ndarray
                       ) -> np.ndarray:
     """R Sigma R^T of 2x2 covariances given by their unique entries, R the rotation (c, s) -> [..., 3]."""
-    cc, ss, cs = c * c, s * s, c * s
-    out_xx = cc * vxx - 2 * cs * vxy + ss * vyy
-    out_yy = ss * vxx + 2 * cs * vxy + cc * vyy
-    out_xy = cs * (vxx - vyy) + (cc - ss) * vxy
-    return np.stack([out_xx, out_xy, out_yy], -1)
+    return np.stack(rotated_covariance_entries(vxx, vxy, vyy, c, s), -1)
 
 
 def simulated_scenario(engine: SceneBatch, b: int) -> Any:
