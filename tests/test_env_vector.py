@@ -140,6 +140,29 @@ def test_cached_first_observations_and_forecasts_equal_built_ones(scenes):
     assert envs[1].reset_obs_hits == 0 and envs[1].forecaster.reset_hits == 0
 
 
+def test_reloading_slots_with_other_controlled_agents_equals_a_fresh_load() -> None:
+    """One SceneBatch.load of several slots whose controlled track changed gives the same observation and step as
+    loading them into a new env (the trainers used to load twice to dodge stale cached poses)."""
+    from mpp_env.data.store import ScenarioStore
+    from mpp_env.envs.observation import build_observation
+
+    store = ScenarioStore("default")
+    first, second = [store.get(i) for i in store.ids[:3]], [store.get(i) for i in store.ids[3:6]]
+    ctrl = [np.array([t], np.int64) for t in (0, 1, 2)]
+    used = mpp_env.make_vec(3, data=first + second, predictor=None, autoreset_mode="Disabled")
+    used.engine.load([0, 1, 2], first, [np.array([t], np.int64) for t in (2, 0, 1)])
+    used.engine.step(np.zeros((3, 1, 2)))
+    fresh = mpp_env.make_vec(3, data=first + second, predictor=None, autoreset_mode="Disabled")
+    outs = []
+    for env in (used, fresh):
+        env.engine.load([0, 1, 2], second, ctrl)
+        outs.append((build_observation(env.engine, False), env.engine.step(np.full((3, 1, 2), 0.2))["reward"]))
+    (obs_a, r_a), (obs_b, r_b) = outs
+    for key in ("ego", "agents", "road", "route"):
+        np.testing.assert_array_equal(obs_a[key], obs_b[key], err_msg=key)
+    np.testing.assert_array_equal(r_a, r_b)
+
+
 def test_an_episode_driven_twice_on_one_env_repeats_exactly(scenes):
     """The second drive serves its first forecast from the reset cache; road encodings reused between refreshes
     must then be the same ones as in the first drive, or the forecasts (and a policy's actions) drift."""

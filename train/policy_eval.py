@@ -65,13 +65,7 @@ def evaluation_env(num_envs: int, **env_kwargs: Any) -> MPPVectorEnv:
 
 
 def reset_to(env: MPPVectorEnv, scenario_ids: Sequence[str]) -> tuple[dict[str, Any], dict[str, Any]]:
-    """`env.reset` onto the named scenarios (one per scene).
-
-    Reset twice: SceneBatch.load caches the controlled agents' poses while it fills the slots one by one,
-    so a slot whose controlled track index changed starts from a stale pose; the second load of the same
-    scenarios finds the right indices already in place. Harmless once that cache is fixed.
-    """
-    env.reset(options={"scenarios": list(scenario_ids)})
+    """`env.reset` onto the named scenarios (one per scene)."""
     return env.reset(options={"scenarios": list(scenario_ids)})
 
 
@@ -153,8 +147,6 @@ def episode_rows(env: MPPVectorEnv, controller: Controller, episodes: Sequence[E
         padded = chunk + [chunk[-1]] * (n - len(chunk))  # fill idle slots; their results are dropped
         scenarios = [env.source.get(sid) for sid, _ in padded]
         ctrl = [np.array([track], np.int64) for _, track in padded]
-        # Loaded twice: see reset_to (SceneBatch.load caches poses of the previous indices).
-        env.engine.load(list(range(n)), scenarios, ctrl)
         env.engine.load(list(range(n)), scenarios, ctrl)
         obs = _first_agent(build_observation(env.engine, env.with_prediction))
         info: dict[str, Any] = {"expert_action": env.engine.expert_action()[:, 0]}

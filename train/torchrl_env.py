@@ -85,8 +85,6 @@ class MPPTorchEnv(EnvBase):
         source = self.venv.source
         scenarios = [source[int(i)] for i in self._rng.integers(len(source), size=len(slots))]
         ctrl = [choose_controlled(sc, self.venv.cfg.agent, self._rng) for sc in scenarios]
-        # Loaded twice: see train.policy_eval.reset_to (SceneBatch.load caches poses of the previous indices).
-        self.engine.load(slots, scenarios, ctrl)
         self.engine.load(slots, scenarios, ctrl)
 
     # ---- EnvBase ------------------------------------------------------------------------
