@@ -39,6 +39,8 @@ def greedy_coverage_centroids(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Indices [B, M'] (M' = min(M, n)) of input modes chosen greedily to cover the most mass within tau.
 
+    means [B, n, H, 2] (or [B, n, 2, H]: the distance is over all coordinates of a mode).
+
     Also returns the mass each chosen centroid newly covered when it was picked [B, M'].
     """
     b, n = weights.shape
@@ -48,23 +50,51 @@ def greedy_coverage_centroids(
         fa = means.flatten(2)
         sq = fa.square().sum(-1)
         d2 = torch.baddbmm(sq.unsqueeze(-1) + sq.unsqueeze(1), fa, fa.transpose(1, 2), alpha=-2.0)
-        within = d2 <= tau * tau * means.shape[2]  # [B, i, candidate]
+        within = d2 <= tau * tau * (fa.shape[-1] // 2)  # [B, i, candidate]; mean over steps of squared distances
         within_f = within.to(weights.dtype)
-        free = weights.clone()
-        taken = torch.zeros_like(weights, dtype=torch.bool)
-        chosen = torch.zeros(b, m, dtype=torch.long, device=means.device)
-        gains = torch.zeros(b, m, dtype=weights.dtype, device=means.device)
+        covered_by = within.transpose(1, 2).contiguous()  # [B, candidate, i]: one row gathered per pick
+        free = weights.clone().unsqueeze(1)  # [B, 1, i]: mass not yet covered
+        # Ties broken by the mode's own weight, then index; a picked mode's bias becomes -inf (never twice).
+        bias = (1e-6 * weights).unsqueeze(1)
         rows = torch.arange(b, device=means.device)
-        for k in range(m):
-            gain = (free.unsqueeze(1) @ within_f).squeeze(1)  # [B, candidate]
-            # Never pick a mode twice; ties broken by the mode's own weight, then index.
-            gain = (gain + 1e-6 * weights).masked_fill(taken, -1.0)
-            pick = gain.argmax(1)
-            chosen[:, k] = pick
-            gains[:, k] = gain[rows, pick].clamp(min=0)
-            taken[rows, pick] = True
-            free = free.masked_fill(within[rows, :, pick], 0.0)
-    return chosen, gains
+        picks, gains = [], []
+        for _ in range(m):
+            gain, pick = torch.baddbmm(bias, free, within_f).squeeze(1).max(1)  # [B]
+            picks.append(pick)
+            gains.append(gain)
+            bias[rows, 0, pick] = -math.inf
+            free.masked_fill_(covered_by[rows, pick].unsqueeze(1), 0.0)
+    return torch.stack(picks, 1), torch.stack(gains, 1).clamp(min=0)
+
+
+def _position_table(mu: torch.Tensor) -> torch.Tensor:
+    """[x, y, x^2, xy, y^2] per input mode and step [B, n, 5, H] from mu [B, n, 2, H] (float64).
+
+    Both EM steps read it whole: the E-step's quadratic form is its dot product with per-component
+    coefficients, the M-step's first and second moments are its responsibility-weighted average.
+    """
+    x, y = mu[:, :, 0], mu[:, :, 1]
+    return torch.cat([mu, torch.stack([x * x, x * y, y * y], 2)], 2)
+
+
+def _covariance_table(sigma_x: torch.Tensor, sigma_y: torch.Tensor, rho: torch.Tensor,
+                      headings: torch.Tensor | None) -> torch.Tensor:
+    """[Sxx, Sxy, Syy (, sin h, cos h)] per input mode and step [B, n, 3 or 5, H], in the input dtype: the
+    M-step averages them too, and nothing cancels in them (float32 is exact enough)."""
+    blocks = [sigma_x * sigma_x, rho * sigma_x * sigma_y, sigma_y * sigma_y]
+    if headings is not None:
+        blocks += [torch.sin(headings), torch.cos(headings)]
+    return torch.stack(blocks, 2)
+
+
+def _covariances(second: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+    """Fitted (xx, xy, yy) [B,M,3,H] from the weighted second moments [B,M,3,H] and means [B,M,2,H]."""
+    mx, my = mean[:, :, 0], mean[:, :, 1]
+    vxx = (second[:, :, 0] - mx * mx).clamp(min=0) + _JITTER
+    vyy = (second[:, :, 2] - my * my).clamp(min=0) + _JITTER
+    lim = 0.999 * (vxx * vyy).sqrt()  # keep |corr| < 1 under rounding
+    vxy = torch.clamp(second[:, :, 1] - mx * my, min=-lim, max=lim)
+    return torch.stack([vxx, vxy, vyy], 2)
 
 
 def aggregate_gmm(
@@ -81,70 +111,67 @@ def aggregate_gmm(
     """Aggregate a GMM given as means [B,n,H,2], sigma_x/sigma_y/rho [B,n,H], log_weights [B,n] into min(M, n).
 
     Returns (means [B,M',H,2], sigma_x, sigma_y, rho [B,M',H], log_weights [B,M'] normalised, headings or None);
-    headings [B,n,H] are averaged on the circle with the same responsibilities. Computed in float64 whatever the
-    input dtype (results in it): the expanded quadratic forms and second moments cancel catastrophically in
-    float32 (errors up to 5e-4 in sigma and 2e-3 in rho on the shipped checkpoint's forecasts).
+    headings [B,n,H] are averaged on the circle with the same responsibilities. The position moments are
+    computed in float64 whatever the input dtype (results in it): the expanded quadratic forms and second moments
+    cancel catastrophically in float32 (errors up to 5e-4 in sigma and 2e-3 in rho on the shipped checkpoint).
     """
-    dtype, h = means.dtype, means.shape[2]
+    dtype, (b, n, h, _) = means.dtype, means.shape
     work = torch.float64
-    p = torch.softmax(log_weights.to(work), -1)
-    mu = means.to(work)
+    p = _softmax_last(log_weights.to(work))
+    mu = means.transpose(2, 3).to(work, memory_format=torch.contiguous_format)  # [B, n, 2, H]
     centre = mu.detach().mean(1, keepdim=True)  # work relative to the mixture's centre (precision)
     mu = mu - centre
     chosen, gains = greedy_coverage_centroids(mu, p, num_modes, tau)
-    x, y = mu[..., 0].contiguous(), mu[..., 1].contiguous()  # contiguous: strided elementwise ops are ~4x slower
-    # The input covariances need no float64 (nothing cancels in them): computed in the input dtype, then widened.
-    cxx, cyy = (sigma_x * sigma_x).to(work), (sigma_y * sigma_y).to(work)
-    cxy = (rho * sigma_x * sigma_y).to(work)
-    # One table per input over steps: [x^2 + cxx, xy + cxy, y^2 + cyy | x, y | x^2, xy, y^2]. Its first five
-    # blocks are the moments the M-step averages, its last five the terms of the E-step's quadratic form.
-    xx, xy, yy = x * x, x * y, y * y
-    table = torch.cat([xx + cxx, xy + cxy, yy + cyy, x, y, xx, xy, yy], -1)  # [B, n, 8H]
-    moments, quad = table[..., : 5 * h], table[..., 3 * h:]
+    m = chosen.shape[1]
+    positions = _position_table(mu)  # [B, n, 5, H]
+    covs = _covariance_table(sigma_x, sigma_y, rho, headings)  # [B, n, 3|5, H]
+    quad = positions.view(b, n, 5 * h)
+    cov_flat = covs.view(b, n, -1)
 
-    rows = torch.arange(means.shape[0], device=means.device).unsqueeze(1)
-
-    def pick(t: torch.Tensor) -> torch.Tensor:  # advanced indexing: much faster than torch.gather here on CPU
-        return t[rows, chosen]
-
-    mx, my, vxx, vxy, vyy = pick(x), pick(y), pick(cxx), pick(cxy), pick(cyy)
+    # Initial components: the chosen modes themselves (their means and covariances).
+    rows = torch.arange(b, device=means.device).unsqueeze(1)
+    mean = mu[rows, chosen]  # [B, M', 2, H]
+    cov = covs[rows, chosen, :3].to(work)
     log_q = (gains.clamp(min=1e-6) / gains.clamp(min=1e-6).sum(-1, keepdim=True)).log()
     const0 = 2 * h * math.log(2 * math.pi)
-    resp = None
-    for _ in range(max(em_iters, 0)):
-        # E-step: log N(mu_i; m_j, S_j) summed over steps, as quad_i . coeffs_j + const_j.
-        det = (vxx * vyy - vxy * vxy).clamp(min=1e-12)
-        inv = 1.0 / det
+    mom_cov = None
+    for it in range(max(em_iters, 0)):
+        # E-step: log N(mu_i; m_j, S_j) summed over steps, as quad_i . coeffs_j + const_j, with coeffs the blocks
+        # [-2 lin_x, -2 lin_y, P_xx, 2 P_xy, P_yy] matching quad's [x, y, x^2, xy, y^2]; lin = P m.
+        vxx, vxy, vyy = cov[:, :, 0], cov[:, :, 1], cov[:, :, 2]
+        det = torch.addcmul(vxx * vyy, vxy, vxy, value=-1.0).clamp(min=1e-12)
+        inv = det.reciprocal()
         pxx, pxy, pyy = vyy * inv, -vxy * inv, vxx * inv
-        lin_x, lin_y = pxx * mx + pxy * my, pxy * mx + pyy * my
-        coeffs = torch.cat([-2 * lin_x, -2 * lin_y, pxx, 2 * pxy, pyy], -1)  # [B, M', 5H], matching quad's blocks
-        const = (mx * lin_x + my * lin_y + det.log()).sum(-1) + const0
-        maha_plus = torch.baddbmm(const.unsqueeze(1), quad, coeffs.transpose(1, 2))  # [B, n, M']
-        resp = _softmax_last(log_q.unsqueeze(1) - 0.5 * maha_plus)
-        # M-step: q_j, and the weighted first and second moments of the inputs.
+        mx, my = mean[:, :, 0], mean[:, :, 1]
+        lin_x, lin_y = torch.addcmul(pxx * mx, pxy, my), torch.addcmul(pxy * mx, pyy, my)
+        coeffs = torch.stack([-2 * lin_x, -2 * lin_y, pxx, 2 * pxy, pyy], 2)
+        const = torch.addcmul(torch.addcmul(det.log(), mx, lin_x), my, lin_y).sum(-1) + const0
+        maha_plus = torch.baddbmm(const.unsqueeze(1), quad, coeffs.view(b, m, -1).transpose(1, 2))  # [B, n, M']
+        a = log_q.unsqueeze(1) - 0.5 * maha_plus
+        # exp of hugely negative arguments takes a slow path on CPU: below e^-80 relative nothing counts anyway
+        e = (a - a.amax(-1, keepdim=True)).clamp(min=-80.0).exp()
+        resp = e / e.sum(-1, keepdim=True)
+        # M-step: q_j, and the weighted moments of the inputs (their headings too, the last time).
         w = p.unsqueeze(-1) * resp
         q = w.sum(1).clamp(min=1e-12)
-        mom = (w / q.unsqueeze(1)).transpose(1, 2) @ moments  # [B, M', 5H]
-        sxx, sxy, syy, mx, my = mom.split(h, -1)
-        vxx = (sxx - mx * mx).clamp(min=0) + _JITTER
-        vyy = (syy - my * my).clamp(min=0) + _JITTER
-        vxy = sxy - mx * my
-        # keep |corr| < 1 under rounding
-        lim = 0.999 * (vxx * vyy).sqrt()
-        vxy = torch.maximum(torch.minimum(vxy, lim), -lim)
+        wn = (w / q.unsqueeze(1)).transpose(1, 2)  # [B, M', n]
+        mom = (wn @ quad).view(b, m, 5, h)
+        cov_cols = cov_flat if it == em_iters - 1 else cov_flat[..., : 3 * h]
+        mom_cov = (wn.to(covs.dtype) @ cov_cols).view(b, m, -1, h)
+        mean = mom[:, :, :2]
+        cov = _covariances(mom[:, :, 2:] + mom_cov[:, :, :3], mean)
         log_q = q.log() - q.sum(-1, keepdim=True).log()
-    out_means = (torch.stack([mx, my], -1) + centre).to(dtype)
-    sx, sy = vxx.sqrt(), vyy.sqrt()
-    out_rho = vxy / (sx * sy)
+    out_means = (mean + centre).transpose(2, 3).to(dtype, memory_format=torch.contiguous_format)
+    sd = cov[:, :, 0::2].sqrt()
+    out_rho = cov[:, :, 1] / (sd[:, :, 0] * sd[:, :, 1])
     out_headings = None
     if headings is not None:
-        if resp is None:
-            out_headings = pick(headings)
+        if mom_cov is None:
+            out_headings = headings[rows, chosen]
         else:
-            w = (p.unsqueeze(-1) * resp).transpose(1, 2)
-            hd = headings.to(work)
-            out_headings = torch.atan2(w @ torch.sin(hd), w @ torch.cos(hd) + 1e-12).to(headings.dtype)
-    return out_means, sx.to(dtype), sy.to(dtype), out_rho.to(dtype), log_q.to(dtype), out_headings
+            out_headings = torch.atan2(mom_cov[:, :, 3], mom_cov[:, :, 4] + 1e-12).to(headings.dtype)
+    sd = sd.to(dtype)
+    return out_means, sd[:, :, 0], sd[:, :, 1], out_rho.to(dtype), log_q.to(dtype), out_headings
 
 
 def aggregate_mixture(
