@@ -92,7 +92,8 @@ def _covariances(second: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
     mx, my = mean[:, :, 0], mean[:, :, 1]
     vxx = (second[:, :, 0] - mx * mx).clamp(min=0) + _JITTER
     vyy = (second[:, :, 2] - my * my).clamp(min=0) + _JITTER
-    lim = 0.999 * (vxx * vyy).sqrt()  # keep |corr| < 1 under rounding
+    # keep |corr| < 1 under rounding (the bound needs no float64: float64 sqrt is ~4x slower here)
+    lim = (vxx * vyy).to(torch.float32).sqrt_().to(vxx.dtype).mul_(0.999)
     vxy = torch.clamp(second[:, :, 1] - mx * my, min=-lim, max=lim)
     return torch.stack([vxx, vxy, vyy], 2)
 
@@ -162,8 +163,8 @@ def aggregate_gmm(
         cov = _covariances(mom[:, :, 2:] + mom_cov[:, :, :3], mean)
         log_q = q.log() - q.sum(-1, keepdim=True).log()
     out_means = (mean + centre).transpose(2, 3).to(dtype, memory_format=torch.contiguous_format)
-    sd = cov[:, :, 0::2].sqrt()
-    out_rho = cov[:, :, 1] / (sd[:, :, 0] * sd[:, :, 1])
+    sd = cov[:, :, 0::2].to(torch.float32).sqrt_()  # contiguous float32: ~10x faster than a strided float64 sqrt
+    out_rho = cov[:, :, 1] / (sd[:, :, 0] * sd[:, :, 1]).to(work)
     out_headings = None
     if headings is not None:
         if mom_cov is None:
