@@ -6,28 +6,32 @@ forecasts; the Gymnasium, vector and PettingZoo envs only translate its `[B, A, 
 
 from __future__ import annotations
 
+from dataclasses import fields
 from typing import Any
 
 import numpy as np
 
 from mpp_env.data.enums import IS_LANE, IS_ROAD_EDGE, ObjectType
 from mpp_env.data.scenario import Scenario, ScenarioError
+from mpp_env.envs import kernels
 from mpp_env.envs.config import EnvConfig
 from mpp_env.envs.road import SceneMap, put_padded, scene_map
 from mpp_env.metrics import closed_loop as cl
 from mpp_env.sim import agents as sim_agents
 from mpp_env.sim.arrays import gather
 from mpp_env.sim.dynamics import AgentPose, expert_action, make_dynamics, valid_index
-from mpp_env.sim.state import SimState, advance, put_scene, single_scene, stack_scenes
+from mpp_env.sim.state import SimState, put_scene, single_scene, stack_scenes
 
 # Per-scenario caches: 256 holds the whole default dataset (240 scenes, about 0.5 MB each prepared);
 # a WOMD-sized map is ~1.5 MB.
 _MAP_CACHE_SIZE = 256
 _PREPARED_CACHE_SIZE = 256
-TIE_BREAK = 1e-9  # metres per index: breaks exact distance ties deterministically
-_LAST_FOUR = np.arange(-3, 1)
-_SEG_FIELDS = ("ax", "ay", "abx", "aby", "ab2")
+_IMAGE_CACHE_BYTES = 256 * 2**20  # loaded-slot images (~0.3 MB each on the default data)
+TIE_BREAK = kernels.TIE_BREAK  # metres per index: breaks exact distance ties deterministically
+_KINEMATIC_LIMITS = cl.KinematicLimits()
+_CURRENT_FIELDS = ("xy", "heading", "speed", "valid")
 _TERM_ORDER = ("progress", "collision", "offroad", "log_divergence", "comfort", "goal")
+EDGE_LANE_DISTANCE = 1.5  # closed_loop.offroad's: road edges crossed closer to a lane centre are legitimate
 
 
 def take(arr: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -112,6 +116,9 @@ class SceneBatch:
         self._maps: dict[str, SceneMap] = {}
         self._prepared: dict[tuple, tuple] = {}
         self._starts: dict[tuple, tuple] = {}  # first-step road candidates and route start per prepared key
+        # Per prepared key: (the slot arrays' shapes, the slot's rows of them right after its load, bytes).
+        self._images: dict[tuple, tuple[tuple, list[np.ndarray], int]] = {}
+        self._image_bytes = 0
         b, a = num_scenes, num_controlled
         self.ctrl = np.full((b, a), -1, np.int64)
         self.ctrl_mask = np.zeros((b, a), bool)
@@ -139,7 +146,12 @@ class SceneBatch:
         self._arange_a = np.arange(a)[None]
         self.bsel1 = np.arange(b)  # [B] scene index
         self.bidx3 = np.arange(b)[:, None, None]  # [B,1,1] scene index beside [B,A,K] agent indices
-        self._seg = cl.segments(self.cand_a, self.cand_b)
+        # The candidates prepared for distance queries (cl.Segments' fields, each [B,A,C] contiguous) and the
+        # current distance / closest point's fraction to each of them.
+        self._seg = cl.Segments(*(np.zeros((b, a, c)) for _ in range(4)), np.full((b, a, c), 1e-12))
+        self._seg_fields = (self._seg.ax, self._seg.ay, self._seg.abx, self._seg.aby, self._seg.ab2)
+        self.cand_dist = np.zeros((b, a, c))
+        self.cand_frac = np.zeros((b, a, c))
         # Map and signal arrays, padded along their segment / signal axes; grown on demand.
         self.seg_a = np.zeros((b, 1, 2))
         self.seg_b = np.zeros((b, 1, 2))
@@ -157,7 +169,6 @@ class SceneBatch:
         self._bsel = np.arange(b)[:, None]  # [B,1] scene index beside ctrl's [B,A]
         self._csel = np.zeros((b, a), np.int64)  # ctrl with empty slots reading agent 0 (as `take` does)
         self._c: dict[str, np.ndarray] = {}
-        self.route: cl.Route | None = None  # the controlled agents' logged routes, prepared for projections
         self.controlled_paths: sim_agents.LoggedPaths | None = None  # [B,A,T] logged paths of the controlled agents
         self.route_total: np.ndarray | None = None  # [B,A,1] their arc length
         self.tick = 0  # steps since every slot was last loaded: the clock batched forecast refreshes follow
@@ -170,8 +181,18 @@ class SceneBatch:
         """State field `name` at each scene's current step [B,N,...], cached until the state changes."""
         arr = self._now.get(name)
         if arr is None:
+            if name in _CURRENT_FIELDS:
+                self._fill_now()
+                return self._now[name]
             arr = self._now[name] = self.state.at(name)
         return arr
+
+    def _fill_now(self) -> None:
+        """Cache the current xy, heading, speed, valid of every agent and the controlled agents' pose (one pass)."""
+        st = self.state
+        xy, heading, speed, valid, cxy, ch, cs = kernels.current(st.xy, st.heading, st.speed, st.valid, st.step,
+                                                                 self._csel)
+        self._now.update(xy=xy, heading=heading, speed=speed, valid=valid, ctrl_pose=(cxy, ch, cs))
 
     # ---- loading ------------------------------------------------------------------------
     def _scene_map(self, sc: Scenario) -> SceneMap:
@@ -221,6 +242,9 @@ class SceneBatch:
         if len(set(slots)) == self.B:
             self.tick = 0
         controlled = [np.asarray(c, np.int64)[: self.A] for c in controlled]
+        if cacheable and self._load_images(slots, scenarios, controlled):
+            self._after_load(slots, cacheable, new_episode)
+            return
         prepared = [self._prepare(sc, ctrl, cacheable) for sc, ctrl in zip(scenarios, controlled)]
         if self.state is None:
             if sorted(slots) != list(range(self.B)):
@@ -253,21 +277,74 @@ class SceneBatch:
             else:
                 for arr, value in zip(self._start_arrays(), start):
                     arr[b] = value
-                seg = cl.segments(self.cand_a[b], self.cand_b[b])  # what the map's prepared segments hold
-                for name in _SEG_FIELDS:
-                    getattr(self._seg, name)[b] = getattr(seg, name)
-        self._now.pop("candidates", None)
-        self._now.pop("cand_distance", None)
         self.route_len[rows] = np.maximum(self._route_total[rows] - self.route_s0[rows], 1e-3)
         self.progress[rows] = self.route_s0[rows]
+        if cacheable:
+            self._keep_images(rows, keys)
+        self._after_load(slots, cacheable, new_episode)
+
+    def _after_load(self, slots: list[int], cacheable: bool, new_episode: bool) -> None:
+        """What every load ends with: derived [B,A] views, the slots' episode metrics, the forecaster."""
+        self._now = {}
+        rows = np.asarray(slots)
+        for value in self.step_metrics.values():  # a new episode has no step metrics yet (others keep theirs)
+            value[rows] = 0
+        self._csel = np.maximum(self.ctrl, 0)
+        c = self._c
+        self.controlled_paths = sim_agents.LoggedPaths(c["path_xy"], c["path_s"], c["path_count"],
+                                                       take(self.paths.desired_speed, self.ctrl))
+        self.route_total = gather(c["path_s"], np.maximum(c["path_count"] - 1, 0)[..., None], -1)
         self.metrics.reset(rows, self.route_len)
         if self.predictor is not None:
             self.predictor.reset_slots(self, slots, cacheable, new_episode)
 
+    def _slot_arrays(self) -> list[np.ndarray]:
+        """Every [B,...] array a load writes one row of (the state, paths, map, controlled agents' constants,
+        first-step candidates, route start): a loaded slot's rows of these are its whole episode start."""
+        st = self.state
+        p = self.paths
+        return [*(getattr(st, f.name) for f in fields(SimState)), p.xy, p.s, p.count, p.desired_speed, self.idm_s,
+                self.idm_speed, self.seg_a, self.seg_b, self.seg_type, self.seg_mask, self.map_seg, self.sig_xy,
+                self.sig_group, self.sig_valid, self.ctrl, self.ctrl_mask, self.active, self.goal_xy,
+                self._route_total, self.goal_given, *self._c.values(), *self._start_arrays(), self.route_len,
+                self.progress]
+
+    def _keep_images(self, rows: np.ndarray, keys: list[tuple]) -> None:
+        """Remember the just-loaded rows of every slot array (at the current padding) per prepared key."""
+        arrays = self._slot_arrays()
+        shapes = tuple(arr.shape for arr in arrays)
+        for b, key in zip(rows, keys):
+            image = [arr[b].copy() for arr in arrays]
+            size = sum(x.nbytes for x in image)
+            old = self._images.pop(key, None)
+            if old is not None:
+                self._image_bytes -= old[2]
+            while self._images and self._image_bytes + size > _IMAGE_CACHE_BYTES:
+                self._image_bytes -= self._images.pop(next(iter(self._images)))[2]
+            self._images[key] = (shapes, image, size)
+            self._image_bytes += size
+
+    def _load_images(self, slots: list[int], scenarios: list[Scenario], controlled: list[np.ndarray]) -> bool:
+        """Load every slot from its remembered image (one copy per array) if all have one at this padding."""
+        if self.state is None or not self._images:
+            return False
+        hits = [self._images.get(self._prepared_key(sc, ctrl)) for sc, ctrl in zip(scenarios, controlled)]
+        if any(h is None for h in hits):
+            return False
+        arrays = self._slot_arrays()
+        shapes = tuple(arr.shape for arr in arrays)
+        if any(h[0] != shapes for h in hits):
+            return False
+        for b, sc, (_, image, _) in zip(slots, scenarios, hits):
+            self.scenarios[b] = sc
+            for arr, row in zip(arrays, image):
+                arr[b] = row
+        return True
+
     def _start_arrays(self) -> tuple[np.ndarray, ...]:
         """The [B,...] arrays a cached episode start restores: candidates (with their gathered segments), route s0."""
         return (self.cand, self.cand_mask, self.cand_center, self.cand_reach, self.route_s0, self.cand_a, self.cand_b,
-                self.cand_type, self.cand_lane, self.cand_edge)
+                self.cand_type, self.cand_lane, self.cand_edge, *self._seg_fields)
 
     def _load_paths(self, slots: list[int], paths: list[tuple[np.ndarray, ...]]) -> None:
         """Logged paths (for routes and IDM) and IDM state of the loaded slots, kept at the state's padding."""
@@ -321,8 +398,6 @@ class SceneBatch:
                                      np.maximum(take(self.paths.count[b : b + 1], idx)[0] - 1, 0)[:, None], -1)[:, 0]
         self._route_total[b] = s_total
         self.goal_given[b] = False
-        for value in self.step_metrics.values():  # a new episode has no step metrics yet (others keep theirs)
-            value[b] = 0
 
     def _load_controlled(self, rows: np.ndarray) -> None:
         """The per-episode constants of the controlled agents of `rows` (all rows when the padding changed)."""
@@ -345,26 +420,8 @@ class SceneBatch:
         c["path_xy"][rows] = self.paths.xy[bi, ci]
         c["path_s"][rows] = self.paths.s[bi, ci]
         c["path_count"][rows] = self.paths.count[bi, ci]
-        self.route = cl.Route.of(c["path_xy"], c["path_s"], c["path_count"])
         self.controlled_paths = sim_agents.LoggedPaths(c["path_xy"], c["path_s"], c["path_count"],
                                                        take(self.paths.desired_speed, self.ctrl))
-        self.route_total = gather(c["path_s"], np.maximum(c["path_count"] - 1, 0)[..., None], -1)
-
-    def _gather_candidates(self, rows_b: np.ndarray, rows_a: np.ndarray) -> None:
-        """End points, types and prepared segments of the candidates of the controlled agents (rows_b, rows_a)."""
-        idx = self.cand[rows_b, rows_a]
-        bi = rows_b[:, None]
-        a, b = self.seg_a[bi, idx], self.seg_b[bi, idx]
-        self.cand_a[rows_b, rows_a], self.cand_b[rows_b, rows_a] = a, b
-        types = self.seg_type[bi, idx]
-        self.cand_type[rows_b, rows_a] = types
-        self.cand_lane[rows_b, rows_a] = IS_LANE[types]
-        self.cand_edge[rows_b, rows_a] = IS_ROAD_EDGE[types]
-        fields = self.map_seg[bi, :, idx]  # [R,C,5]
-        for i, name in enumerate(_SEG_FIELDS):
-            getattr(self._seg, name)[rows_b, rows_a] = fields[..., i]
-        self._now.pop("candidates", None)
-        self._now.pop("cand_distance", None)
 
     # ---- controlled-agent views -----------------------------------------------------------
     def ctrl_at(self, name: str, offset: int = 0) -> np.ndarray:
@@ -387,65 +444,40 @@ class SceneBatch:
         """Current simulated (xy [B,A,2], heading [B,A], speed [B,A]) of the controlled agents."""
         pose = self._now.get("ctrl_pose")
         if pose is None:
-            pose = self._now["ctrl_pose"] = (self.ctrl_at("xy"), self.ctrl_at("heading"), self.ctrl_at("speed"))
+            self._fill_now()
+            pose = self._now["ctrl_pose"]
         return pose
 
     def _progress_at(self, rows: np.ndarray) -> np.ndarray:
         xy, _, _ = self.ctrl_pose()
-        if rows.size == self.B:
-            return cl.progress_on_route(xy, self.route)
-        return cl.route_progress(xy[rows], self.controlled_paths.xy[rows], self.controlled_paths.s[rows],
-                                 self.controlled_paths.count[rows])
+        c = self._c
+        progress = kernels.route_progress(xy, c["path_xy"], c["path_s"], c["path_count"])
+        return progress if rows.size == self.B else progress[rows]
 
     def cand_distance(self) -> tuple[np.ndarray, np.ndarray]:
-        """Distance [B,A,C] from each controlled agent to its candidate segments and the closest point's fraction."""
+        """Distance [B,A,C] from each controlled agent to its candidate segments and the closest point's fraction
+        (the engine's own buffers, rewritten every step: copy what you keep)."""
         hit = self._now.get("cand_distance")
         if hit is None:
             xy, _, _ = self.ctrl_pose()
-            hit = self._now["cand_distance"] = cl.distance_to_segments(xy[:, :, None], self._seg)
+            kernels.candidate_distance(xy, self._seg_fields, self.cand_dist, self.cand_frac)
+            hit = self._now["cand_distance"] = (self.cand_dist, self.cand_frac)
         return hit
 
     def _refresh_candidates(self, force_rows: np.ndarray | None = None) -> None:
         """Recompute the nearest-segment candidates of agents that moved beyond the distance that keeps
         the P closest segments exact (half the gap between the P-th and the last candidate's distance)."""
         xy, _, _ = self.ctrl_pose()
-        moved = np.linalg.norm(xy - self.cand_center, axis=-1)
-        need = moved > self.cand_reach
+        force = np.zeros((self.B, self.A), bool)
         if force_rows is not None:
-            need[force_rows] = True
-        rows_b, rows_a = np.nonzero(need & self.ctrl_mask | (need & (self.cand_reach < 0)))
-        if rows_b.size == 0:
-            return
-        pos = xy[rows_b, rows_a]
-        ms = self.map_seg[rows_b]
-        d, _ = cl.distance_to_segments(pos[:, None], cl.Segments(*(ms[:, i] for i in range(5))))
-        s_count = d.shape[1]
-        # A tiny index-ordered offset makes every distance unique (shared polyline vertices tie exactly),
-        # so the selection does not depend on the padding or on argpartition's internals.
-        d = np.where(self.seg_mask[rows_b], d + TIE_BREAK * np.arange(s_count), np.inf)
-        c = self.cfg.road_candidates
-        p = min(self.cfg.max_road_segments, s_count)
-        if s_count > c:
-            pick = np.argpartition(d, c - 1, axis=1)[:, :c]
-            dp = gather(d, pick, 1)
-            r_p = np.partition(dp, p - 1, axis=1)[:, p - 1]
-            mask = np.isfinite(dp)
-            r_c = np.where(mask, dp, -np.inf).max(1)
-            # Every real segment is a candidate when some picks are padding: exact wherever it moves.
-            with np.errstate(invalid="ignore"):
-                gap = np.nan_to_num(r_c - np.where(np.isfinite(r_p), r_p, r_c), nan=0.0, posinf=0.0, neginf=0.0)
-            reach = np.where(mask.all(1), 0.5 * np.maximum(gap, 0.0), np.inf)
-        else:
-            pick = np.broadcast_to(np.arange(s_count), (rows_b.size, s_count))
-            mask = np.isfinite(gather(d, pick, 1))
-            pick = np.pad(pick, ((0, 0), (0, c - s_count)))
-            mask = np.pad(mask, ((0, 0), (0, c - s_count)))
-            reach = np.full(rows_b.size, np.inf)
-        self.cand[rows_b, rows_a] = pick
-        self.cand_mask[rows_b, rows_a] = mask
-        self.cand_center[rows_b, rows_a] = pos
-        self.cand_reach[rows_b, rows_a] = reach
-        self._gather_candidates(rows_b, rows_a)
+            force[force_rows] = True
+        p = min(self.cfg.max_road_segments, self.map_seg.shape[2])
+        if kernels.refresh_candidates(xy, self.ctrl_mask, force, self.map_seg, self.seg_mask, self.seg_a, self.seg_b,
+                                      self.seg_type, IS_LANE, IS_ROAD_EDGE, p, self.cand, self.cand_mask,
+                                      self.cand_center, self.cand_reach, self.cand_a, self.cand_b, self.cand_type,
+                                      self.cand_lane, self.cand_edge, self._seg_fields):
+            self._now.pop("candidates", None)
+            self._now.pop("cand_distance", None)
 
     def candidate_segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Candidate segments of each controlled agent: a, b [B,A,C,2], type [B,A,C], mask [B,A,C]."""
@@ -467,11 +499,10 @@ class SceneBatch:
         return np.where(self.active[..., None], act, 0.0).astype(np.float32)
 
     def _sim_agents_next(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The next state [B,N,...] of every agent: its sim agent's where simulated, else the log's."""
         st = self.state
         kind = self.cfg.sim_agents
         log_next = sim_agents.log_replay(st)
-        if kind == "log":
-            return log_next
         if kind == "constant_velocity":
             sim_next = sim_agents.constant_velocity(st)
         elif kind == "idm":
@@ -490,19 +521,20 @@ class SceneBatch:
         """
         st = self.state
         scenes = np.ones(self.B, bool) if scenes is None else np.asarray(scenes, bool)
-        actions = np.nan_to_num(np.asarray(actions, np.float64).reshape(self.B, self.A, self.action_dim))
-        xy, heading, speed, valid = self._sim_agents_next()
-        xy, heading, speed, valid = xy.copy(), heading.copy(), speed.copy(), valid.copy()
+        actions = np.asarray(actions, np.float64).reshape(self.B, self.A, self.action_dim)
+        if not np.isfinite(actions).all():
+            actions = np.nan_to_num(actions)
         cx, ch, cs = self.ctrl_pose()
         new = self.dynamics.step(AgentPose(cx[..., 0], cx[..., 1], ch, cs), actions)
-        bi, ai = np.nonzero(self.ctrl_mask)
-        ci = self.ctrl[bi, ai]
-        xy[bi, ci] = new.xy[bi, ai]
-        heading[bi, ci] = new.heading[bi, ai]
-        speed[bi, ci] = new.speed[bi, ai]
-        valid[bi, ci] = self.active[bi, ai]
+        new_xy = np.stack([new.x, new.y], -1)
+        ctrl = (self.ctrl, self.ctrl_mask, self.active, new_xy, new.heading, new.speed)
+        if self.cfg.sim_agents == "log":
+            kernels.advance_log(st.xy, st.heading, st.speed, st.valid, st.log_xy, st.log_heading, st.log_speed,
+                                st.log_valid, st.agent_mask, st.step, st.last_step, scenes, *ctrl)
+        else:
+            kernels.advance_to(st.xy, st.heading, st.speed, st.valid, *self._sim_agents_next(), st.agent_mask, st.step,
+                               st.last_step, scenes, *ctrl)
         prev_xy = cx
-        advance(st, xy, heading, speed, valid, scenes)
         self.tick += 1
         self._now = {}
         return self._evaluate(prev_xy, scenes)
@@ -512,43 +544,29 @@ class SceneBatch:
         self._refresh_candidates()
         xy, heading, speed = self.ctrl_pose()
         c = self._c
-        collided, _ = cl.collisions(xy, heading, c["size"], self.ctrl, self.now("xy"), self.now("heading"), st.size,
-                                    self.now("valid"))
-        a, b, _, mask = self.candidate_segments()
+        collided = kernels.collisions(xy, heading, c["size"], self.ctrl, self.now("xy"), self.now("heading"), st.size,
+                                      self.now("valid"))
         d, _ = self.cand_distance()
-        crossed = (cl.segments_intersect(prev_xy[:, :, None], xy[:, :, None], a, b) & mask & self.cand_edge).any(-1)
-        off, lane_dist = cl.offroad_from(d, mask & self.cand_lane, crossed, cfg.max_lane_distance)
+        off, lane_dist = kernels.offroad(xy, prev_xy, d, self.cand_a, self.cand_b, self.cand_mask, self.ctrl_mask,
+                                         self.cand_lane, self.cand_edge, cfg.max_lane_distance, EDGE_LANE_DISTANCE)
         active = self.active & scenes[:, None]
         prog = self._progress_at(np.arange(self.B))
-        progress_delta = np.where(active, prog - self.progress, 0.0)
-        self.progress = np.where(active, prog, self.progress)
-        divergence = cl.log_divergence(xy, *self.ctrl_log_now())
-        # The last four simulated steps of each controlled agent, for acceleration, curvature and jerk.
-        t_idx = np.minimum(np.maximum(st.step[:, None, None] + _LAST_FOUR, 0), st.num_steps - 1)  # [B,1,4]
-        ci = self._csel[..., None]
-        bi = self._bsel[..., None]
-        accel, curvature, jerk = cl.kinematics(st.xy[bi, ci, t_idx], st.heading[bi, ci, t_idx],
-                                               st.speed[bi, ci, t_idx], st.dt)
-        dx, dy = xy[..., 0] - prev_xy[..., 0], xy[..., 1] - prev_xy[..., 1]
-        step_dist = np.sqrt(dx * dx + dy * dy)
-        infeasible = cl.infeasible(accel, curvature, step_dist)
-        at_goal = cl.goal_reached(xy, self.goal_xy, cfg.goal_radius)
-        goal_now = at_goal & ~self.goal_given & active
-        self.goal_given |= goal_now
+        b, a = self.B, self.A
+        stacked, reward = np.empty((6, b, a)), np.empty((b, a))
+        values, flags = np.empty((6, b, a)), np.empty((4, b, a), bool)
+        lim = _KINEMATIC_LIMITS
+        kernels.step_terms(xy, prev_xy, st.xy, st.heading, st.speed, self._csel, st.step, st.dt, c["log_xy"],
+                           c["log_valid"], self.goal_xy, self.goal_given, active, prog, self.progress, self.route_s0,
+                           collided, off, self._reward_weights[:, 0, 0], cfg.goal_radius, lim.max_accel * lim.slack,
+                           lim.max_curvature * lim.slack, lim.min_distance, stacked, reward, values, flags)
         step_metrics = {
-            "collision": collided & active, "offroad": off & active, "goal_reached": at_goal & active,
-            "progress": prog - self.route_s0, "log_divergence": divergence, "infeasible": infeasible,
-            "jerk": jerk, "accel": accel, "curvature": curvature, "lane_distance": lane_dist,
+            "collision": flags[0], "offroad": flags[1], "goal_reached": flags[2], "progress": values[0],
+            "log_divergence": values[1], "infeasible": flags[3], "jerk": values[2], "accel": values[3],
+            "curvature": values[4], "lane_distance": lane_dist,
         }
         self.metrics.update(step_metrics, active)
         self.step_metrics = step_metrics
-        # The terms stacked [6,B,A] (a view per name): clipped, so NaN is the only non-finite value left.
-        stacked = np.stack([np.minimum(np.maximum(progress_delta, -10.0), 10.0), step_metrics["collision"],
-                            step_metrics["offroad"], np.minimum(np.maximum(divergence, 0.0), 100.0),
-                            np.minimum(np.abs(jerk), 50.0), goal_now]).astype(np.float64)
-        stacked = np.where(active & ~np.isnan(stacked), stacked, 0.0)
         terms = dict(zip(_TERM_ORDER, stacked))
-        reward = (self._reward_weights * stacked).sum(0)
         terminated = np.zeros_like(active)
         for name in cfg.terminate_on:
             terminated |= step_metrics["goal_reached" if name == "goal" else name]

@@ -28,9 +28,9 @@ import numpy as np
 from gymnasium import spaces
 
 from mpp_env.data.enums import NUM_POLYLINE_TYPES, ObjectType
-from mpp_env.envs.batch import TIE_BREAK, SceneBatch
+from mpp_env.envs import kernels
+from mpp_env.envs.batch import SceneBatch
 from mpp_env.envs.config import EnvConfig
-from mpp_env.sim.agents import path_position
 from mpp_env.sim.arrays import gather
 
 OBS_LIMIT = 1.0e4
@@ -81,54 +81,13 @@ def _finite(x: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     return np.where(keep, x, 0.0).astype(np.float32)
 
 
-def _features(geo: np.ndarray, kind: np.ndarray, num_kinds: int, flags: np.ndarray | None, mask: np.ndarray
-              ) -> np.ndarray:
-    """float32 rows [..., G + num_kinds (+F)]: `_finite(geo)`, the one-hot of `kind`, then `flags` (0/1), masked
-    rows zero: what `_finite(concatenate([geo, one_hot, flags]))` gives, without the one-hot's float64 copy."""
-    g = geo.shape[-1]
-    width = g + num_kinds + (0 if flags is None else flags.shape[-1])
-    out = np.zeros(geo.shape[:-1] + (width,), np.float32)
-    out[..., :g] = _finite(geo, mask)
-    rows = np.flatnonzero(mask)
-    out.reshape(-1, width)[rows, g + kind.reshape(-1)[rows]] = 1.0
-    if flags is not None:
-        out[..., g + num_kinds:] = np.where(mask[..., None], flags, 0)
-    return out
-
-
 def nearest_agents(engine: SceneBatch, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Indices [B,A,K] of the K nearest other valid agents of each controlled agent, and their mask."""
-    st = engine.state
     xy, _, _ = engine.ctrl_pose()
-    others = engine.now("xy")
-    dx = others[:, None, :, 0] - xy[:, :, None, 0]
-    dy = others[:, None, :, 1] - xy[:, :, None, 1]
-    d = np.sqrt(dx * dx + dy * dy)  # [B,A,N]
-    n = st.num_agents
-    ok = engine.now("valid")[:, None, :] & (_arange(n) != engine.ctrl[..., None])
-    d = np.where(ok, d + TIE_BREAK * _arange(n), np.inf)
-    kk = min(k, n)
-    pick = np.argpartition(d, kk - 1, axis=-1)[..., :kk] if kk < n else np.broadcast_to(_arange(n), d.shape)
-    dp = gather(d, pick, -1)
-    order = np.argsort(dp, axis=-1, kind="stable")
-    pick = gather(pick, order, -1)
-    mask = np.isfinite(gather(dp, order, -1)) & engine.active[..., None]
-    if kk < k:
-        pick = np.pad(pick, ((0, 0), (0, 0), (0, k - kk)))
-        mask = np.pad(mask, ((0, 0), (0, 0), (0, k - kk)))
-    return np.where(mask, pick, 0), mask
+    return kernels.nearest_agents(xy, engine.ctrl, engine.active, engine.now("xy"), engine.now("valid"), k)
 
 
-_ARANGE: dict[int, np.ndarray] = {}
 _EYE: dict[int, np.ndarray] = {}
-
-
-def _arange(n: int) -> np.ndarray:
-    """np.arange(n), cached (the hot paths ask for the same few lengths every step)."""
-    r = _ARANGE.get(n)
-    if r is None:
-        r = _ARANGE[n] = np.arange(n)
-    return r
 
 
 def _eye(n: int) -> np.ndarray:
@@ -150,85 +109,46 @@ def build_observation(engine: SceneBatch, with_prediction: bool) -> dict[str, An
     cfg, st = engine.cfg, engine.state
     xy, heading, speed = engine.ctrl_pose()
     active = engine.active
-    c, s = np.cos(heading), np.sin(heading)
-    ox, oy = xy[..., 0], xy[..., 1]
     obs: dict[str, Any] = {}
     need_agents = cfg.part("agents") or with_prediction
     if need_agents:
         idx, mask = nearest_agents(engine, cfg.max_agents)
     if cfg.part("ego"):
-        prev_speed = engine.ctrl_at("speed", -1)
-        prev_heading = engine.ctrl_at("heading", -1)
-        dt = st.dt[:, None]
-        first = (st.step == st.start_step)[:, None] & ~engine.kinematics_from_history
-        first = first | ~engine.ctrl_at("valid", -1)
-        accel = np.where(first, 0.0, (speed - prev_speed) / dt)
-        turn = heading - prev_heading
-        yaw_rate = np.where(first, 0.0, np.arctan2(np.sin(turn), np.cos(turn)) / dt)
-        size = engine.ctrl_constant("size")
-        gx, gy = _in_frame(engine.goal_xy[..., 0], engine.goal_xy[..., 1], ox, oy, c, s)
-        log_xy, log_valid = engine.ctrl_log_now()
-        lx, ly = _in_frame(log_xy[..., 0], log_xy[..., 1], ox, oy, c, s)
-        time_left = np.broadcast_to(((st.last_step - st.step) * st.dt)[:, None], speed.shape)
-        ratio = (engine.progress - engine.route_s0) / engine.route_len
-        lane = engine.step_metrics.get("lane_distance", np.zeros_like(speed))
-        obs["ego"] = _finite(np.stack([speed, accel, yaw_rate, size[..., 0], size[..., 1], gx, gy, time_left, ratio,
-                                       lane, np.where(log_valid, lx, 0.0), np.where(log_valid, ly, 0.0)], -1), active)
+        c = engine.ctrl_constant
+        lane = engine.step_metrics.get("lane_distance")
+        obs["ego"] = np.empty(active.shape + (EGO_DIM,), np.float32)
+        kernels.ego_rows(xy, heading, speed, st.speed, st.heading, st.valid, engine._csel, st.step, st.start_step,
+                         st.last_step, st.dt, bool(engine.kinematics_from_history), c("size"), engine.goal_xy,
+                         c("log_xy"), c("log_valid"), engine.progress, engine.route_s0, engine.route_len,
+                         np.zeros_like(speed) if lane is None else lane, active, obs["ego"])
     if cfg.part("agents"):
-        bi = engine.bidx3
-        o_xy = engine.now("xy")[bi, idx]
-        ax, ay = _in_frame(o_xy[..., 0], o_xy[..., 1], ox[..., None], oy[..., None], c[..., None], s[..., None])
-        o_h = engine.now("heading")[bi, idx] - heading[..., None]
-        o_sp = engine.now("speed")[bi, idx]
-        ch, sh = np.cos(o_h), np.sin(o_h)
-        o_size = st.size[bi, idx]
-        geo = np.concatenate([np.stack([ax, ay, ch, sh, o_sp * ch, o_sp * sh], -1), o_size,
-                              np.sqrt(ax * ax + ay * ay)[..., None]], -1)
-        o_type = np.clip(st.object_type[bi, idx], 0, len(ObjectType) - 1)
-        obs["agents"] = _features(geo, o_type, len(ObjectType), st.controlled[bi, idx][..., None], mask)
+        feats = np.empty(idx.shape + (AGENT_DIM,), np.float32)
+        kernels.agent_rows(xy, heading, idx, mask, engine.now("xy"), engine.now("heading"), engine.now("speed"),
+                           st.size, st.object_type, st.controlled, len(ObjectType), feats)
+        obs["agents"] = feats
         obs["agents_mask"] = mask.astype(np.int8)
     if cfg.part("road"):
-        a, b, types, cmask = engine.candidate_segments()
+        _, _, types, cmask = engine.candidate_segments()
         d, t = engine.cand_distance()
-        d = np.where(cmask, d + TIE_BREAK * engine.cand, np.inf)
-        p = cfg.max_road_segments
-        n_cand = d.shape[-1]
-        pick = np.argpartition(d, p - 1, axis=-1)[..., :p] if p < n_cand else np.broadcast_to(_arange(n_cand), d.shape)
-        dp = gather(d, pick, -1)
-        order = np.argsort(dp, -1, kind="stable")
-        pick = gather(pick, order, -1)
-        rmask = np.isfinite(gather(dp, order, -1))
-        ga = gather(a, pick[..., None], 2)
-        gb = gather(b, pick[..., None], 2)
-        gt = gather(t, pick, -1)[..., None]
-        closest = ga + gt * (gb - ga)
-        pts = np.stack([ga, gb, closest], -2)  # [B,A,P,3,2]
-        e = (..., None, None)
-        px, py = _in_frame(pts[..., 0], pts[..., 1], ox[e], oy[e], c[e], s[e])
-        local = np.stack([px, py], -1).reshape(pts.shape[:-2] + (6,))
-        geo = np.concatenate([local, np.sqrt(px[..., 2] * px[..., 2] + py[..., 2] * py[..., 2])[..., None]], -1)
-        kinds = np.clip(gather(types, pick, -1), 0, NUM_POLYLINE_TYPES - 1)
-        feats = _features(geo, kinds, NUM_POLYLINE_TYPES, None, rmask)
-        if p > n_cand:
-            feats = np.pad(feats, ((0, 0), (0, 0), (0, p - n_cand), (0, 0)))
-            rmask = np.pad(rmask, ((0, 0), (0, 0), (0, p - n_cand)))
+        feats = np.empty(engine.cand.shape[:2] + (cfg.max_road_segments, ROAD_DIM), np.float32)
+        rmask = np.empty(feats.shape[:3], np.int8)
+        kernels.road_rows(xy, heading, engine.cand_a, engine.cand_b, types, cmask, d, t, engine.cand,
+                          NUM_POLYLINE_TYPES, feats, rmask)
         obs["road"] = feats
-        obs["road_mask"] = rmask.astype(np.int8)
+        obs["road_mask"] = rmask
     if cfg.part("route"):
         paths = engine.controlled_paths
-        s_ahead = np.minimum(engine.progress[..., None] + cfg.route_spacing * _arange(cfg.route_points + 1)[1:],
-                             engine.route_total)
-        pts, _ = path_position(paths, s_ahead)
-        rx, ry = _in_frame(pts[..., 0], pts[..., 1], ox[..., None], oy[..., None], c[..., None], s[..., None])
-        obs["route"] = _finite(np.stack([rx, ry], -1), active)
+        obs["route"] = np.empty(active.shape + (cfg.route_points, 2), np.float32)
+        kernels.route_rows(xy, heading, paths.xy, paths.s, engine.progress, engine.route_total, cfg.route_spacing,
+                           active, obs["route"])
     if cfg.part("traffic_lights"):
-        obs["traffic_lights"] = _traffic_lights(engine, ox, oy, c, s)
+        obs["traffic_lights"] = _traffic_lights(engine, xy[..., 0], xy[..., 1], heading)
     if with_prediction:
         obs["prediction"] = engine.predictor.observe(engine, idx, mask)
     return obs
 
 
-def _traffic_lights(engine: SceneBatch, ox: np.ndarray, oy: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
+def _traffic_lights(engine: SceneBatch, ox: np.ndarray, oy: np.ndarray, heading: np.ndarray) -> np.ndarray:
     st, z = engine.state, engine.cfg.max_traffic_lights
     t = np.minimum(st.step, engine.sig_valid.shape[1] - 1)
     bidx = engine.bsel1
@@ -236,6 +156,7 @@ def _traffic_lights(engine: SceneBatch, ox: np.ndarray, oy: np.ndarray, c: np.nd
     if not valid.any():  # no signal anywhere now (most scenes have none): every slot is masked
         return np.zeros((engine.B, engine.A, z, TRAFFIC_LIGHT_DIM), np.float32)
     group = engine.sig_group[bidx, t]
+    c, s = np.cos(heading), np.sin(heading)
     sx, sy = engine.sig_xy[:, None, :, 0], engine.sig_xy[:, None, :, 1]  # [B,1,S]
     lx, ly = _in_frame(sx, sy, ox[..., None], oy[..., None], c[..., None], s[..., None])  # [B,A,S]
     dist = np.sqrt(lx * lx + ly * ly)

@@ -36,10 +36,6 @@ def _put_rows(tree: Any, b: int, row: Any) -> None:
         tree[b] = row
 
 
-def _copy(tree: Any) -> Any:
-    return {k: _copy(v) for k, v in tree.items()} if isinstance(tree, dict) else tree.copy()
-
-
 def _first_agent(tree: Any) -> Any:
     """[B,A,...] -> [B,...] (the single controlled slot)."""
     if isinstance(tree, dict):
@@ -117,15 +113,15 @@ class MPPVectorEnv(VectorEnv):
 
     def _after_autoreset(self, obs: dict[str, Any], info: dict[str, Any], slots: np.ndarray
                          ) -> tuple[dict[str, Any], dict[str, Any]]:
-        """Observation and info once `slots` were reloaded: cached first observations spliced into `obs`
-        when every slot (and its first forecast) is cached, else built again."""
+        """Observation and info once `slots` were reloaded: cached first observations spliced into `obs` (in
+        place: the caller kept copies of the finished rows) when every slot (and its first forecast) is cached,
+        else built again."""
         hits = [self._reset_obs.get(self._reset_key(int(b))) for b in slots]
         if all(h is not None for h in hits) and (not self.with_prediction or self.forecaster.serve_reset(self.engine,
                                                                                                           slots)):
-            obs = _copy(obs)
             e = self.engine
             new_info = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in info.items()
-                        if not k.startswith("term_")}
+                        if not k.startswith(("term_", "metric_"))}
             for b, (row, expert) in zip(slots, hits):
                 _put_rows(obs, int(b), row)
                 new_info["expert_action"][b] = expert
@@ -197,8 +193,7 @@ class MPPVectorEnv(VectorEnv):
             # gymnasium's layout: per-scene final observations (None where not done), final infos.
             final_obs = np.empty(self.num_envs, dtype=object)
             for b in np.nonzero(done)[0]:
-                final_obs[b] = {k: (v[b] if not isinstance(v, dict) else {kk: vv[b] for kk, vv in v.items()})
-                                for k, v in obs.items()}
+                final_obs[b] = _rows(obs, int(b))
             final_info = dict(info)
             slots = list(np.nonzero(done)[0])
             self._load(slots, self._draw(len(slots)))

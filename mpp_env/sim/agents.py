@@ -13,9 +13,11 @@ caller keeps those of the agents it simulates.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from mpp_env.sim.arrays import gather
 from mpp_env.sim.state import SimState
@@ -101,19 +103,43 @@ def logged_paths(state: SimState) -> LoggedPaths:
 
 def path_position(paths: LoggedPaths, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Positions [B,N,K,2] and tangent headings [B,N,K] at arc lengths `s [B,N,K]` (straight on past the end)."""
-    t = paths.s.shape[-1]
-    i = np.clip((paths.s[:, :, None, :] <= s[..., None]).sum(-1) - 1, 0, max(t - 2, 0))
-    j = np.minimum(i + 1, t - 1)
-    s0, s1 = gather(paths.s, i, -1), gather(paths.s, j, -1)
-    a = gather(paths.xy, i[..., None], 2)
-    b = gather(paths.xy, j[..., None], 2)
-    direction = b - a
-    norm = np.linalg.norm(direction, axis=-1)
-    unit = np.where(norm[..., None] > 1e-6, direction / np.maximum(norm, 1e-6)[..., None], 0.0)
-    frac = np.clip(np.where(s1 - s0 > 1e-6, (s - s0) / np.maximum(s1 - s0, 1e-6), 0.0), 0.0, 1.0)
-    over = np.maximum(s - s1, 0.0)  # past the path's end: straight on along the last piece
-    xy = a + frac[..., None] * direction + over[..., None] * unit
-    return xy, np.arctan2(unit[..., 1], unit[..., 0])
+    s = np.broadcast_to(np.asarray(s, np.float64), paths.s.shape[:2] + np.shape(s)[-1:])
+    xy = np.empty(s.shape + (2,))
+    heading = np.empty(s.shape)
+    path_position_into(paths.xy, paths.s, s, xy, heading)
+    return xy, heading
+
+
+@njit(cache=True)
+def path_position_into(path_xy: np.ndarray, path_s: np.ndarray, s: np.ndarray, out_xy: np.ndarray,
+                   out_heading: np.ndarray) -> None:
+    """path_position's loop: the path piece holding each s, the point on it (or straight on past the end)."""
+    t = path_s.shape[-1]
+    for b in range(s.shape[0]):
+        for n in range(s.shape[1]):
+            for k in range(s.shape[2]):
+                sk = s[b, n, k]
+                count = 0
+                for m in range(t):
+                    if path_s[b, n, m] <= sk:
+                        count += 1
+                i = min(max(count - 1, 0), max(t - 2, 0))
+                j = min(i + 1, t - 1)
+                s0, s1 = path_s[b, n, i], path_s[b, n, j]
+                ax, ay = path_xy[b, n, i, 0], path_xy[b, n, i, 1]
+                dx, dy = path_xy[b, n, j, 0] - ax, path_xy[b, n, j, 1] - ay
+                norm = math.sqrt(dx * dx + dy * dy)
+                if norm > 1e-6:
+                    safe = max(norm, 1e-6)
+                    ux, uy = dx / safe, dy / safe
+                else:
+                    ux, uy = 0.0, 0.0
+                frac = (sk - s0) / max(s1 - s0, 1e-6) if s1 - s0 > 1e-6 else 0.0
+                frac = min(max(frac, 0.0), 1.0)
+                over = max(sk - s1, 0.0)  # past the path's end: straight on along the last piece
+                out_xy[b, n, k, 0] = ax + frac * dx + over * ux
+                out_xy[b, n, k, 1] = ay + frac * dy + over * uy
+                out_heading[b, n, k] = math.atan2(uy, ux)
 
 
 def idm_start(state: SimState, paths: LoggedPaths) -> tuple[np.ndarray, np.ndarray]:

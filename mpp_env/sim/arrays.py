@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
 
 _GRIDS: dict[tuple, tuple[np.ndarray, ...]] = {}
 
@@ -20,3 +23,23 @@ def gather(arr: np.ndarray, indices: np.ndarray, axis: int) -> np.ndarray:
         grid = _GRIDS[key] = tuple(np.arange(n).reshape((1,) * i + (n,) + (1,) * (ndim - i - 1))
                                    for i, n in enumerate(arr.shape))
     return arr[grid[:axis] + (indices,) + grid[axis + 1:]]
+
+
+@njit(cache=True, inline="always")
+def float_mod(a: float, b: float) -> float:
+    """a % b for floats with numpy's (and Python's) semantics, the result taking b's sign (for numba kernels)."""
+    m = np.fmod(a, b)
+    if m != 0.0:
+        if (b < 0) != (m < 0):
+            m += b
+    else:
+        m = math.copysign(0.0, b)
+    return m
+
+
+@njit(cache=True, inline="always")
+def clip_float(x: float, low: float, high: float) -> float:
+    """np.clip of one float (NaN stays NaN), for numba kernels."""
+    if x != x:
+        return x
+    return min(max(x, low), high)

@@ -5,16 +5,20 @@ Both act on `AgentPose` arrays (x, y, heading, signed speed, any leading shape) 
 between two states that `step` produced) and `track` (the expert action: the bounded action that
 drives a state back onto a logged trajectory; rolled out in closed loop by `expert_actions`, it
 reproduces the log up to the limits, which is what behaviour cloning needs).
+The bicycle model's step, track and expert action run as numba kernels over the flattened agents (the same
+floating-point operations as the array formulas they replaced, bit for bit: tests/test_env_kernels.py).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from mpp_env.data.scenario import wrap_angle
-from mpp_env.sim.arrays import gather
+from mpp_env.sim.arrays import clip_float, float_mod, gather
 
 _EPS = 1e-3
 
@@ -63,16 +67,13 @@ class BicycleModel:
 
     def step(self, pose: AgentPose, action: np.ndarray) -> AgentPose:
         """The next state after `action` [..., 2] in [-1, 1] (clipped)."""
-        action = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
-        accel = action[..., 0] * self.max_accel
-        curvature = action[..., 1] * self.max_curvature
-        new_speed = np.clip(pose.speed + accel * self.dt, -self.max_speed, self.max_speed)
-        accel = (new_speed - pose.speed) / self.dt
-        dist = pose.speed * self.dt + 0.5 * accel * self.dt**2
-        dyaw = curvature * dist
-        mid = pose.heading + 0.5 * dyaw
-        return AgentPose(pose.x + dist * np.cos(mid), pose.y + dist * np.sin(mid),
-                         wrap_angle(pose.heading + dyaw), new_speed)
+        action = np.asarray(action, np.float64)
+        fields = np.broadcast_arrays(pose.x, pose.y, pose.heading, pose.speed, action[..., 0], action[..., 1])
+        shape = fields[0].shape
+        out = np.empty((4,) + shape)
+        _bicycle_step(*(np.ravel(f) for f in fields), self.dt, self.dt**2, self.max_accel, self.max_curvature,
+                      self.max_speed, out.reshape(4, -1))
+        return AgentPose(out[0], out[1], out[2], out[3])
 
     def inverse(self, pose: AgentPose, next_pose: AgentPose) -> np.ndarray:
         """The action [..., 2] (unclipped, normalised) taking `pose` to `next_pose`'s speed and heading."""
@@ -92,24 +93,15 @@ class BicycleModel:
         of `aim` (default `target2`): the arc through it, curvature 2 sin(alpha) / distance.
         """
         aim = target2 if aim is None else aim
-        ax, ay = aim[..., 0] - pose.x, aim[..., 1] - pose.y
-        aim_dist = np.hypot(ax, ay)
-        dx, dy = target2[..., 0] - pose.x, target2[..., 1] - pose.y
-        dist = np.hypot(dx, dy)
-        c, s = np.cos(pose.heading), np.sin(pose.heading)
-        along = dx * c + dy * s
-        # Reverse only when the target lies behind and we are not clearly moving forward.
-        backwards = (along < 0) & (pose.speed < 0.5)
-        signed = np.where(backwards, -dist, np.where(along < 0, along, dist))
-        n = np.maximum(steps2, 1)
-        accel = 2.0 * (signed - n * pose.speed * self.dt) / (n * self.dt) ** 2
-        aim_lateral = -ax * s + ay * c
-        safe = np.where(aim_dist > _EPS, aim_dist, 1.0)
-        # sin(alpha) of the aim direction relative to the travel direction.
-        sin_alpha = np.where(backwards, -aim_lateral, aim_lateral) / safe
-        curvature = np.where(aim_dist > 0.05, 2.0 * sin_alpha / safe, 0.0) * np.where(backwards, -1.0, 1.0)
+        x, y, heading, speed, t2x, t2y, n, aim_x, aim_y = np.broadcast_arrays(
+            pose.x, pose.y, pose.heading, pose.speed, target2[..., 0], target2[..., 1], np.asarray(steps2, np.int64),
+            aim[..., 0], aim[..., 1])
+        out = np.empty((x.size, 2))
+        _bicycle_track_all(*(np.ravel(v) for v in (x, y, heading, speed, t2x, t2y, n, aim_x, aim_y)), self.dt,
+                           self.max_accel, self.max_curvature, out)
+        out = out.reshape(x.shape + (2,))
         del target1  # the two-step law only needs the farther target
-        return np.clip(np.stack([accel / self.max_accel, curvature / self.max_curvature], -1), -1.0, 1.0)
+        return out
 
     def accel_curvature(self, action: np.ndarray) -> np.ndarray:
         """Physical (acceleration, curvature) of a normalised action."""
@@ -214,7 +206,6 @@ def expert_action(
     `index`: `valid_index(valid)` when the caller has it (saves recomputing it per step).
     """
     first_at_or_after, last_valid = valid_index(valid) if index is None else index
-    t = xy.shape[-2]
     step = np.asarray(step)
     if isinstance(model, DeltaModel):
         j1, j2 = next_valid_indices(valid, step, (first_at_or_after, last_valid))
@@ -223,19 +214,103 @@ def expert_action(
         target2 = gather(xy, j2[..., None, None], -2)[..., 0, :]
         h1 = gather(heading, j1[..., None], -1)[..., 0]
         return model.track(pose, target1, target2, h1, np.maximum(j1 - step, 1))
-    # The next valid logged steps 1, 2, ..., max_lookahead_steps ahead (the last valid one past the log's end,
-    # then the two-step target past that), as next_valid_indices picks the first two.
-    ks = np.minimum(step[..., None] + np.arange(1, max(max_lookahead_steps, 2) + 1), t - 1)
-    js = gather(first_at_or_after, np.broadcast_to(ks, first_at_or_after.shape[:-1] + ks.shape[-1:]), -1)
-    j2 = np.where(js[..., 1] >= t, last_valid, js[..., 1])
-    js = np.where(js >= t, j2[..., None], js)
-    pts = gather(xy, js[..., None], -2)  # [..., L, 2]
-    target1, target2, ahead = pts[..., 0, :], pts[..., 1, :], pts[..., 1:, :]
-    far = np.hypot(ahead[..., 0] - pose.x[..., None], ahead[..., 1] - pose.y[..., None]) >= min_lookahead
-    pick = np.where(far.any(-1), np.argmax(far, -1), far.shape[-1] - 1)
-    aim = gather(ahead, pick[..., None, None], -2)[..., 0, :]
-    step = np.broadcast_to(step, j2.shape)
-    return model.track(pose, target1, target2, np.maximum(j2 - step, 1), aim)
+    lead = np.broadcast_shapes(pose.x.shape, pose.y.shape, pose.heading.shape, pose.speed.shape, xy.shape[:-2],
+                               valid.shape[:-1], step.shape)
+    flat = [_flat(v, lead, extra) for v, extra in ((pose.x, 0), (pose.y, 0), (pose.heading, 0), (pose.speed, 0),
+                                                    (xy, 2), (first_at_or_after, 1), (last_valid, 0), (step, 0))]
+    out = np.empty((flat[0].shape[0], 2))
+    _bicycle_expert(*flat, model.dt, model.max_accel, model.max_curvature, min_lookahead,
+                    max(max_lookahead_steps, 2), out)
+    return out.reshape(lead + (2,))
+
+
+@njit(cache=True)
+def _bicycle_step(x: np.ndarray, y: np.ndarray, heading: np.ndarray, speed: np.ndarray, action0: np.ndarray,
+                  action1: np.ndarray, dt: float, dt2: float, max_accel: float, max_curvature: float,
+                  max_speed: float, out: np.ndarray) -> None:
+    """BicycleModel.step of M agents (flat [M] arrays) into out [4,M] = x, y, heading, speed."""
+    for m in range(x.shape[0]):
+        v = speed[m]
+        accel = clip_float(action0[m], -1.0, 1.0) * max_accel
+        curvature = clip_float(action1[m], -1.0, 1.0) * max_curvature
+        new_speed = clip_float(v + accel * dt, -max_speed, max_speed)
+        accel = (new_speed - v) / dt
+        dist = v * dt + 0.5 * accel * dt2
+        dyaw = curvature * dist
+        mid = heading[m] + 0.5 * dyaw
+        out[0, m] = x[m] + dist * math.cos(mid)
+        out[1, m] = y[m] + dist * math.sin(mid)
+        out[2, m] = float_mod(heading[m] + dyaw + math.pi, 2 * math.pi) - math.pi
+        out[3, m] = new_speed
+
+
+def _flat(v: np.ndarray, lead: tuple[int, ...], extra: int) -> np.ndarray:
+    """v [..., *tail] (its last `extra` axes) broadcast to lead + tail, flattened to [M, *tail]."""
+    tail = v.shape[v.ndim - extra:]
+    if v.shape != lead + tail:
+        v = np.broadcast_to(v, lead + tail)
+    return v.reshape((-1,) + tail)
+
+
+@njit(cache=True)
+def _bicycle_track(x: float, y: float, heading: float, speed: float, t2x: float, t2y: float, steps2: int,
+                   aim_x: float, aim_y: float, dt: float, max_accel: float, max_curvature: float
+                   ) -> tuple[float, float]:
+    """BicycleModel.track of one agent: (acceleration, curvature) normalised and clipped to [-1, 1]."""
+    ax, ay = aim_x - x, aim_y - y
+    aim_dist = math.hypot(ax, ay)
+    dx, dy = t2x - x, t2y - y
+    dist = math.hypot(dx, dy)
+    c, s = math.cos(heading), math.sin(heading)
+    along = dx * c + dy * s
+    # Reverse only when the target lies behind and we are not clearly moving forward.
+    backwards = along < 0 and speed < 0.5
+    signed = -dist if backwards else (along if along < 0 else dist)
+    n = max(steps2, 1)
+    q = n * dt
+    accel = 2.0 * (signed - n * speed * dt) / (q * q)
+    aim_lateral = -ax * s + ay * c
+    safe = aim_dist if aim_dist > _EPS else 1.0
+    # sin(alpha) of the aim direction relative to the travel direction.
+    sin_alpha = (-aim_lateral if backwards else aim_lateral) / safe
+    curvature = (2.0 * sin_alpha / safe if aim_dist > 0.05 else 0.0) * (-1.0 if backwards else 1.0)
+    return min(max(accel / max_accel, -1.0), 1.0), min(max(curvature / max_curvature, -1.0), 1.0)
+
+
+@njit(cache=True)
+def _bicycle_track_all(x: np.ndarray, y: np.ndarray, heading: np.ndarray, speed: np.ndarray, t2x: np.ndarray,
+                       t2y: np.ndarray, steps2: np.ndarray, aim_x: np.ndarray, aim_y: np.ndarray, dt: float,
+                       max_accel: float, max_curvature: float, out: np.ndarray) -> None:
+    """_bicycle_track of M agents (flat [M] arrays) into out [M,2]."""
+    for m in range(x.shape[0]):
+        out[m, 0], out[m, 1] = _bicycle_track(x[m], y[m], heading[m], speed[m], t2x[m], t2y[m], steps2[m], aim_x[m],
+                                              aim_y[m], dt, max_accel, max_curvature)
+
+
+@njit(cache=True)
+def _bicycle_expert(x: np.ndarray, y: np.ndarray, heading: np.ndarray, speed: np.ndarray, xy: np.ndarray,
+                    first_at_or_after: np.ndarray, last_valid: np.ndarray, step: np.ndarray, dt: float,
+                    max_accel: float, max_curvature: float, min_lookahead: float, lookahead_steps: int,
+                    out: np.ndarray) -> None:
+    """expert_action's bicycle loop over M agents (flat [M] poses, logs [M,T,...]): the next valid logged
+    steps 1..lookahead_steps ahead (the last valid one past the log's end, then the two-step target past that),
+    the first of them at least min_lookahead away as the aim, then BicycleModel.track."""
+    t = xy.shape[1]
+    for m in range(x.shape[0]):
+        j2 = first_at_or_after[m, min(step[m] + 2, t - 1)]
+        if j2 >= t:
+            j2 = last_valid[m]
+        pick = j2
+        for k in range(2, lookahead_steps + 1):
+            j = first_at_or_after[m, min(step[m] + k, t - 1)]
+            if j >= t:
+                j = j2
+            pick = j
+            if math.hypot(xy[m, j, 0] - x[m], xy[m, j, 1] - y[m]) >= min_lookahead:
+                break
+        out[m, 0], out[m, 1] = _bicycle_track(x[m], y[m], heading[m], speed[m], xy[m, j2, 0], xy[m, j2, 1],
+                                              max(j2 - step[m], 1), xy[m, pick, 0], xy[m, pick, 1], dt, max_accel,
+                                              max_curvature)
 
 
 def expert_actions(

@@ -1,0 +1,661 @@
+"""Fused numba kernels of the SceneBatch step: candidate road segments, offroad, collisions, route progress
+and the `agents` / `road` observation rows, one loop over the [B, A] controlled agents each.
+
+Why numba: at 16 scenes every array is tiny and numpy's per-call cost (~1-3 us per operation, hundreds
+of operations per step) was the step's cost. Each kernel performs the same floating-point operations
+in the same order as the numpy formulas it replaced (no fastmath, no FMA contraction; libm's sin, cos,
+atan2, hypot and sqrt agree bit for bit with numpy's on this platform), so results are bit-identical;
+tests/test_env_equivalence.py pins them. Compiled once per machine (`cache=True`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from mpp_env.sim.agents import path_position_into
+from mpp_env.sim.arrays import float_mod
+
+TIE_BREAK = 1e-9  # metres per index: breaks exact distance ties deterministically
+OBS_LIMIT = 1.0e4
+_HALF_PI = math.pi / 2
+
+
+@njit(cache=True, inline="always")
+def _finite32(x: float) -> np.float32:
+    """observation._finite of one value: clipped to +-OBS_LIMIT, NaN -> 0, as float32."""
+    if x != x:
+        return np.float32(0.0)
+    return np.float32(min(max(x, -OBS_LIMIT), OBS_LIMIT))
+
+
+@njit(cache=True)
+def _kth(buf: np.ndarray, n: int, k: int) -> float:
+    """The k-th smallest (0-based) of buf[:n] (no NaN), by quickselect; reorders buf[:n]."""
+    lo, hi = 0, n - 1
+    while lo < hi:
+        pivot = buf[(lo + hi) // 2]
+        i, j = lo, hi
+        while i <= j:
+            while buf[i] < pivot:
+                i += 1
+            while buf[j] > pivot:
+                j -= 1
+            if i <= j:
+                buf[i], buf[j] = buf[j], buf[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            return buf[k]
+    return buf[k]
+
+
+@njit(cache=True)
+def _smallest(keys: np.ndarray, count: int, scratch: np.ndarray, out: np.ndarray) -> int:
+    """Write the indices of the `count` smallest finite keys into out, ascending by key (ties: lower index
+    first); returns how many (fewer when fewer are finite). scratch: at least len(keys) floats."""
+    n = keys.shape[0]
+    m = 0
+    for i in range(n):
+        if np.isfinite(keys[i]):
+            scratch[m] = keys[i]
+            m += 1
+    thr = _kth(scratch, m, count - 1) if m > count else np.inf
+    r = 0
+    for i in range(n):  # the selected keys (scratch) and indices (out): those below the threshold ...
+        v = keys[i]
+        if np.isfinite(v) and v < thr:
+            scratch[r] = v
+            out[r] = i
+            r += 1
+    for i in range(n):  # ... then those at it, in index order, up to count
+        if r >= count or thr == np.inf:
+            break
+        if keys[i] == thr:
+            scratch[r] = thr
+            out[r] = i
+            r += 1
+    for j in range(1, r):  # insertion sort by key, stable
+        v, i = scratch[j], out[j]
+        k = j
+        while k > 0 and scratch[k - 1] > v:
+            scratch[k] = scratch[k - 1]
+            out[k] = out[k - 1]
+            k -= 1
+        scratch[k] = v
+        out[k] = i
+    return r
+
+
+@njit(cache=True)
+def nearest_agents(xy: np.ndarray, ctrl: np.ndarray, active: np.ndarray, others: np.ndarray, valid: np.ndarray,
+                   k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices [B,A,K] of the K nearest other valid agents `others [B,N,2]` of each controlled agent
+    (xy [B,A,2], track index ctrl [B,A]), nearest first, and their mask (also False where not `active`)."""
+    b_count, a_count, n = xy.shape[0], xy.shape[1], others.shape[1]
+    idx = np.zeros((b_count, a_count, k), np.int64)
+    mask = np.zeros((b_count, a_count, k), np.bool_)
+    keys = np.empty(n)
+    scratch = np.empty(n)
+    pick = np.empty(k, np.int64)
+    for b in range(b_count):
+        for a in range(a_count):
+            x, y = xy[b, a, 0], xy[b, a, 1]
+            for i in range(n):
+                if valid[b, i] and i != ctrl[b, a]:
+                    dx = others[b, i, 0] - x
+                    dy = others[b, i, 1] - y
+                    keys[i] = math.sqrt(dx * dx + dy * dy) + TIE_BREAK * i
+                else:
+                    keys[i] = np.inf
+            if not active[b, a]:
+                continue
+            for j in range(_smallest(keys, k, scratch, pick)):
+                idx[b, a, j] = pick[j]
+                mask[b, a, j] = True
+    return idx, mask
+
+
+@njit(cache=True)
+def agent_rows(xy: np.ndarray, heading: np.ndarray, idx: np.ndarray, mask: np.ndarray, all_xy: np.ndarray,
+               all_heading: np.ndarray, all_speed: np.ndarray, all_size: np.ndarray, object_type: np.ndarray,
+               controlled: np.ndarray, num_types: int, out: np.ndarray) -> None:
+    """The `agents` observation rows [B,A,K,9+num_types+1] of the agents idx/mask, in each controlled frame."""
+    out[:] = 0.0
+    for b in range(idx.shape[0]):
+        for a in range(idx.shape[1]):
+            ox, oy, h = xy[b, a, 0], xy[b, a, 1], heading[b, a]
+            c, s = math.cos(h), math.sin(h)
+            for j in range(idx.shape[2]):
+                if not mask[b, a, j]:
+                    continue
+                o = idx[b, a, j]
+                dx, dy = all_xy[b, o, 0] - ox, all_xy[b, o, 1] - oy
+                ax, ay = c * dx + s * dy, c * dy - s * dx
+                rel = all_heading[b, o] - h
+                ch, sh = math.cos(rel), math.sin(rel)
+                sp = all_speed[b, o]
+                row = out[b, a, j]
+                row[0] = _finite32(ax)
+                row[1] = _finite32(ay)
+                row[2] = _finite32(ch)
+                row[3] = _finite32(sh)
+                row[4] = _finite32(sp * ch)
+                row[5] = _finite32(sp * sh)
+                row[6] = _finite32(all_size[b, o, 0])
+                row[7] = _finite32(all_size[b, o, 1])
+                row[8] = _finite32(math.sqrt(ax * ax + ay * ay))
+                row[9 + min(max(object_type[b, o], 0), num_types - 1)] = 1.0
+                row[9 + num_types] = 1.0 if controlled[b, o] else 0.0
+
+
+@njit(cache=True)
+def road_rows(xy: np.ndarray, heading: np.ndarray, cand_a: np.ndarray, cand_b: np.ndarray, cand_type: np.ndarray,
+              cmask: np.ndarray, dist: np.ndarray, frac: np.ndarray, cand: np.ndarray, num_types: int,
+              out: np.ndarray, out_mask: np.ndarray) -> None:
+    """The `road` observation rows [B,A,P,7+num_types] (and mask [B,A,P]): the P closest candidate segments
+    (distance `dist`, closest point's fraction `frac` [B,A,C]), nearest first, in each controlled frame."""
+    out[:] = 0.0
+    out_mask[:] = 0
+    p = out.shape[2]
+    c_count = cand.shape[2]
+    keys = np.empty(c_count)
+    scratch = np.empty(c_count)
+    pick = np.empty(p, np.int64)
+    for b in range(cand.shape[0]):
+        for a in range(cand.shape[1]):
+            for i in range(c_count):
+                keys[i] = dist[b, a, i] + TIE_BREAK * cand[b, a, i] if cmask[b, a, i] else np.inf
+            picked = _smallest(keys, p, scratch, pick)
+            if picked == 0:
+                continue
+            ox, oy, h = xy[b, a, 0], xy[b, a, 1], heading[b, a]
+            c, s = math.cos(h), math.sin(h)
+            for j in range(picked):
+                i = pick[j]
+                gax, gay = cand_a[b, a, i, 0], cand_a[b, a, i, 1]
+                gbx, gby = cand_b[b, a, i, 0], cand_b[b, a, i, 1]
+                t = frac[b, a, i]
+                qx, qy = gax + t * (gbx - gax), gay + t * (gby - gay)
+                dx, dy = gax - ox, gay - oy
+                out[b, a, j, 0] = _finite32(c * dx + s * dy)
+                out[b, a, j, 1] = _finite32(c * dy - s * dx)
+                dx, dy = gbx - ox, gby - oy
+                out[b, a, j, 2] = _finite32(c * dx + s * dy)
+                out[b, a, j, 3] = _finite32(c * dy - s * dx)
+                dx, dy = qx - ox, qy - oy
+                lx, ly = c * dx + s * dy, c * dy - s * dx
+                out[b, a, j, 4] = _finite32(lx)
+                out[b, a, j, 5] = _finite32(ly)
+                out[b, a, j, 6] = _finite32(math.sqrt(lx * lx + ly * ly))
+                out[b, a, j, 7 + min(max(cand_type[b, a, i], 0), num_types - 1)] = 1.0
+                out_mask[b, a, j] = 1
+
+
+@njit(cache=True)
+def refresh_candidates(xy: np.ndarray, ctrl_mask: np.ndarray, force: np.ndarray, map_seg: np.ndarray,
+                       seg_mask: np.ndarray, seg_a: np.ndarray, seg_b: np.ndarray, seg_type: np.ndarray,
+                       is_lane: np.ndarray, is_edge: np.ndarray, p: int, cand: np.ndarray, cand_mask: np.ndarray,
+                       cand_center: np.ndarray, cand_reach: np.ndarray, cand_a: np.ndarray, cand_b: np.ndarray,
+                       cand_type: np.ndarray, cand_lane: np.ndarray, cand_edge: np.ndarray,
+                       fields: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> int:
+    """Recompute the C nearest-segment candidates (index order) of the agents that moved beyond the distance
+    that keeps the P closest exact (half the gap between the P-th and the last candidate's distance), or
+    `force`d; returns how many were refreshed. All outputs [B,A,...] are written in place."""
+    c_count = cand.shape[2]
+    s_count = map_seg.shape[2]
+    keys = np.empty(s_count)
+    scratch = np.empty(max(s_count, c_count))
+    refreshed = 0
+    for b in range(xy.shape[0]):
+        for a in range(xy.shape[1]):
+            x, y = xy[b, a, 0], xy[b, a, 1]
+            dx, dy = x - cand_center[b, a, 0], y - cand_center[b, a, 1]
+            need = force[b, a] or math.sqrt(dx * dx + dy * dy) > cand_reach[b, a]
+            if not need or not (ctrl_mask[b, a] or cand_reach[b, a] < 0):
+                continue
+            refreshed += 1
+            for i in range(s_count):
+                if seg_mask[b, i]:
+                    apx, apy = x - map_seg[b, 0, i], y - map_seg[b, 1, i]
+                    abx, aby = map_seg[b, 2, i], map_seg[b, 3, i]
+                    t = min(max((apx * abx + apy * aby) / map_seg[b, 4, i], 0.0), 1.0)
+                    ex, ey = apx - t * abx, apy - t * aby
+                    keys[i] = math.sqrt(ex * ex + ey * ey) + TIE_BREAK * i
+                else:
+                    keys[i] = np.inf
+            cand[b, a] = 0
+            cand_mask[b, a] = False
+            if s_count > c_count:
+                # The C smallest keys (every key is unique; padding keys are inf and fill up to C).
+                m = 0
+                for i in range(s_count):
+                    if np.isfinite(keys[i]):
+                        scratch[m] = keys[i]
+                        m += 1
+                thr = _kth(scratch, m, c_count - 1) if m > c_count else np.inf
+                m = 0
+                for i in range(s_count):  # below the threshold, then at it (up to C)
+                    if keys[i] < thr:
+                        cand[b, a, m] = i
+                        cand_mask[b, a, m] = True
+                        m += 1
+                for i in range(s_count):
+                    if m >= c_count or not np.isfinite(thr):
+                        break
+                    if keys[i] == thr:
+                        cand[b, a, m] = i
+                        cand_mask[b, a, m] = True
+                        m += 1
+                all_real = m >= c_count
+                for i in range(s_count):
+                    if m >= c_count:
+                        break
+                    if not np.isfinite(keys[i]):
+                        cand[b, a, m] = i
+                        m += 1
+                if all_real:
+                    for j in range(c_count):
+                        scratch[j] = keys[cand[b, a, j]]
+                    r_p = _kth(scratch, c_count, p - 1) if p <= c_count else np.inf
+                    r_c = thr
+                    gap = r_c - (r_p if np.isfinite(r_p) else r_c)
+                    if not np.isfinite(gap):
+                        gap = 0.0
+                    cand_reach[b, a] = 0.5 * max(gap, 0.0)
+                else:
+                    cand_reach[b, a] = np.inf
+            else:
+                for i in range(s_count):
+                    cand[b, a, i] = i
+                    cand_mask[b, a, i] = np.isfinite(keys[i])
+                cand_reach[b, a] = np.inf
+            cand_center[b, a, 0], cand_center[b, a, 1] = x, y
+            for j in range(c_count):
+                i = cand[b, a, j]
+                cand_a[b, a, j, 0], cand_a[b, a, j, 1] = seg_a[b, i, 0], seg_a[b, i, 1]
+                cand_b[b, a, j, 0], cand_b[b, a, j, 1] = seg_b[b, i, 0], seg_b[b, i, 1]
+                kind = seg_type[b, i]
+                cand_type[b, a, j] = kind
+                cand_lane[b, a, j] = is_lane[kind]
+                cand_edge[b, a, j] = is_edge[kind]
+                for f in range(5):
+                    fields[f][b, a, j] = map_seg[b, f, i]
+    return refreshed
+
+
+@njit(cache=True, inline="always")
+def _cross(ox: float, oy: float, ux: float, uy: float, vx: float, vy: float) -> float:
+    return (ux - ox) * (vy - oy) - (uy - oy) * (vx - ox)
+
+
+@njit(cache=True)
+def candidate_distance(xy: np.ndarray, fields: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+                       dist: np.ndarray, frac: np.ndarray) -> None:
+    """closed_loop.distance_to_segments from each controlled agent xy [B,A,2] to its candidates (prepared
+    fields [B,A,C]): distance and the closest point's fraction, written into dist, frac [B,A,C]."""
+    ax_, ay_, abx_, aby_, ab2_ = fields
+    for b in range(dist.shape[0]):
+        for a in range(dist.shape[1]):
+            x, y = xy[b, a, 0], xy[b, a, 1]
+            for i in range(dist.shape[2]):
+                apx, apy = x - ax_[b, a, i], y - ay_[b, a, i]
+                abx, aby = abx_[b, a, i], aby_[b, a, i]
+                t = min(max((apx * abx + apy * aby) / ab2_[b, a, i], 0.0), 1.0)
+                ex, ey = apx - t * abx, apy - t * aby
+                dist[b, a, i], frac[b, a, i] = math.sqrt(ex * ex + ey * ey), t
+
+
+@njit(cache=True)
+def offroad(xy: np.ndarray, prev_xy: np.ndarray, dist: np.ndarray, cand_a: np.ndarray, cand_b: np.ndarray,
+            cand_mask: np.ndarray, ctrl_mask: np.ndarray, cand_lane: np.ndarray, cand_edge: np.ndarray,
+            max_lane_distance: float, edge_lane_distance: float) -> tuple[np.ndarray, np.ndarray]:
+    """closed_loop.offroad on the candidate segments (distances `dist` [B,A,C]) of the step prev_xy -> xy:
+    (offroad [B,A], distance to the nearest lane centre [B,A], 0 where no lane is near)."""
+    b_count, a_count, c_count = cand_mask.shape
+    off = np.zeros((b_count, a_count), np.bool_)
+    lane_out = np.zeros((b_count, a_count))
+    for b in range(b_count):
+        for a in range(a_count):
+            if not ctrl_mask[b, a]:
+                continue
+            x, y = xy[b, a, 0], xy[b, a, 1]
+            x0, y0 = prev_xy[b, a, 0], prev_xy[b, a, 1]
+            crossed = False
+            has_lanes = False
+            lane = np.inf
+            for i in range(c_count):
+                if not cand_mask[b, a, i]:
+                    continue
+                if cand_lane[b, a, i]:
+                    d = dist[b, a, i]
+                    has_lanes = True
+                    if d != d or lane != lane:
+                        lane = np.nan
+                    elif d < lane:
+                        lane = d
+                if cand_edge[b, a, i] and not crossed:
+                    px, py = cand_a[b, a, i, 0], cand_a[b, a, i, 1]
+                    qx, qy = cand_b[b, a, i, 0], cand_b[b, a, i, 1]
+                    d1, d2 = _cross(px, py, qx, qy, x0, y0), _cross(px, py, qx, qy, x, y)
+                    d3, d4 = _cross(x0, y0, x, y, px, py), _cross(x0, y0, x, y, qx, qy)
+                    crossed = (d1 * d2 < 0) and (d3 * d4 < 0)
+            far = has_lanes and lane > max_lane_distance
+            off[b, a] = far or (crossed and (not has_lanes or lane > edge_lane_distance))
+            lane_out[b, a] = lane if has_lanes else 0.0
+    return off, lane_out
+
+
+@njit(cache=True)
+def _box_corners(x: float, y: float, h: float, length: float, width: float, out: np.ndarray) -> None:
+    c, s = math.cos(h), math.sin(h)
+    half_l, half_w = 0.5 * length, 0.5 * width
+    for j, (sl, sw) in enumerate(((1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0))):
+        lx, ly = sl * half_l, sw * half_w
+        out[j, 0] = x + c * lx - s * ly
+        out[j, 1] = y + s * lx + c * ly
+
+
+@njit(cache=True)
+def _overlap(ca: np.ndarray, cb: np.ndarray, ha: float, hb: float) -> bool:
+    """closed_loop.boxes_overlap of two boxes' corners [4,2] (headings ha, hb): the separating-axis test."""
+    for angle in (ha, ha + _HALF_PI, hb, hb + _HALF_PI):
+        ux, uy = math.cos(angle), math.sin(angle)
+        a_min, a_max, b_min, b_max = np.inf, -np.inf, np.inf, -np.inf
+        for j in range(4):
+            pa = ux * ca[j, 0] + uy * ca[j, 1]
+            pb = ux * cb[j, 0] + uy * cb[j, 1]
+            a_min, a_max = min(a_min, pa), max(a_max, pa)
+            b_min, b_max = min(b_min, pb), max(b_max, pb)
+        if a_max < b_min or b_max < a_min:
+            return False
+    return True
+
+
+@njit(cache=True)
+def collisions(xy: np.ndarray, heading: np.ndarray, size: np.ndarray, index: np.ndarray, all_xy: np.ndarray,
+               all_heading: np.ndarray, all_size: np.ndarray, all_valid: np.ndarray) -> np.ndarray:
+    """closed_loop.collisions' first output: controlled boxes [B,A] against every valid agent [B,N] but themselves."""
+    b_count, a_count, n = xy.shape[0], xy.shape[1], all_xy.shape[1]
+    out = np.zeros((b_count, a_count), np.bool_)
+    ca, cb = np.empty((4, 2)), np.empty((4, 2))
+    for b in range(b_count):
+        for a in range(a_count):
+            x, y, h = xy[b, a, 0], xy[b, a, 1], heading[b, a]
+            r_a = math.hypot(size[b, a, 0], size[b, a, 1])
+            corners = False
+            for i in range(n):
+                if not all_valid[b, i] or i == index[b, a]:
+                    continue
+                dx, dy = x - all_xy[b, i, 0], y - all_xy[b, i, 1]
+                reach = 0.5 * (r_a + math.hypot(all_size[b, i, 0], all_size[b, i, 1]))
+                if dx * dx + dy * dy > reach * reach:
+                    continue
+                if not corners:
+                    _box_corners(x, y, h, size[b, a, 0], size[b, a, 1], ca)
+                    corners = True
+                _box_corners(all_xy[b, i, 0], all_xy[b, i, 1], all_heading[b, i], all_size[b, i, 0],
+                             all_size[b, i, 1], cb)
+                if _overlap(ca, cb, h, all_heading[b, i]):
+                    out[b, a] = True
+                    break
+    return out
+
+
+@njit(cache=True)
+def route_progress(xy: np.ndarray, route_xy: np.ndarray, route_s: np.ndarray, route_count: np.ndarray) -> np.ndarray:
+    """closed_loop.route_progress: arc length [B,A] of the projection of xy onto the logged routes [B,A,T,2]."""
+    b_count, a_count, t_count = route_s.shape
+    out = np.zeros((b_count, a_count))
+    if t_count < 2:
+        return out
+    for b in range(b_count):
+        for a in range(a_count):
+            x, y = xy[b, a, 0], xy[b, a, 1]
+            real = max(route_count[b, a] - 1, 1)
+            best, best_i, best_t = np.inf, 0, 0.0
+            found_nan = False
+            for i in range(t_count - 1):
+                ax, ay = route_xy[b, a, i, 0], route_xy[b, a, i, 1]
+                abx, aby = route_xy[b, a, i + 1, 0] - ax, route_xy[b, a, i + 1, 1] - ay
+                ab2 = max(abx * abx + aby * aby, 1e-12)
+                apx, apy = x - ax, y - ay
+                t = min(max((apx * abx + apy * aby) / ab2, 0.0), 1.0)
+                ex, ey = apx - t * abx, apy - t * aby
+                d = math.sqrt(ex * ex + ey * ey) if i < real else np.inf
+                if d != d:
+                    if not found_nan:
+                        best_i, best_t, found_nan = i, t, True
+                elif d < best and not found_nan:
+                    best, best_i, best_t = d, i, t
+            s0, s1 = route_s[b, a, best_i], route_s[b, a, best_i + 1]
+            out[b, a] = s0 + best_t * (s1 - s0)
+    return out
+
+
+@njit(cache=True, inline="always")
+def _clip_or_zero(x: float, low: float, high: float, keep: bool) -> float:
+    """x clipped to [low, high]; 0 where not `keep` or NaN (the reward terms' rule)."""
+    if not keep or x != x:
+        return 0.0
+    return min(max(x, low), high)
+
+
+@njit(cache=True)
+def step_terms(xy: np.ndarray, prev_xy: np.ndarray, sim_xy: np.ndarray, sim_heading: np.ndarray,
+               sim_speed: np.ndarray, csel: np.ndarray, step: np.ndarray, dt: np.ndarray, log_xy: np.ndarray,
+               log_valid: np.ndarray, goal_xy: np.ndarray, goal_given: np.ndarray, active: np.ndarray,
+               prog: np.ndarray, progress: np.ndarray, route_s0: np.ndarray, collided: np.ndarray, off: np.ndarray,
+               weights: np.ndarray, goal_radius: float, accel_limit: float, curvature_limit: float,
+               min_distance: float, stacked: np.ndarray, reward: np.ndarray, metrics: np.ndarray,
+               flags: np.ndarray) -> None:
+    """The per-step closed-loop metrics, reward terms and reward of the controlled agents [B,A] (see
+    SceneBatch._evaluate): progress (updates `progress` and `goal_given` in place), log divergence,
+    kinematics (acceleration, curvature, jerk from the last three simulated steps), infeasibility, goal.
+
+    Writes stacked [6,B,A] (the terms in _TERM_ORDER), reward [B,A], metrics [6,B,A] = (progress,
+    log_divergence, jerk, accel, curvature, unused) and flags [4,B,A] = (collision, offroad, goal_reached,
+    infeasible)."""
+    t_count = sim_speed.shape[2]
+    for b in range(xy.shape[0]):
+        d_t = dt[b]
+        for a in range(xy.shape[1]):
+            act = active[b, a]
+            x, y = xy[b, a, 0], xy[b, a, 1]
+            p = prog[b, a]
+            delta = p - progress[b, a] if act else 0.0
+            if act:
+                progress[b, a] = p
+            t_now = step[b]
+            if log_valid[b, a, t_now]:
+                dx, dy = x - log_xy[b, a, t_now, 0], y - log_xy[b, a, t_now, 1]
+                divergence = math.sqrt(dx * dx + dy * dy)
+            else:
+                divergence = 0.0
+            i = csel[b, a]
+            t1 = min(max(t_now - 2, 0), t_count - 1)
+            t2 = min(max(t_now - 1, 0), t_count - 1)
+            t3 = min(max(t_now, 0), t_count - 1)
+            a1 = (sim_speed[b, i, t2] - sim_speed[b, i, t1]) / d_t
+            a2 = (sim_speed[b, i, t3] - sim_speed[b, i, t2]) / d_t
+            jerk = (a2 - a1) / d_t
+            ex, ey = sim_xy[b, i, t3, 0] - sim_xy[b, i, t2, 0], sim_xy[b, i, t3, 1] - sim_xy[b, i, t2, 1]
+            dist = math.sqrt(ex * ex + ey * ey)
+            dyaw = float_mod(sim_heading[b, i, t3] - sim_heading[b, i, t2] + math.pi, 2 * math.pi) - math.pi
+            curvature = dyaw / max(dist, 1e-6) if dist > 1e-6 else 0.0
+            sx, sy = x - prev_xy[b, a, 0], y - prev_xy[b, a, 1]
+            step_dist = math.sqrt(sx * sx + sy * sy)
+            infeasible = abs(a2) > accel_limit or (abs(curvature) > curvature_limit and step_dist > min_distance)
+            gx, gy = x - goal_xy[b, a, 0], y - goal_xy[b, a, 1]
+            at_goal = math.sqrt(gx * gx + gy * gy) < goal_radius
+            goal_now = at_goal and not goal_given[b, a] and act
+            if goal_now:
+                goal_given[b, a] = True
+            collision = collided[b, a] and act
+            offroad = off[b, a] and act
+            terms = (_clip_or_zero(delta, -10.0, 10.0, act), 1.0 if collision else 0.0, 1.0 if offroad else 0.0,
+                     _clip_or_zero(divergence, 0.0, 100.0, act), _clip_or_zero(abs(jerk), -np.inf, 50.0, act),
+                     1.0 if goal_now else 0.0)
+            r = 0.0
+            for k in range(6):
+                stacked[k, b, a] = terms[k]
+                r = weights[k] * terms[k] if k == 0 else r + weights[k] * terms[k]
+            reward[b, a] = r
+            metrics[0, b, a] = p - route_s0[b, a]
+            metrics[1, b, a] = divergence
+            metrics[2, b, a] = jerk
+            metrics[3, b, a] = a2
+            metrics[4, b, a] = curvature
+            flags[0, b, a] = collision
+            flags[1, b, a] = offroad
+            flags[2, b, a] = at_goal and act
+            flags[3, b, a] = infeasible
+
+
+@njit(cache=True)
+def ego_rows(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, sim_speed: np.ndarray, sim_heading: np.ndarray,
+             sim_valid: np.ndarray, csel: np.ndarray, step: np.ndarray, start_step: np.ndarray, last_step: np.ndarray,
+             dt: np.ndarray, kinematics_from_history: bool, size: np.ndarray, goal_xy: np.ndarray, log_xy: np.ndarray,
+             log_valid: np.ndarray, progress: np.ndarray, route_s0: np.ndarray, route_len: np.ndarray,
+             lane: np.ndarray, active: np.ndarray, out: np.ndarray) -> None:
+    """The `ego` observation rows [B,A,12] (see observation.py's docstring), zero where not `active`."""
+    t_count = sim_speed.shape[2]
+    for b in range(xy.shape[0]):
+        d_t = dt[b]
+        t_now = step[b]
+        t_prev = min(max(t_now - 1, 0), t_count - 1)
+        for a in range(xy.shape[1]):
+            row = out[b, a]
+            if not active[b, a]:
+                row[:] = 0.0
+                continue
+            i = csel[b, a]
+            first = (t_now == start_step[b] and not kinematics_from_history) or not sim_valid[b, i, t_prev]
+            ox, oy, h, v = xy[b, a, 0], xy[b, a, 1], heading[b, a], speed[b, a]
+            c, s = math.cos(h), math.sin(h)
+            turn = h - sim_heading[b, i, t_prev]
+            gx, gy = goal_xy[b, a, 0] - ox, goal_xy[b, a, 1] - oy
+            row[0] = _finite32(v)
+            row[1] = _finite32(0.0 if first else (v - sim_speed[b, i, t_prev]) / d_t)
+            row[2] = _finite32(0.0 if first else math.atan2(math.sin(turn), math.cos(turn)) / d_t)
+            row[3] = _finite32(size[b, a, 0])
+            row[4] = _finite32(size[b, a, 1])
+            row[5] = _finite32(c * gx + s * gy)
+            row[6] = _finite32(c * gy - s * gx)
+            row[7] = _finite32((last_step[b] - t_now) * d_t)
+            row[8] = _finite32((progress[b, a] - route_s0[b, a]) / route_len[b, a])
+            row[9] = _finite32(lane[b, a])
+            if log_valid[b, a, t_now]:
+                lx, ly = log_xy[b, a, t_now, 0] - ox, log_xy[b, a, t_now, 1] - oy
+                row[10] = _finite32(c * lx + s * ly)
+                row[11] = _finite32(c * ly - s * lx)
+            else:
+                row[10] = 0.0
+                row[11] = 0.0
+
+
+@njit(cache=True)
+def route_rows(xy: np.ndarray, heading: np.ndarray, path_xy: np.ndarray, path_s: np.ndarray, progress: np.ndarray,
+               route_total: np.ndarray, spacing: float, active: np.ndarray, out: np.ndarray) -> None:
+    """The `route` observation rows [B,A,R,2]: points every `spacing` metres ahead of `progress` along each
+    controlled agent's logged path (the last one repeated past its end), zero where not `active`."""
+    b_count, a_count, r_count = out.shape[0], out.shape[1], out.shape[2]
+    s_ahead = np.empty((b_count, a_count, r_count))
+    for b in range(b_count):
+        for a in range(a_count):
+            for k in range(r_count):
+                s_ahead[b, a, k] = min(progress[b, a] + spacing * (k + 1), route_total[b, a, 0])
+    pts = np.empty((b_count, a_count, r_count, 2))
+    path_position_into(path_xy, path_s, s_ahead, pts, np.empty((b_count, a_count, r_count)))
+    for b in range(b_count):
+        for a in range(a_count):
+            if not active[b, a]:
+                out[b, a] = 0.0
+                continue
+            ox, oy, h = xy[b, a, 0], xy[b, a, 1], heading[b, a]
+            c, s = math.cos(h), math.sin(h)
+            for k in range(r_count):
+                dx, dy = pts[b, a, k, 0] - ox, pts[b, a, k, 1] - oy
+                out[b, a, k, 0] = _finite32(c * dx + s * dy)
+                out[b, a, k, 1] = _finite32(c * dy - s * dx)
+
+
+@njit(cache=True)
+def current(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, valid: np.ndarray, step: np.ndarray,
+            csel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                       np.ndarray]:
+    """Every agent's simulated xy [B,N,2], heading, speed, valid [B,N] at each scene's step (clipped to the
+    padding), and the controlled agents' (csel [B,A]) xy [B,A,2], heading and speed [B,A]."""
+    b_count, n, t_count = heading.shape
+    a_count = csel.shape[1]
+    o_xy, o_h, o_s, o_v = np.empty((b_count, n, 2)), np.empty((b_count, n)), np.empty((b_count, n)), \
+        np.empty((b_count, n), np.bool_)
+    c_xy, c_h, c_s = np.empty((b_count, a_count, 2)), np.empty((b_count, a_count)), np.empty((b_count, a_count))
+    for b in range(b_count):
+        t = min(max(step[b], 0), t_count - 1)
+        for i in range(n):
+            o_xy[b, i, 0], o_xy[b, i, 1] = xy[b, i, t, 0], xy[b, i, t, 1]
+            o_h[b, i], o_s[b, i], o_v[b, i] = heading[b, i, t], speed[b, i, t], valid[b, i, t]
+        for a in range(a_count):
+            i = csel[b, a]
+            c_xy[b, a, 0], c_xy[b, a, 1] = xy[b, i, t, 0], xy[b, i, t, 1]
+            c_h[b, a], c_s[b, a] = heading[b, i, t], speed[b, i, t]
+    return o_xy, o_h, o_s, o_v, c_xy, c_h, c_s
+
+
+@njit(cache=True)
+def _write_controlled(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, valid: np.ndarray,
+                      agent_mask: np.ndarray, b: int, t: int, ctrl: np.ndarray, ctrl_mask: np.ndarray,
+                      active: np.ndarray, new_xy: np.ndarray, new_heading: np.ndarray, new_speed: np.ndarray) -> None:
+    for a in range(ctrl.shape[1]):
+        if ctrl_mask[b, a]:
+            i = ctrl[b, a]
+            xy[b, i, t, 0], xy[b, i, t, 1] = new_xy[b, a, 0], new_xy[b, a, 1]
+            heading[b, i, t], speed[b, i, t] = new_heading[b, a], new_speed[b, a]
+            valid[b, i, t] = active[b, a] and agent_mask[b, i]
+
+
+@njit(cache=True)
+def advance_log(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, valid: np.ndarray, log_xy: np.ndarray,
+                log_heading: np.ndarray, log_speed: np.ndarray, log_valid: np.ndarray, agent_mask: np.ndarray,
+                step: np.ndarray, last_step: np.ndarray, scenes: np.ndarray, ctrl: np.ndarray, ctrl_mask: np.ndarray,
+                active: np.ndarray, new_xy: np.ndarray, new_heading: np.ndarray, new_speed: np.ndarray) -> None:
+    """sim.state.advance of the `scenes` not done, every agent replaying its log but the controlled ones
+    (ctrl [B,A] where ctrl_mask), which move to new_xy/new_heading/new_speed (valid where `active`)."""
+    for b in range(step.shape[0]):
+        if not scenes[b] or step[b] >= last_step[b]:
+            continue
+        t = step[b] + 1
+        for i in range(xy.shape[1]):
+            xy[b, i, t, 0], xy[b, i, t, 1] = log_xy[b, i, t, 0], log_xy[b, i, t, 1]
+            heading[b, i, t], speed[b, i, t] = log_heading[b, i, t], log_speed[b, i, t]
+            valid[b, i, t] = log_valid[b, i, t] and agent_mask[b, i]
+        _write_controlled(xy, heading, speed, valid, agent_mask, b, t, ctrl, ctrl_mask, active, new_xy, new_heading,
+                          new_speed)
+        step[b] = t
+
+
+@njit(cache=True)
+def advance_to(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, valid: np.ndarray, next_xy: np.ndarray,
+               next_heading: np.ndarray, next_speed: np.ndarray, next_valid: np.ndarray, agent_mask: np.ndarray,
+               step: np.ndarray, last_step: np.ndarray, scenes: np.ndarray, ctrl: np.ndarray, ctrl_mask: np.ndarray,
+               active: np.ndarray, new_xy: np.ndarray, new_heading: np.ndarray, new_speed: np.ndarray) -> None:
+    """advance_log with the other agents' next state given ([B,N,...]: the sim agents' and the log's)."""
+    for b in range(step.shape[0]):
+        if not scenes[b] or step[b] >= last_step[b]:
+            continue
+        t = step[b] + 1
+        for i in range(xy.shape[1]):
+            xy[b, i, t, 0], xy[b, i, t, 1] = next_xy[b, i, 0], next_xy[b, i, 1]
+            heading[b, i, t], speed[b, i, t] = next_heading[b, i], next_speed[b, i]
+            valid[b, i, t] = next_valid[b, i] and agent_mask[b, i]
+        _write_controlled(xy, heading, speed, valid, agent_mask, b, t, ctrl, ctrl_mask, active, new_xy, new_heading,
+                          new_speed)
+        step[b] = t
+

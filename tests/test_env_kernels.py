@@ -1,0 +1,152 @@
+"""The numba kernels of the engine against the numpy formulas they replaced (closed_loop's metrics, the old
+path_position / bicycle step / selection code), bit for bit, and image loads against full loads."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import mpp_env
+from mpp_env.data.random_scenario import random_scenario
+from mpp_env.envs import kernels
+from mpp_env.envs.batch import SceneBatch
+from mpp_env.envs.config import EnvConfig
+from mpp_env.metrics import closed_loop as cl
+from mpp_env.sim.agents import LoggedPaths, path_position
+from mpp_env.sim.arrays import float_mod
+from mpp_env.sim.dynamics import AgentPose, BicycleModel
+
+RNG = np.random.default_rng(0)
+
+
+def test_selection_matches_a_stable_argsort():
+    scratch, out = np.empty(300), np.empty(64, np.int64)
+    for _ in range(50):
+        n = int(RNG.integers(1, 300))
+        keys = RNG.uniform(0, 50, n).round(1)  # many exact ties
+        keys[RNG.random(n) < 0.2] = np.inf
+        keys[RNG.random(n) < 0.05] = np.nan
+        count = int(RNG.integers(1, 64))
+        got = kernels._smallest(keys, count, scratch, out)
+        finite = np.flatnonzero(np.isfinite(keys))
+        want = finite[np.argsort(keys[finite], kind="stable")][:count]
+        assert got == len(want)
+        # Ties at the threshold may pick any of the tied indices; the keys picked and their order may not differ.
+        np.testing.assert_array_equal(keys[out[:got]], keys[want])
+
+
+def test_collisions_and_offroad_match_closed_loop():
+    b, a, n, c = 5, 3, 30, 40
+    xy = RNG.uniform(-20, 20, (b, a, 2))
+    heading = RNG.uniform(-4, 4, (b, a))
+    size = RNG.uniform(1, 5, (b, a, 2))
+    index = RNG.integers(-1, n, (b, a))
+    all_xy, all_heading = RNG.uniform(-20, 20, (b, n, 2)), RNG.uniform(-4, 4, (b, n))
+    all_size, all_valid = RNG.uniform(1, 5, (b, n, 2)), RNG.random((b, n)) < 0.8
+    want, _ = cl.collisions(xy, heading, size, index, all_xy, all_heading, all_size, all_valid)
+    got = kernels.collisions(xy, heading, size, index, all_xy, all_heading, all_size, all_valid)
+    assert want.any() and not want.all()
+    np.testing.assert_array_equal(got, want)
+
+    prev = xy + RNG.normal(0, 2, xy.shape)
+    seg_a, seg_b = RNG.uniform(-20, 20, (b, a, c, 2)), RNG.uniform(-20, 20, (b, a, c, 2))
+    seg = cl.segments(seg_a, seg_b)
+    fields = tuple(np.ascontiguousarray(f) for f in (seg.ax, seg.ay, seg.abx, seg.aby, seg.ab2))
+    mask, ctrl_mask = RNG.random((b, a, c)) < 0.7, RNG.random((b, a)) < 0.8
+    lane, edge = RNG.random((b, a, c)) < 0.5, RNG.random((b, a, c)) < 0.3
+    dist, frac = np.empty((b, a, c)), np.empty((b, a, c))
+    kernels.candidate_distance(xy, fields, dist, frac)
+    want_d, want_t = cl.distance_to_segments(xy[:, :, None], seg)
+    np.testing.assert_array_equal(dist, want_d)
+    np.testing.assert_array_equal(frac, want_t)
+    m = mask & ctrl_mask[..., None]
+    crossed = (cl.segments_intersect(prev[:, :, None], xy[:, :, None], seg_a, seg_b) & m & edge).any(-1)
+    for max_lane in (1.0, 3.0, 8.0):
+        want_off, want_lane = cl.offroad_from(want_d, m & lane, crossed, max_lane, 1.5)
+        off, lane_d = kernels.offroad(xy, prev, dist, seg_a, seg_b, mask, ctrl_mask, lane, edge, max_lane, 1.5)
+        np.testing.assert_array_equal(off, want_off)
+        np.testing.assert_array_equal(lane_d, want_lane)
+
+
+def test_route_progress_and_path_position_match_numpy():
+    b, n, t, k = 4, 6, 20, 7
+    steps = RNG.normal(0, 1, (b, n, t, 2)).cumsum(2)
+    count = RNG.integers(1, t + 1, (b, n))
+    steps = np.where(np.arange(t)[None, None, :, None] < count[..., None, None], steps,
+                     np.take_along_axis(steps, np.maximum(count - 1, 0)[..., None, None].repeat(2, -1), 2))
+    s = np.concatenate([np.zeros((b, n, 1)), np.cumsum(np.linalg.norm(np.diff(steps, axis=2), axis=-1), -1)], -1)
+    xy = RNG.normal(0, 5, (b, n, 2))
+    np.testing.assert_array_equal(kernels.route_progress(xy, steps, s, count), cl.route_progress(xy, steps, s, count))
+
+    query = RNG.uniform(-2, 25, (b, n, k))
+    got_xy, got_h = path_position(LoggedPaths(steps, s, count, np.zeros((b, n))), query)
+    # The numpy formula path_position had before its kernel.
+    i = np.clip((s[:, :, None, :] <= query[..., None]).sum(-1) - 1, 0, max(t - 2, 0))
+    j = np.minimum(i + 1, t - 1)
+    s0, s1 = np.take_along_axis(s, i, -1), np.take_along_axis(s, j, -1)
+    pa = np.take_along_axis(steps, i[..., None].repeat(2, -1), 2)
+    pb = np.take_along_axis(steps, j[..., None].repeat(2, -1), 2)
+    direction = pb - pa
+    norm = np.linalg.norm(direction, axis=-1)
+    unit = np.where(norm[..., None] > 1e-6, direction / np.maximum(norm, 1e-6)[..., None], 0.0)
+    frac = np.clip(np.where(s1 - s0 > 1e-6, (query - s0) / np.maximum(s1 - s0, 1e-6), 0.0), 0.0, 1.0)
+    want_xy = pa + frac[..., None] * direction + np.maximum(query - s1, 0.0)[..., None] * unit
+    np.testing.assert_array_equal(got_xy, want_xy)
+    np.testing.assert_array_equal(got_h, np.arctan2(unit[..., 1], unit[..., 0]))
+
+
+def test_bicycle_step_and_float_mod_match_numpy():
+    model = BicycleModel()
+    m = 2000
+    pose = AgentPose(RNG.normal(0, 50, m), RNG.normal(0, 50, m), RNG.uniform(-7, 7, m), RNG.uniform(-60, 60, m))
+    action = RNG.uniform(-1.5, 1.5, (m, 2))
+    action[:5] = np.nan
+    got = model.step(pose, action)
+    # The numpy formula BicycleModel.step had before its kernel.
+    act = np.clip(action, -1.0, 1.0)
+    new_speed = np.clip(pose.speed + act[:, 0] * model.max_accel * model.dt, -model.max_speed, model.max_speed)
+    accel = (new_speed - pose.speed) / model.dt
+    dist = pose.speed * model.dt + 0.5 * accel * model.dt**2
+    dyaw = act[:, 1] * model.max_curvature * dist
+    mid = pose.heading + 0.5 * dyaw
+    want = (pose.x + dist * np.cos(mid), pose.y + dist * np.sin(mid),
+            (pose.heading + dyaw + np.pi) % (2 * np.pi) - np.pi, new_speed)
+    for g, w in zip((got.x, got.y, got.heading, got.speed), want):
+        np.testing.assert_array_equal(g, w)
+    one = model.step(AgentPose(1.0, 2.0, 0.5, 3.0), np.array([0.2, -0.4]))
+    assert np.shape(one.x) == () and np.isfinite(one.heading)
+    for a in np.concatenate([RNG.uniform(-30, 30, 200), [0.0, -0.0, np.pi, -np.pi, 2 * np.pi]]):
+        want = np.float64(a) % (2 * np.pi)
+        assert float_mod(a, 2 * np.pi) == want and np.signbit(float_mod(a, 2 * np.pi)) == np.signbit(want)
+
+
+@pytest.mark.parametrize("sim_agents", ["log", "idm"])
+def test_image_load_equals_a_full_load(sim_agents):
+    scenes = [random_scenario(i, num_tracks=5 + 3 * i, num_steps=30 + 5 * i, num_map_points=150 + 100 * i,
+                              num_polylines=8 + 4 * i, num_signals=2)
+              for i in range(3)]
+    cfg = EnvConfig(data=scenes, predictor=None, sim_agents=sim_agents)
+    ctrl = [np.array([0]), np.array([1]), np.array([0])]
+    warm = SceneBatch(cfg, 3)
+    warm.load([0, 1, 2], scenes, ctrl)
+    for _ in range(6):
+        warm.step(RNG.uniform(-1, 1, (3, 1, 2)))
+    full_load = warm._load_slot
+    warm._load_slot = None  # the image path must not take the full load's steps
+    warm.load([1], [scenes[0]], [ctrl[0]])  # scene 0 again, into slot 1: served from its image
+    warm._load_slot = full_load
+    cold = SceneBatch(cfg, 3)
+    cold.load([0, 1, 2], [scenes[2], scenes[0], scenes[1]], [ctrl[2], ctrl[0], ctrl[1]])
+    cold.load([0, 2], [scenes[0], scenes[2]], [ctrl[0], ctrl[2]])  # same padding as `warm`
+    for got, want in zip(warm._slot_arrays(), cold._slot_arrays()):
+        np.testing.assert_array_equal(got[1], want[1])
+
+
+def test_vector_env_runs_with_kernels_on_every_dynamics():
+    for dynamics in ("bicycle", "delta"):
+        data = [random_scenario(i, num_tracks=12, num_map_points=400, num_polylines=20) for i in range(2)]
+        vec = mpp_env.make_vec(2, data=data, predictor=None, dynamics=dynamics)
+        obs, info = vec.reset(seed=1)
+        for _ in range(30):
+            obs, reward, terminated, truncated, info = vec.step(info["expert_action"])
+            assert all(np.isfinite(v).all() for v in obs.values()) and np.isfinite(reward).all()
