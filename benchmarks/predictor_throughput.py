@@ -7,7 +7,8 @@ the same run, the issue's yardstick: a straightforward width-64 network with 3-b
 neighbour encoder, 16 neighbours, 64 road segments, one head of 6 modes (about 3,000 agents/s on
 an idle 2-core machine), so figures on a loaded machine can be read relative to it.
 With `--breakdown` it also prints milliseconds per batch of each stage (features with and without road,
-normalisation, each encoder, decoder, trajectory, aggregation), fastest of repeated calls.
+each encoder (with its inputs' normalisation on the fused inference path forward takes; a separate normalisation
+row otherwise), decoder, trajectory, aggregation), fastest of repeated calls.
 Run: `python benchmarks/predictor_throughput.py [--threads 1 2] [--data STORE] [--reference] [--breakdown]`.
 """
 
@@ -101,18 +102,29 @@ def breakdown(model: MultiPathPP, scenes: list[Scenario], agents: list[np.ndarra
             lambda: build_features(scenes, agents, None, cfg.features, road=False, cache=cache), repeats)
         t["features (road part)"] = best_time(
             lambda: build_features(scenes, agents, None, cfg.features, cache=cache), repeats) - t["features (no road)"]
-        t["normalize"] = best_time(lambda: model.normalize(full), repeats)
-        nb = model.normalize(full)
-        hist = model.history_encoder
-        t["history encoder"] = best_time(lambda: hist(nb["history"], nb["history_diff"], nb["history_valid"]), repeats)
-        state = hist(nb["history"], nb["history_diff"], nb["history_valid"])
-        if model.interaction_encoder is not None:
-            t["interaction encoder"] = best_time(lambda: model.interaction_encoder(
-                state, nb["neighbors"], nb["neighbors_mask"], nb["av"]), repeats)
-        if model.road_encoder is not None:
-            t["road encoder"] = best_time(lambda: model.encode_road(nb, state), repeats)
+        fused = model.fused()  # the inference path forward takes (None for configs it does not cover)
+        if fused is not None:  # each encoder normalises its own inputs there
+            state = fused.state(full)
+            t["history encoder"] = best_time(lambda: fused.state(full), repeats)
+            if fused.interaction is not None:
+                t["interaction encoder"] = best_time(lambda: fused.interaction_encoding(full, state), repeats)
+            if fused.road is not None:
+                t["road encoder"] = best_time(lambda: fused.road_encoding(full, state), repeats)
+        else:
+            t["normalize"] = best_time(lambda: model.normalize(full), repeats)
+            nb = model.normalize(full)
+            hist = model.history_encoder
+            t["history encoder"] = best_time(lambda: hist(nb["history"], nb["history_diff"], nb["history_valid"]),
+                                             repeats)
+            state = hist(nb["history"], nb["history_diff"], nb["history_valid"])
+            if model.interaction_encoder is not None:
+                t["interaction encoder"] = best_time(lambda: model.interaction_encoder(
+                    state, nb["neighbors"], nb["neighbors_mask"], nb["av"]), repeats)
+            if model.road_encoder is not None:
+                t["road encoder"] = best_time(lambda: model.encode_road(nb, state), repeats)
         embedding, _ = model.encode(full)
-        t["decoder"] = best_time(lambda: model.decoder(embedding), repeats)
+        decode = fused.decode if fused is not None and fused.decoder else model.decoder
+        t["decoder"] = best_time(lambda: decode(embedding), repeats)
         params, _ = model.decoder(embedding)
         speed, length = full["current_speed"], full["agent_size"][:, 0]
         t["trajectory"] = best_time(lambda: model.trajectory(params, speed, length), repeats)

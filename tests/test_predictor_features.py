@@ -264,3 +264,29 @@ def test_road_cache_keeps_batches_of_recent_scene_lists():
     assert first.table.shape == (9, sum(cache.get(sc).num_segments for sc in scenes))
     cache.clear()
     assert len(cache) == 0 and cache.batch(scenes) is not first
+
+
+def test_numba_candidate_search_equals_the_numpy_passes(monkeypatch):
+    """road_kernels.grid_closest (the default) gives bit for bit what the numpy candidate lists, distances and
+    keyed partition give, on dense and sparse maps, with off-map points (fallback rows) and ties."""
+    from mpp_env.predictor import features
+
+    assert features._grid_closest_kernel is not None
+    rng = np.random.default_rng(5)
+    scenes = [random_scenario(s, num_tracks=4, num_steps=12, num_map_points=n, num_polylines=p)
+              for s, (n, p) in enumerate(((2000, 60), (300, 80), (40, 4)))]
+    scenes.append(scenes[0].replace(scenario_id="copy"))  # identical segments: exact distance ties across scenes
+    batch = RoadCache().batch(scenes)
+    pos, scene = [], []
+    for i, sc in enumerate(scenes):
+        centre = sc.points[:, :2].mean(0)
+        pos += [centre + rng.normal(0, 40.0, (20, 2)), sc.points[:3, :2], centre + np.array([[3000.0, 0.0]])]
+        scene += [i] * 24
+    pos, scene = np.concatenate(pos).astype(np.float32), np.array(scene)
+    for p_count in (64, 7):
+        fast = features._batch_closest(pos, scene, batch, p_count, 200.0)
+        monkeypatch.setattr(features, "_grid_closest_kernel", None)
+        slow = features._batch_closest(pos, scene, batch, p_count, 200.0)
+        monkeypatch.undo()
+        np.testing.assert_array_equal(fast[0], slow[0])
+        np.testing.assert_array_equal(fast[1].view(np.uint32), slow[1].view(np.uint32))

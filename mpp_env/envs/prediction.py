@@ -38,15 +38,22 @@ def rotate_covariance(vxx: np.ndarray, vxy: np.ndarray, vyy: np.ndarray, c: np.n
     return np.stack(rotated_covariance_entries(vxx, vxy, vyy, c, s), -1)
 
 
-def simulated_scenario(engine: SceneBatch, b: int) -> Any:
+def simulated_scenario(engine: SceneBatch, b: int, upto: int | None = None, start: int = 0) -> Any:
     """Scene slot b's scenario with the SIMULATED tracks in place of the logged ones: what the predictor is fed
-    (velocity from the simulated speed and heading)."""
+    (velocity from the simulated speed and heading). `start`, `upto`: keep only steps [start, upto] (a forecast
+    at step `upto` reads its history window only; less to copy), step `start` becoming step 0."""
     st, sc = engine.state, engine.scenarios[b]
     n, t = sc.num_tracks, sc.num_steps
-    hd = st.heading[b, :n, :t]
-    vel = np.stack([np.cos(hd), np.sin(hd)], -1) * st.speed[b, :n, :t, None]
-    return sc.replace(xy=st.xy[b, :n, :t].astype(np.float32), heading=hd.astype(np.float32),
-                      velocity=vel.astype(np.float32), valid=st.valid[b, :n, :t].copy())
+    if upto is not None:
+        t = min(t, int(upto) + 1)
+    window = slice(start, t)
+    hd = st.heading[b, :n, window]
+    vel = np.stack([np.cos(hd), np.sin(hd)], -1) * st.speed[b, :n, window, None]
+    timed = {} if (start, t) == (0, sc.num_steps) else dict(
+        z=sc.z[:, window], size=sc.size[:, window], signal_state=sc.signal_state[window],
+        signal_valid=sc.signal_valid[window])
+    return sc.replace(xy=st.xy[b, :n, window].astype(np.float32), heading=hd.astype(np.float32),
+                      velocity=vel.astype(np.float32), valid=st.valid[b, :n, window].copy(), **timed)
 
 
 RESET_CACHE_SIZE = 512  # first-step forecasts kept (about 0.1 MB each)
@@ -93,10 +100,11 @@ class Forecaster:
         import torch
 
         from mpp_env.data.random_scenario import random_scenario
-        from mpp_env.predictor.features import RoadCache, build_features
+        from mpp_env.predictor.features import RoadCache, build_features, build_road_features
 
         self.torch = torch
         self.build_features = build_features
+        self.build_road_features = build_road_features
         self.model = model.eval()
         self.cfg = cfg
         self.model_horizon = int(model.cfg.horizon)
@@ -130,7 +138,8 @@ class Forecaster:
         self.covs = np.zeros((b, n, m, self.stored, 3))  # (var_x, cov_xy, var_y) in the scene frame
         self.probs = np.zeros((b, n, m))
         self.embedding = np.zeros((b, n, d))
-        self.has = np.zeros((b, n), bool)
+        self.has = np.zeros((b, n), bool)  # embedding (and maybe forecast) of the agent's last refresh
+        self.has_forecast = np.zeros((b, n), bool)  # forecast too (rows only the embedding is read from skip it)
         self.refresh_step = np.full(b, -1, np.int64)
         self.episode = np.zeros(b, np.int64) if self._tables_for is None else self.episode
         self.fresh = np.zeros(b, bool)  # loaded and not forecast yet: the first-step forecast can be cached
@@ -142,6 +151,7 @@ class Forecaster:
         """Forget the forecasts of reloaded slots (`cacheable`: their first-step forecast may be cached)."""
         self._ensure_tables(engine)
         self.has[slots] = False
+        self.has_forecast[slots] = False
         self.refresh_step[slots] = -1
         if new_episode:
             self.episode[slots] += 1
@@ -158,7 +168,11 @@ class Forecaster:
         token = None if engine is None else (id(engine), engine.tick, engine.loads)
         if token is not None and self._version_token == token:
             return self._version
-        version = (id(self.model),) + tuple((id(t), t._version) for t in self.model.state_dict(keep_vars=True).values())
+        if hasattr(self.model, "weights_version"):  # MultiPathPP: a cheap key over its cached tensor list
+            version = self.model.weights_version()
+        else:
+            version = (id(self.model),) + tuple((id(t), t._version)
+                                                for t in self.model.state_dict(keep_vars=True).values())
         self._version_token, self._version = token, version
         return version
 
@@ -175,13 +189,15 @@ class Forecaster:
             if hit is None:
                 continue
             self._reset_cache.move_to_end((version, self.reset_keys[b]))
-            agents, means, covs, probs, emb, roads = hit
+            agents, means, covs, probs, emb, roads, forecast = hit
             for a, road in roads:  # the road encodings of that first step: later refreshes stay on the same steps
                 self._road_store[(int(b), int(self.episode[b]), a)] = road
             self.has[b] = False
+            self.has_forecast[b] = False
             self.means[b, agents], self.covs[b, agents], self.probs[b, agents] = means, covs, probs
             self.embedding[b, agents] = emb
             self.has[b, agents] = True
+            self.has_forecast[b, agents[forecast]] = True
             self.refresh_step[b] = engine.state.step[b]
             self.fresh[b] = False
             due[b] = False
@@ -210,41 +226,66 @@ class Forecaster:
                      if (b, episode, int(a)) in self._road_store]
             self._reset_cache[(version, self.reset_keys[b])] = (
                 agents, self.means[b, agents].copy(), self.covs[b, agents].copy(), self.probs[b, agents].copy(),
-                self.embedding[b, agents].copy(), roads)
+                self.embedding[b, agents].copy(), roads, self.has_forecast[b, agents].copy())
             if len(self._reset_cache) > self.reset_cache_size:
                 self._reset_cache.popitem(last=False)
 
     def after_step(self, engine: SceneBatch) -> None:
         """Nothing: forecasts are computed lazily when observed."""
 
-    def _predict(self, engine: SceneBatch, rows: list[tuple[int, np.ndarray]]) -> None:
-        """Forecast agents `rows` = [(scene slot, track indices)] from the simulated state; fill the tables."""
+    def _predict(self, engine: SceneBatch, rows: list[tuple[int, np.ndarray]],
+                 observed: dict[int, np.ndarray] | None = None) -> None:
+        """Forecast agents `rows` = [(scene slot, track indices)] from the simulated state; fill the tables.
+        With `observed` (slot -> tracks whose forecast is read), the other rows get only their embedding (the
+        decoder, trajectories and aggregation skip them)."""
         torch = self.torch
         st = engine.state
         rows = [(b, np.unique(a)) for b, a in rows if len(a)]
         if not rows:
             return
-        views, agents, steps, keys = [], [], [], []
+        views, agents, steps, keys, step_per_row = [], [], [], [], []
+        history = self.model.cfg.features.history_steps
         for b, ags in rows:
             ags = ags[ags < engine.scenarios[b].num_tracks]
-            views.append(simulated_scenario(engine, b))
+            step = int(st.step[b])
+            start = max(step - history, 0)  # the features read steps [step - H, step] only
+            views.append(simulated_scenario(engine, b, upto=step, start=start))
             agents.append(ags)
-            steps.append(int(st.step[b]))
+            steps.append(step - start)  # the step within the view
             keys += [(b, int(self.episode[b]), int(a)) for a in ags]
-        step_per_row = [s for s, a in zip(steps, agents) for _ in a]
+            step_per_row += [step] * len(ags)
         fcfg = self.model.cfg.features
         with torch.inference_mode():  # cheaper than no_grad; outputs leave as numpy, encodings stay inside
-            if self.model.road_encoder is None:
-                batch = self.build_features(views, agents, steps, fcfg, road=False, cache=self.road_cache)
-                out = self.model(batch)
-            else:
-                batch = self.build_features(views, agents, steps, fcfg, road=False, cache=self.road_cache)
-                out = self.model(batch, road_encoding=self._road_encodings(views, agents, steps, keys, step_per_row))
+            batch = self.build_features(views, agents, steps, fcfg, road=False, cache=self.road_cache)
+            road = None
+            if self.model.road_encoder is not None:
+                road = self._road_encodings(views, agents, steps, keys, step_per_row, batch)
+            embedding, road = self.model.encode(batch, road)
+            need = np.ones(len(keys), bool)
+            if observed is not None:
+                need = np.concatenate([np.isin(ags, observed.get(b, ())) for (b, _), ags in zip(rows, agents)])
+            fc = None if need.all() else torch.from_numpy(np.flatnonzero(need))
+            out = None
+            if fc is None:
+                out = self.model.decode(embedding, batch["current_speed"], batch["agent_size"])
+            elif len(fc):
+                out = self.model.decode(embedding[fc], batch["current_speed"][fc], batch["agent_size"][fc])
         self.calls += 1
         self.rows += len(keys)
         scene = batch["scene_index"].numpy()
         slot = np.array([rows[i][0] for i in scene])
         agent = batch["agent_index"].numpy()
+        self.embedding[slot, agent] = embedding.double().numpy()
+        self.has[slot, agent] = True
+        if out is not None:
+            if fc is not None:
+                slot, agent = slot[fc.numpy()], agent[fc.numpy()]
+            self._store_forecasts(st, slot, agent, out)
+        for b, _ in rows:
+            self.refresh_step[b] = st.step[b]
+
+    def _store_forecasts(self, st: Any, slot: np.ndarray, agent: np.ndarray, out: Any) -> None:
+        """Forecasts `out` (rows = (slot, agent)) moved to the scene frame, into the tables."""
         # Agent frame at the step -> scene frame: rotate by the agent's heading, shift by its position.
         pos = st.at("xy")[slot, agent]
         hd = st.at("heading")[slot, agent]
@@ -263,15 +304,13 @@ class Forecaster:
         self.means[slot, agent] = means
         self.covs[slot, agent] = cov
         self.probs[slot, agent] = out.log_probs.double().exp().numpy()
-        self.embedding[slot, agent] = out.embedding.double().numpy()
-        self.has[slot, agent] = True
-        for b, _ in rows:
-            self.refresh_step[b] = st.step[b]
+        self.has_forecast[slot, agent] = True
 
     def _road_encodings(self, views: list, agents: list[np.ndarray], steps: list[int], keys: list[tuple],
-                        step_per_row: list[int]) -> Any:
-        """Road encodings [rows, W]: cached ones (at most `road_refresh` steps old) and, for the rest only,
-        road features and the road encoder run on just those rows."""
+                        step_per_row: list[int], batch: dict[str, Any]) -> Any:
+        """Road encodings [rows, W]: cached ones (at most `road_refresh` steps old) and, for the rest only, road
+        features and the road encoder run on just those rows (their histories taken from `batch`, the no-road
+        features of every row)."""
         torch = self.torch
         store = self._road_store
         hits = [store.get(k) for k in keys]
@@ -282,10 +321,10 @@ class Forecaster:
             # Every scene stays in the call (with no agents where nothing is stale): the scene list, and so the
             # road cache's concatenated segment grids, is then the same from step to step.
             sub_agents = [ags[miss[ends[i] - len(ags): ends[i]]] for i, ags in enumerate(agents)]
-            sub = self.build_features(views, sub_agents, steps, self.model.cfg.features, cache=self.road_cache)
-            nb = self.model.normalize(sub)
-            state = self.model.history_encoder(nb["history"], nb["history_diff"], nb["history_valid"])
-            enc = self.model.encode_road(nb, state)
+            sub = self.build_road_features(views, sub_agents, steps, self.model.cfg.features, cache=self.road_cache)
+            rows = torch.from_numpy(np.flatnonzero(miss))
+            sub.update({k: batch[k].index_select(0, rows) for k in ("history", "history_diff", "history_valid")})
+            enc = self.model.road_encodings(sub)
             if len(store) > 100_000:
                 store.clear()
             for j, i in enumerate(np.nonzero(miss)[0]):
@@ -305,25 +344,26 @@ class Forecaster:
         due = (self.refresh_step < 0) | (age_now >= every) | ((engine.tick % every == 0) & (age_now > 0))
         due = self._from_reset_cache(engine, due)
         if due.any():
-            rows = []
+            rows, observed = [], {}
             for b in np.nonzero(due)[0]:
-                want = np.concatenate([idx[b][mask[b]], engine.ctrl[b][engine.active[b]]])
+                seen = idx[b][mask[b]]
+                want = np.concatenate([seen, engine.ctrl[b][engine.active[b]]])
                 rows.append((int(b), want.astype(np.int64)))
+                observed[int(b)] = seen
             self.has[due] = False
-            self._predict(engine, rows)
+            self.has_forecast[due] = False
+            self._predict(engine, rows, observed)
             self._to_reset_cache(engine, rows)
         age = np.clip(st.step - self.refresh_step, 0, None)
         h = self.horizon
         bidx = np.arange(engine.B)[:, None, None]
-        means = self.means[bidx, idx]  # [B,A,K,M,S,2]
-        covs = self.covs[bidx, idx]  # [B,A,K,M,S,3]
-        if (age == 0).all():
-            means, covs = means[..., :h, :], covs[..., :h, :]
-        else:  # forecasts made `age` steps ago: drop the steps already past, hold the last one
-            t_idx = np.minimum(age[:, None] + np.arange(h)[None], self.stored - 1)  # [B,H]
-            tsel = t_idx[:, None, None, None, :, None]
-            means = gather(means, tsel, 4)
-            covs = gather(covs, tsel, 4)
+        # Forecasts made `age` steps ago: drop the steps already past, hold the last one. One gather of the
+        # [B,A,K,M,H] entries straight from the tables (not the K agents' whole tables, then their steps).
+        t_idx = np.minimum(age[:, None] + np.arange(h)[None], self.stored - 1)  # [B,H]
+        sel = (bidx[..., None, None], idx[..., None, None], np.arange(self.num_modes)[:, None],
+               t_idx[:, None, None, None, :])
+        means = self.means[sel]  # [B,A,K,M,H,2]
+        covs = self.covs[sel]  # [B,A,K,M,H,3]
         xy, heading, _ = engine.ctrl_pose()
         means = to_frame(means, xy, heading)
         c = np.cos(-heading)[:, :, None, None, None]
@@ -333,7 +373,7 @@ class Forecaster:
         sx = np.sqrt(np.maximum(vxx, 1e-12))
         sy = np.sqrt(np.maximum(vyy, 1e-12))
         rho = np.clip(vxy / (sx * sy), -0.999, 0.999)
-        pmask = mask & self.has[bidx, idx]
+        pmask = mask & self.has_forecast[bidx, idx]
         emb = take(self.embedding, engine.ctrl)
         emb_ok = take(self.has[..., None], engine.ctrl)[..., 0] & engine.active
         return {
@@ -353,7 +393,7 @@ class Forecaster:
         sx, sy = np.sqrt(np.maximum(var[..., 0], 1e-12)), np.sqrt(np.maximum(var[..., 2], 1e-12))
         cov = np.stack([sx, sy, np.clip(var[..., 1] / (sx * sy), -0.999, 0.999)], -1)
         return {"means": self.means[b, agents][:, :, t_idx], "covariances": cov,
-                "probs": self.probs[b, agents], "mask": self.has[b, agents]}
+                "probs": self.probs[b, agents], "mask": self.has_forecast[b, agents]}
 
     def sim_agent_targets(self, engine: SceneBatch) -> tuple[np.ndarray, np.ndarray]:
         """Next positions [B,N,2] of the simulated agents: the most likely mode one step ahead (refreshed now)."""
@@ -365,4 +405,4 @@ class Forecaster:
         nxt = gather(self.means[:, :, :, 0], best[..., None, None], 2)[:, :, 0]
         # The refresh for the observation must still run after the step.
         self.refresh_step[:] = -1
-        return nxt, want & self.has
+        return nxt, want & self.has_forecast

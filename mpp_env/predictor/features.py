@@ -20,6 +20,11 @@ from mpp_env.data.enums import IS_POLYGON, NUM_POLYLINE_TYPES, ObjectType, Signa
 from mpp_env.data.scenario import Scenario
 from mpp_env.predictor.config import FeatureConfig
 
+try:  # the fused candidate search (same results); numpy passes where numba is missing
+    from mpp_env.predictor.road_kernels import grid_closest as _grid_closest_kernel
+except ImportError:  # pragma: no cover - numba is a dependency
+    _grid_closest_kernel = None
+
 __all__ = [
     "DIFF_DIM",
     "ROAD_DIM",
@@ -30,6 +35,7 @@ __all__ = [
     "RoadSegments",
     "SegmentGrid",
     "build_features",
+    "build_road_features",
     "future_targets",
     "road_segments",
 ]
@@ -186,9 +192,8 @@ class BatchRoad:
         """Candidate global segment indices [n, C] (-1 padded) of points pos [n, 2] of scenes `scene` [n], and
         the distance [n] within which no other segment of the scene can lie (the 3x3 block's margin less a
         quarter cell: a short segment outside the block has its midpoint outside it)."""
-        cell, shape = self.cell[scene], self.shape[scene]
-        rel = (pos.astype(np.float64) - self.origin[scene]) / cell[:, None]
-        ci = np.floor(rel).astype(np.int64)
+        ci, margin = self.cells(pos, scene)
+        shape = self.shape[scene]
         di = np.repeat(np.arange(-1, 2), 3)
         dj = np.tile(np.arange(-1, 2), 3)
         cx, cy = ci[:, :1] + di, ci[:, 1:] + dj  # [n, 9]
@@ -210,9 +215,17 @@ class BatchRoad:
             row = np.repeat(np.arange(pos.shape[0]), per_point)
             slot = np.repeat((np.cumsum(count, 1) - count).ravel(), cf) + within
             out[row, slot] = self.order[np.repeat(begin.ravel(), cf) + within]
-        frac = rel - ci
-        margin = (1.0 + np.minimum(frac, 1.0 - frac).min(1)) * cell - cell / 4
         return out, margin
+
+    def cells(self, pos: np.ndarray, scene: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The grid cell [n, 2] of points pos [n, 2] of scenes `scene` [n], and the distance [n] within which no
+        segment outside the 3x3 block around it can lie (the block's margin less a quarter cell: a short segment
+        outside the block has its midpoint outside it)."""
+        cell = self.cell[scene]
+        rel = (pos.astype(np.float64) - self.origin[scene]) / cell[:, None]
+        ci = np.floor(rel).astype(np.int64)
+        frac = rel - ci
+        return ci, (1.0 + np.minimum(frac, 1.0 - frac).min(1)) * cell - cell / 4
 
 
 def road_segments(scenario: Scenario) -> RoadSegments:
@@ -334,51 +347,70 @@ def _rotate(x: np.ndarray, y: np.ndarray, c: np.ndarray, s: np.ndarray) -> tuple
 
 
 def _stack_tracks(scenarios: Sequence[Scenario], steps: np.ndarray, history: int) -> dict[str, np.ndarray]:
-    """Every scene's tracks over its window [step-H, step], padded to one [S, Nmax, H+1] layout."""
+    """Every scene's tracks over its window [step-H, step], padded to one [S, Nmax, H+1] layout, zero where invalid.
+
+    "kinematics" [6, S * Nmax, W] float64 (x, y, vx, vy, cos, sin of heading; component-major, so each gathered
+    component is contiguous) are what the frame transform reads;
+    "packed" [S, Nmax, W, STATE_DIM] float32 holds the frame-independent state columns (size, type one-hot,
+    validity) already in place, so one gather per viewer gives the state rows and only columns 0-5 are computed.
+    """
     n_max = max(sc.num_tracks for sc in scenarios)
     s_count, w = len(scenarios), history + 1
-    out = {
-        "xy": np.zeros((s_count, n_max, w, 2)),
-        "vel": np.zeros((s_count, n_max, w, 2), np.float32),
-        "heading": np.zeros((s_count, n_max, w)),
-        "size": np.zeros((s_count, n_max, w, 2), np.float32),
-        "valid": np.zeros((s_count, n_max, w), bool),
-        "type": np.zeros((s_count, n_max), np.int64),
-    }
+    xy = np.zeros((s_count, n_max, w, 2))
+    heading = np.zeros((s_count, n_max, w))
+    kin = np.zeros((6, s_count, n_max, w))
+    packed = np.zeros((s_count, n_max, w, STATE_DIM), np.float32)
+    valid = np.zeros((s_count, n_max, w), bool)
+    otype = np.zeros((s_count, n_max), np.int64)
     offsets = np.arange(-history, 1)
     for i, (sc, st) in enumerate(zip(scenarios, steps)):
-        win = st + offsets
-        inside = win >= 0
-        win = np.maximum(win, 0)
         n = sc.num_tracks
-        out["xy"][i, :n] = sc.xy[:, win]
-        out["vel"][i, :n] = sc.velocity[:, win]
-        out["heading"][i, :n] = sc.heading[:, win]
-        out["size"][i, :n] = sc.size[:, win, :2]
-        out["valid"][i, :n] = sc.valid[:, win] & inside
-        out["type"][i, :n] = sc.object_type
-    out["cos"], out["sin"] = np.cos(out["heading"]), np.sin(out["heading"])  # once per track step, not per viewer
-    return out
+        if st >= history:  # the usual case: a plain slice, no index array
+            win = slice(st - history, st + 1)
+            valid[i, :n] = sc.valid[:, win]
+        else:
+            win = np.maximum(st + offsets, 0)
+            valid[i, :n] = sc.valid[:, win] & (st + offsets >= 0)
+        xy[i, :n] = sc.xy[:, win]
+        heading[i, :n] = sc.heading[:, win]
+        vel = sc.velocity[:, win]
+        kin[2, i, :n], kin[3, i, :n] = vel[..., 0], vel[..., 1]
+        packed[i, :n, :, 6:8] = sc.size[:, win, :2]
+        otype[i, :n] = sc.object_type
+    invalid = ~valid
+    xy[invalid] = 0.0  # whatever an invalid step holds (even NaN) never reaches a feature
+    heading[invalid] = 0.0
+    kin[0], kin[1] = xy[..., 0], xy[..., 1]
+    kin[4], kin[5] = np.cos(heading), np.sin(heading)  # once per track step, not per viewer
+    kin[:, invalid] = 0.0
+    packed[..., 8:8 + NUM_OBJECT_TYPES] = (otype[..., None] == np.arange(NUM_OBJECT_TYPES))[:, :, None, :]
+    packed[..., STATE_DIM - 1] = valid
+    packed[invalid] = 0.0
+    return {"xy": xy, "heading": heading, "valid": valid, "type": otype,
+            "kinematics": kin.reshape(6, s_count * n_max, w), "packed": packed.reshape(s_count * n_max, w, STATE_DIM)}
 
 
-def _state_features(
-    xy: np.ndarray, vel: np.ndarray, cos_h: np.ndarray, sin_h: np.ndarray, size: np.ndarray, valid: np.ndarray,
-    otype: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
-) -> np.ndarray:
-    """[..., W, STATE_DIM] states in the frames (x0, y0, cos0, sin0) broadcast over the leading axes; written
-    column by column into one preallocated array (no concatenation, one-hot set by index)."""
+def _state_features(tracks: dict[str, np.ndarray], rows: np.ndarray, keep: np.ndarray | None,
+                    frame: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    """[..., W, STATE_DIM] states of the stacked tracks `rows` (flat scene * Nmax + track indices) in the frames
+    (x0, y0, cos0, sin0) broadcast over the leading axes; rows where `keep` is False are all zero. One gather of
+    the packed rows, then columns 0-5 (position, velocity, heading in the frame) written in place."""
     x0, y0, c0, s0 = frame
-    out = np.zeros(valid.shape + (STATE_DIM,), np.float32)
-    dx, dy = xy[..., 0] - x0, xy[..., 1] - y0
-    out[..., 0], out[..., 1] = _rotate(dx, dy, c0, -s0)
-    out[..., 2], out[..., 3] = _rotate(vel[..., 0], vel[..., 1], c0, -s0)
-    out[..., 4] = cos_h * c0 + sin_h * s0  # cos/sin of heading - heading0
-    out[..., 5] = sin_h * c0 - cos_h * s0
-    out[..., 6:8] = size
-    lead = np.nonzero(valid)
-    out[lead + (8 + np.broadcast_to(otype[..., None], valid.shape)[lead],)] = 1.0
-    out[..., STATE_DIM - 1] = valid
-    out[~valid] = 0.0
+    out = tracks["packed"].take(rows, axis=0)
+    if keep is not None:
+        out[~keep] = 0.0
+    x, y, vx, vy, cos_h, sin_h = tracks["kinematics"].take(rows, axis=1)
+    valid = out[..., STATE_DIM - 1]
+    dx, dy = x - x0, y - y0
+    # Rotation by -heading0 (the same float64 arithmetic as rotating by (c0, -s0)); invalid rows give +-0.
+    np.multiply(c0 * dx + s0 * dy, valid, out=out[..., 0], casting="same_kind")
+    np.multiply(c0 * dy - s0 * dx, valid, out=out[..., 1], casting="same_kind")
+    np.add(c0 * vx, s0 * vy, out=out[..., 2], casting="same_kind")
+    np.subtract(c0 * vy, s0 * vx, out=out[..., 3], casting="same_kind")
+    np.add(cos_h * c0, sin_h * s0, out=out[..., 4], casting="same_kind")  # cos/sin of heading - heading0
+    np.subtract(sin_h * c0, cos_h * s0, out=out[..., 5], casting="same_kind")
+    if keep is not None:
+        out[~keep, :, :6] = 0.0
     return out
 
 
@@ -403,17 +435,23 @@ def _segment_distance2(px: np.ndarray, py: np.ndarray, seg: RoadSegments) -> tup
 
 def _candidate_distance2(pos: np.ndarray, table: np.ndarray, cand: np.ndarray) -> np.ndarray:
     """Squared distance [n, C] from points pos [n, 2] to candidate segments cand [n, C] (-1: none, inf) of the
-    [9, S] segment table: the same float32 arithmetic, element for element, as `_segment_distance2`."""
-    ax, ay, abx, aby, inv = table[_DISTANCE_ROWS][:, np.maximum(cand, 0)] if table.shape[0] == 9 else \
-        table[:, np.maximum(cand, 0)]
+    [5, S] distance table (or the [9, S] segment table): the same float32 arithmetic, element for element, as
+    `_segment_distance2` (one `take` for the gather, in-place updates: ~2.5x faster than fancy indexing)."""
+    if table.shape[0] == 9:
+        table = table[_DISTANCE_ROWS]
+    ax, ay, abx, aby, inv = table.take(np.maximum(cand, 0), axis=1)
     dx, dy = pos[:, :1] - ax, pos[:, 1:] - ay
-    t = (dx * abx + dy * aby) * inv
+    t = dx * abx
+    t += dy * aby
+    t *= inv
     np.clip(t, 0.0, 1.0, out=t)
     dx -= t * abx
     dy -= t * aby
-    d2 = dx * dx + dy * dy
-    d2[cand < 0] = np.inf
-    return d2
+    dx *= dx
+    dy *= dy
+    dx += dy
+    dx[cand < 0] = np.inf
+    return dx
 
 
 def _closest(dist2: np.ndarray, index: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -438,10 +476,16 @@ def _batch_closest(pos: np.ndarray, scene: np.ndarray, batch: BatchRoad, p_count
     candidate is not provably the P-th overall (and could lie within `radius`, past which segments are
     masked anyway) are redone against all of their scene's segments."""
     n = pos.shape[0]
-    cand, margin = batch.candidates(pos, scene)
-    if cand.shape[1] < p_count:
-        cand = np.concatenate([cand, np.full((n, p_count - cand.shape[1]), -1, np.int64)], 1)
-    pick, dist = _closest(_candidate_distance2(pos, batch.distance_table, cand), cand, p_count)
+    if _grid_closest_kernel is not None and n:
+        cell_xy, margin = batch.cells(pos, scene)
+        pick, dist = _grid_closest_kernel(np.ascontiguousarray(pos, np.float32), cell_xy, batch.shape[scene],
+                                          batch.cell_base[scene], batch.starts, batch.order, batch.distance_table,
+                                          p_count)
+    else:
+        cand, margin = batch.candidates(pos, scene)
+        if cand.shape[1] < p_count:
+            cand = np.concatenate([cand, np.full((n, p_count - cand.shape[1]), -1, np.int64)], 1)
+        pick, dist = _closest(_candidate_distance2(pos, batch.distance_table, cand), cand, p_count)
     margin2 = np.square(margin) * (1 - 1e-4)  # slack for float32 rounding of the computed distances
     ok = (dist[:, -1] < margin2) | (radius**2 < margin2)
     for i in np.unique(scene[~ok]):  # rare: sparse maps, agents off the map, scenes with fewer than P segments
@@ -472,7 +516,7 @@ def _road_features(
     pos = poses[:, :2].astype(np.float32)
     pick, dist = _batch_closest(pos, scene, batch, p_count, cfg.road_radius)
     mask = dist <= cfg.road_radius**2  # inf (no segment) is never within
-    g = batch.table[:, np.maximum(pick, 0)]  # [9, B, P]
+    g = batch.table.take(np.maximum(pick, 0), axis=1)  # [9, B, P]
     pax, pay, pbx, pby, ptx, pty, abx, aby, inv = g
     px, py = pos[:, :1], pos[:, 1:]
     t = np.clip(((px - pax) * abx + (py - pay) * aby) * inv, 0.0, 1.0)
@@ -492,21 +536,31 @@ def _road_features(
     dx, dy = np.where(r_norm > _EPS, rx / safe_r, 0.0), np.where(r_norm > _EPS, ry / safe_r, 0.0)
     for j, v in enumerate((r_norm, dx, dy, ux, uy, ab_norm, br_norm, tx, ty)):
         feats[..., j] = v
-    # Type and signal one-hots: one write per used slot (not a [B, P, types] gather).
+    # Type and signal one-hots: one write per used slot (flat indices into feats, not a [B, P, types] gather).
     safe_pick = np.maximum(pick, 0)
-    signal = np.full(pick.shape, int(SignalState.UNKNOWN), np.int64)
+    signal = None
     for i, (sc, st) in enumerate(zip(scenarios, steps)):
         if sc.signal_state.shape[1] == 0:
             continue
+        if signal is None:
+            signal = np.full(pick.shape, int(SignalState.UNKNOWN), np.int64)
         rows = scene == i
         col = batch.signal_column[safe_pick[rows]]
         c = np.maximum(col, 0)
         signal[rows] = np.where((col >= 0) & sc.signal_valid[st][c], sc.signal_state[st][c], SignalState.UNKNOWN)
-    feats[~mask] = 0.0
-    b_idx, p_idx = np.nonzero(mask)
-    used = safe_pick[b_idx, p_idx]
-    feats[b_idx, p_idx, 9 + batch.type[used]] = 1.0
-    feats[b_idx, p_idx, 9 + NUM_POLYLINE_TYPES + signal[b_idx, p_idx]] = 1.0
+    if mask.all():  # the usual case: every slot is a segment within the radius
+        slot = np.arange(mask.size)
+        used = safe_pick.ravel()
+        sig = signal.ravel() if signal is not None else int(SignalState.UNKNOWN)
+    else:
+        feats[~mask] = 0.0
+        slot = np.flatnonzero(mask)
+        used = safe_pick.ravel()[slot]
+        sig = signal.ravel()[slot] if signal is not None else int(SignalState.UNKNOWN)
+    flat = feats.reshape(-1)
+    base = slot * ROAD_DIM + 9
+    flat[base + batch.type.take(used)] = 1.0
+    flat[base + NUM_POLYLINE_TYPES + sig] = 1.0
     return feats, mask
 
 
@@ -537,7 +591,7 @@ def build_features(
     agent_arrs, step_arr = _normalise_inputs(scenarios, agents, steps)
     h, k_count = cfg.history_steps, cfg.num_neighbors
     tracks = _stack_tracks(scenarios, step_arr, h)
-    scene_index = np.concatenate([np.full(a.size, i, np.int64) for i, a in enumerate(agent_arrs)])
+    scene_index = np.repeat(np.arange(len(scenarios)), [a.size for a in agent_arrs])
     agent_index = np.concatenate(agent_arrs)
     b_count = agent_index.size
 
@@ -551,16 +605,13 @@ def build_features(
         shape = (b_count,) + (1,) * extra_axes
         return tuple(v.reshape(shape) for v in (x0, y0, c0, s0))
 
-    def gather(scene_idx: np.ndarray, track_idx: np.ndarray) -> tuple[np.ndarray, ...]:
-        """(xy, vel, cos, sin, size, valid, type) of the given tracks over the window."""
-        return tuple(tracks[k][scene_idx, track_idx] for k in ("xy", "vel", "cos", "sin", "size", "valid", "type"))
-
-    own = gather(scene_index, agent_index)
-    history = _state_features(*own, frame(1))
-    history_valid = own[5]
+    n_max = tracks["xy"].shape[1]
+    own_rows = scene_index * n_max + agent_index
+    history = _state_features(tracks, own_rows, None, frame(1))
+    history_valid = tracks["valid"][scene_index, agent_index]
+    own_velocity = tracks["kinematics"][2:4, own_rows, -1].T.astype(np.float32)  # exact: stored from float32
 
     # K nearest neighbours valid at the step, within the radius, excluding the agent itself.
-    n_max = tracks["xy"].shape[1]
     cur_xy = tracks["xy"][scene_index, :, -1]  # [B, Nmax, 2]
     dist2 = ((cur_xy - local[:, None, :2]) ** 2).sum(-1)
     eligible = tracks["valid"][scene_index, :, -1] & (dist2 <= cfg.neighbor_radius**2)
@@ -574,18 +625,24 @@ def build_features(
     pick = np.take_along_axis(pick, np.take_along_axis(dist2, pick, 1).argsort(1, kind="stable"), 1)
     neighbor_mask = np.zeros((b_count, k_count), bool)
     neighbor_mask[:, :k] = np.isfinite(np.take_along_axis(dist2, pick, 1))
-    nb = gather(scene_index[:, None], pick)
-    nb_valid = nb[5] & neighbor_mask[:, :k, None]
-    neighbors = np.zeros((b_count, k_count, h + 1, STATE_DIM), np.float32)
-    neighbors[:, :k] = _state_features(*nb[:5], nb_valid, nb[6], frame(2))
-    neighbors_valid = np.zeros((b_count, k_count, h + 1), bool)
-    neighbors_valid[:, :k] = nb_valid
+    nb_rows = scene_index[:, None] * n_max + pick
+    nb_keep = neighbor_mask[:, :k]
+    nb_states = _state_features(tracks, nb_rows, None if nb_keep.all() else nb_keep, frame(2))
+    nb_valid = nb_states[..., STATE_DIM - 1] > 0
+    if k == k_count:
+        neighbors, neighbors_valid = nb_states, nb_valid
+    else:
+        neighbors = np.zeros((b_count, k_count, h + 1, STATE_DIM), np.float32)
+        neighbors[:, :k] = nb_states
+        neighbors_valid = np.zeros((b_count, k_count, h + 1), bool)
+        neighbors_valid[:, :k] = nb_valid
 
     # The AV's (sdc's) history in the agent frame; all-invalid when the scene has no sdc.
     sdc = np.array([sc.sdc_index for sc in scenarios], np.int64)[scene_index]
-    av_raw = gather(scene_index, np.maximum(sdc, 0))
-    av_valid = av_raw[5] & (sdc >= 0)[:, None] & cfg.include_av
-    av = _state_features(*av_raw[:5], av_valid, av_raw[6], frame(1))
+    has_av = (sdc >= 0) & cfg.include_av
+    av = _state_features(tracks, scene_index * n_max + np.maximum(sdc, 0), None if has_av.all() else has_av,
+                         frame(1))
+    av_valid = av[..., STATE_DIM - 1] > 0
 
     # Global poses: origin + R(frame_heading) @ local, heading + frame_heading.
     origin = np.stack([sc.origin for sc in scenarios])[scene_index]
@@ -612,12 +669,35 @@ def build_features(
         scene_index=torch.from_numpy(scene_index),
         agent_index=torch.from_numpy(agent_index),
         step=torch.from_numpy(step_arr[scene_index]),
-        agent_type=torch.from_numpy(own[6].astype(np.int64)),
-        agent_size=torch.from_numpy(np.ascontiguousarray(own[4][:, -1])),
-        current_speed=torch.from_numpy(np.hypot(own[1][:, -1, 0], own[1][:, -1, 1]).astype(np.float32)),
+        agent_type=torch.from_numpy(tracks["type"][scene_index, agent_index]),
+        agent_size=torch.from_numpy(np.ascontiguousarray(history[:, -1, 6:8])),
+        current_speed=torch.from_numpy(np.hypot(*own_velocity.T).astype(np.float32)),
         is_av=torch.from_numpy(agent_index == sdc),
     )
     return tensors
+
+
+def build_road_features(
+    scenarios: Sequence[Scenario],
+    agents: Sequence[np.ndarray] | None = None,
+    steps: Sequence[int] | int | None = None,
+    cfg: FeatureConfig | None = None,
+    *,
+    cache: RoadCache | None = None,
+) -> dict[str, torch.Tensor]:
+    """Only the "road" [B,P,ROAD_DIM] and "road_mask" [B,P] entries of `build_features` (same arguments, same
+    values): for refreshing road encodings of some rows without rebuilding their histories and neighbours."""
+    cfg = cfg or FeatureConfig()
+    cache = cache if cache is not None else DEFAULT_ROAD_CACHE
+    scenarios = list(scenarios)
+    if not scenarios:
+        raise ValueError("build_road_features: no scenarios")
+    agent_arrs, step_arr = _normalise_inputs(scenarios, agents, steps)
+    # The agent frames exactly as build_features takes them (float64 of the stored float32 pose at the step).
+    local = np.concatenate([np.concatenate([sc.xy[ag, st].astype(np.float64), sc.heading[ag, st].astype(np.float64)[
+        :, None]], -1) for sc, ag, st in zip(scenarios, agent_arrs, step_arr)]).reshape(-1, 3)
+    road, mask = _road_features(scenarios, agent_arrs, step_arr, local, cfg, cache)
+    return {"road": torch.from_numpy(road), "road_mask": torch.from_numpy(mask)}
 
 
 def future_targets(

@@ -26,6 +26,7 @@ from mpp_env.predictor.features import (
     STATE_CATEGORICAL,
     STATE_DIM,
 )
+from mpp_env.predictor.fused import FusedPredictor, weights_key
 from mpp_env.predictor.loss import gaussian_nll, mixture_loss
 from mpp_env.predictor.output import PredictorOutput
 from mpp_env.predictor.trajectory import TrajectoryDecoder
@@ -68,6 +69,47 @@ class MultiPathPP(nn.Module):
             self.register_buffer(f"norm_{name}_mean", torch.zeros(width))
             self.register_buffer(f"norm_{name}_std", torch.ones(width))
         self.register_buffer("normalization_fitted", torch.zeros((), dtype=torch.bool))
+        self._fused_cache: tuple[tuple, FusedPredictor] | None = None
+        self._weights_tensors: list[torch.Tensor] | None = None
+        self._weights_epoch = 0  # counts moves and loads (they replace tensors): part of weights_version
+
+    def weights_version(self) -> tuple:
+        """A key that changes whenever a parameter or buffer is modified in place, loaded or moved (followed by
+        the fused path and by the env's forecast caches). Parameters replaced by attribute assignment are not
+        tracked: load them with load_state_dict."""
+        tensors = self.__dict__.get("_weights_tensors")  # absent on models unpickled from older versions
+        if tensors is None:
+            tensors = [t for m in self.modules() for d in (m._parameters, m._buffers) for t in d.values()
+                       if t is not None]
+            self._weights_tensors = tensors
+        return (id(self), self.__dict__.get("_weights_epoch", 0)) + weights_key(tensors)
+
+    def fused(self) -> FusedPredictor | None:
+        """The fused inference path of the current weights (rebuilt whenever `weights_version` changes), or None
+        where it does not apply: with gradients on (training needs the modules' graph) or for configs it does
+        not cover."""
+        if torch.is_grad_enabled() or not FusedPredictor.supports(self.cfg):
+            return None
+        version = self.weights_version()
+        cache = self.__dict__.get("_fused_cache")
+        if cache is None or cache[0] != version:
+            self._fused_cache = cache = (version, FusedPredictor(self))
+        return cache[1]
+
+    def __getstate__(self) -> dict[str, Any]:  # pickles and deep copies rebuild the fused path on first use
+        state = self.__dict__.copy()
+        state["_fused_cache"] = state["_weights_tensors"] = None
+        return state
+
+    def _apply(self, fn, recurse=True):  # .to(), .double(), ...: the fused path is rebuilt from the new tensors
+        self._fused_cache = self._weights_tensors = None
+        self._weights_epoch = self.__dict__.get("_weights_epoch", 0) + 1
+        return super()._apply(fn, recurse)
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        self._fused_cache = self._weights_tensors = None
+        self._weights_epoch = self.__dict__.get("_weights_epoch", 0) + 1
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
 
     # ---- normalisation -------------------------------------------------------------------
     @property
@@ -130,9 +172,21 @@ class MultiPathPP(nn.Module):
         """Road encoding [B, width] of a normalised batch given the state embedding."""
         return self.road_encoder(state, batch["road"], batch["road_mask"])
 
+    def road_encodings(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Road encodings [B, width] of a raw `build_features` batch (what `forward` returns as road_encoding),
+        without the interaction encoder and decoder."""
+        fused = self.fused()
+        if fused is not None:
+            return fused.road_encoding(batch, fused.state(batch))
+        nb = self.normalize(batch)
+        return self.encode_road(nb, self.history_encoder(nb["history"], nb["history_diff"], nb["history_valid"]))
+
     def encode(self, batch: dict[str, torch.Tensor], road_encoding: torch.Tensor | None = None,
                normalized: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The agent embedding [B, D] (and the road part, reusable as `road_encoding`)."""
+        fused = None if normalized else self.fused()
+        if fused is not None:
+            return fused.encode(batch, road_encoding)
         nb = batch if normalized else self.normalize(batch)
         state = self.history_encoder(nb["history"], nb["history_diff"], nb["history_valid"])
         parts = [state]
@@ -152,11 +206,17 @@ class MultiPathPP(nn.Module):
         the batch needs no "road" entries. `aggregate` defaults to True in eval mode (and in training when
         the aggregated mixture has a loss weight); otherwise the output modes are the M most probable raw modes.
         """
-        cfg = self.cfg
         embedding, road = self.encode(batch, road_encoding)
-        params, logits = self.decoder(embedding)
-        traj = self.trajectory(params, batch["current_speed"].to(params.dtype), batch["agent_size"][:, 0].to(
-            params.dtype))
+        return self.decode(embedding, batch["current_speed"], batch["agent_size"], aggregate, road)
+
+    def decode(self, embedding: torch.Tensor, current_speed: torch.Tensor, agent_size: torch.Tensor,
+               aggregate: bool | None = None, road_encoding: torch.Tensor | None = None) -> PredictorOutput:
+        """Forecasts from agent embeddings [B, D] (rows of `encode`) given each row's current speed [B] and size
+        [B, 2] (`forward` = `encode` + `decode`; rows that need only their embedding can skip this)."""
+        cfg = self.cfg
+        fused = self.fused()
+        params, logits = fused.decode(embedding) if fused is not None and fused.decoder else self.decoder(embedding)
+        traj = self.trajectory(params, current_speed.to(params.dtype), agent_size[:, 0].to(params.dtype))
         means = traj["means"]
         if self.decoder.kmeans:
             means = means + self.decoder.anchor_trajectories.unsqueeze(0).to(means.dtype)
@@ -165,7 +225,7 @@ class MultiPathPP(nn.Module):
             embedding=embedding, means=means, sigma_x=traj["sigma_x"], sigma_y=traj["sigma_y"], rho=traj["rho"],
             log_probs=raw_log_probs, headings=traj["headings"], raw_means=means, raw_sigma_x=traj["sigma_x"],
             raw_sigma_y=traj["sigma_y"], raw_rho=traj["rho"], raw_log_probs=raw_log_probs,
-            raw_headings=traj["headings"], road_encoding=road,
+            raw_headings=traj["headings"], road_encoding=road_encoding,
         )
         if aggregate is None:
             aggregate = (not self.training) or cfg.aggregate_loss_weight > 0

@@ -1,0 +1,185 @@
+"""Inference-only fused form of MultiPathPP's encoders and decoder, built from the model's weights.
+
+The same float operations on the same values as the modules wherever a value reaches the output (the EM
+aggregation amplifies rounding differences ~5x, so reassociating sums is not an option), minus work that does
+not: the last CG block of a pooled-only MCG pools before gating (max_i g*e_i = g*max_i e_i for g >= 0, g*min_i e_i
+for g < 0, exactly, since rounding is monotone), masked set elements are replaced by a valid one (invisible to a
+max) instead of biasing every block, running-average factors that are powers of two move into the weights, the
+decoder skips its MCG's unused pooled output and context projection, normalisation runs in place. No autograd:
+`MultiPathPP` uses it only with gradients off and rebuilds it whenever a weight or buffer changes.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+if TYPE_CHECKING:
+    from mpp_env.predictor.config import PredictorConfig
+    from mpp_env.predictor.layers import MCG
+    from mpp_env.predictor.model import MultiPathPP
+
+__all__ = ["FusedPredictor", "weights_key"]
+
+
+def weights_key(tensors: list[torch.Tensor]) -> tuple[int, ...]:
+    """Changes whenever one of `tensors` (a model's parameters and buffers) is modified in place (moves and loads
+    replace the list itself: MultiPathPP drops it then)."""
+    return tuple([t._version for t in tensors])
+
+
+def _last_hidden(lstm: nn.LSTM, x: torch.Tensor) -> torch.Tensor:
+    _, (h, _) = lstm(x)
+    return h[-1]
+
+
+def _first_valid_filled(s: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """[B, N, D] with every masked element replaced by the row's first valid one (max pooling cannot tell)."""
+    first = mask.to(s.dtype).argmax(1)
+    return torch.where(mask.unsqueeze(-1), s, s.gather(1, first[:, None, None].expand(-1, 1, s.shape[-1])))
+
+
+def _power_of_two(x: float) -> bool:
+    return math.frexp(x)[0] == 0.5
+
+
+class _PooledMCG:
+    """Pooled output of a max-pooling MCG whose CG MLPs are single Linears."""
+
+    def __init__(self, mcg: MCG):
+        self.blocks = []
+        for k, block in enumerate(mcg.blocks):
+            lin = block.element_mlp[0]
+            # Block k sees s_sum * (1 / (k + 1)): the factor moves into the weight where that is exact.
+            scale = 1.0 / (k + 1)
+            folded = _power_of_two(scale)
+            weight = lin.weight.detach() * scale if folded else lin.weight.detach()
+            self.blocks.append((weight, lin.bias.detach(), None if folded else scale, block.context_mlp[0]))
+        self.proj = None if isinstance(mcg.context_proj, nn.Identity) else mcg.context_proj
+        self.context_dim = mcg.blocks[0].context_mlp[0].in_features
+
+    def __call__(self, s: torch.Tensor, mask: torch.Tensor | None, c: torch.Tensor | None) -> torch.Tensor:
+        """Pooled [B, D] of elements s [B, N, D] (left unchanged), mask [B, N] or None, context c [B, C] or None."""
+        if c is None:  # the paper's all-ones context
+            c = s.new_ones(s.shape[0], self.context_dim)
+        keep = None
+        if mask is not None and not bool(mask.all()):
+            s = _first_valid_filled(s, mask)
+            keep = mask.any(1, keepdim=True).to(s.dtype)
+        c_sum = self.proj(c) if self.proj is not None else c
+        s_sum, c_in, last = s, c, len(self.blocks) - 1
+        for k, (weight, bias, scale, context) in enumerate(self.blocks):
+            g = context(c_in)
+            e = F.linear(s_sum if scale is None else s_sum * scale, weight, bias)
+            if k == last:  # pooled before gating: no gated elements
+                pooled = torch.where(g >= 0, g * e.amax(1), g * e.amin(1))
+            else:
+                gated = e.mul_(g.unsqueeze(1))
+                pooled = gated.amax(1)
+                s_sum = gated.add_(s_sum)
+            if keep is not None:
+                pooled = pooled * keep
+            c_sum = c_sum + pooled
+            c_in = c_sum * (1.0 / (k + 2))
+        return c_in
+
+
+class FusedPredictor:
+    """The fused inference path of one MultiPathPP's weights: `encode(batch)` and `decode(embedding)`."""
+
+    @staticmethod
+    def supports(cfg: PredictorConfig) -> bool:
+        """Configs it covers: MCG set functions with max pooling and single-Linear CG MLPs, MLP neighbours without
+        LayerNorm (the small preset and its MCG-depth, anchor, head and trajectory variants)."""
+        return (cfg.set_function == "mcg" and cfg.pool == "max" and cfg.mlp_layers == 0 and not cfg.layer_norm
+                and cfg.neighbor_encoder == "mlp")
+
+    @torch.no_grad()
+    def __init__(self, model: MultiPathPP):
+        with torch.inference_mode(False):
+            cfg = model.cfg
+            self.norm = {name: (getattr(model, f"norm_{name}_mean"), getattr(model, f"norm_{name}_std"))
+                         for name in ("history", "history_diff", "neighbors", "av", "road")}
+            hist = model.history_encoder
+            self.history = hist
+            self.point_set = _PooledMCG(hist.point_set) if hist.use_mcg else None
+            inter = model.interaction_encoder
+            self.interaction = inter
+            self.interaction_set = _PooledMCG(inter.set) if inter is not None else None
+            road = model.road_encoder
+            self.road = road
+            self.road_set = _PooledMCG(road.set) if road is not None else None
+            self.decoder = None
+            if cfg.decoder_blocks == 1:
+                dec = model.decoder
+                anchors = dec.anchor_embeddings().detach()  # [E, L, W]
+                heads = []
+                for head, (mcg, out) in enumerate(zip(dec.sets, dec.outs)):
+                    block = mcg.blocks[0]
+                    # The anchors' element MLP is the same for every row; s_avg = (a + e * g) / 2: the 1/2 goes
+                    # into the output MLP's first weight (exact: a power of two).
+                    element = block.element_mlp(anchors[head]).detach()
+                    heads.append((anchors[head], element, block.context_mlp[0], out[0].weight.detach() * 0.5,
+                                  out[0].bias.detach(), out[2].weight.detach(), out[2].bias.detach()))
+                self.decoder = heads
+
+    # ---- encoders ------------------------------------------------------------------------
+    def _normalised(self, batch: dict[str, torch.Tensor], name: str, valid_key: str) -> torch.Tensor:
+        """valid * (x - mean) / std, the same operations as MultiPathPP.normalize (in place after the first)."""
+        mean, std = self.norm[name]
+        x = batch[name].to(mean.dtype) - mean
+        return x.div_(std).mul_(batch[valid_key].unsqueeze(-1).to(x.dtype))
+
+    def state(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The history encoder's state embedding [B, S] of a raw (unnormalised) batch."""
+        hist = self.history
+        history = self._normalised(batch, "history", "history_valid")
+        diff = self._normalised(batch, "history_diff", "history_valid")
+        parts = [_last_hidden(hist.state_lstm, history), _last_hidden(hist.diff_lstm, diff)]
+        if self.point_set is not None:
+            points = torch.cat([history, hist.time_features.expand(history.shape[0], -1, -1)], -1)
+            parts.append(self.point_set(hist.point_in(points), batch["history_valid"], None))
+        return torch.cat(parts, -1)
+
+    def interaction_encoding(self, batch: dict[str, torch.Tensor], state: torch.Tensor) -> torch.Tensor:
+        """InteractionEncoder.forward on the raw batch."""
+        inter = self.interaction
+        nb = self._normalised(batch, "neighbors", "neighbors_valid")
+        b, k, t, f = nb.shape
+        first, second = inter.neighbor_in[0], inter.neighbor_in[2]
+        elems = F.linear(F.linear(nb.view(b, k, t * f), first.weight, first.bias).relu_(), second.weight, second.bias)
+        context = torch.cat([state, _last_hidden(inter.av_lstm, self._normalised(batch, "av", "av_valid"))], -1)
+        return self.interaction_set(elems, batch["neighbors_mask"], context)
+
+    def road_encoding(self, batch: dict[str, torch.Tensor], state: torch.Tensor) -> torch.Tensor:
+        """RoadEncoder.forward on the raw batch: road encodings [B, W]."""
+        lin = self.road.segment_in[0]
+        elems = F.linear(self._normalised(batch, "road", "road_mask"), lin.weight, lin.bias).relu_()
+        return self.road_set(elems, batch["road_mask"], state)
+
+    def encode(self, batch: dict[str, torch.Tensor], road_encoding: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(embedding [B, D], road encoding or None), as MultiPathPP.encode on the raw batch."""
+        state = self.state(batch)
+        parts = [state]
+        if self.interaction is not None:
+            parts.append(self.interaction_encoding(batch, state))
+        road = None
+        if self.road is not None:
+            road = road_encoding if road_encoding is not None else self.road_encoding(batch, state)
+            parts.append(road.to(state.dtype))
+        return torch.cat(parts, -1), road
+
+    # ---- decoder -------------------------------------------------------------------------
+    def decode(self, embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(params [B, E, L, P], logits [B, E, L]) as AnchorDecoder.forward (one-block decoder MCGs only)."""
+        outs = []
+        for anchors, element, context, w1, b1, w2, b2 in self.decoder:
+            s_sum = (element * context(embedding).unsqueeze(1)).add_(anchors)  # [B, L, W]
+            outs.append(F.linear(F.linear(s_sum, w1, b1).relu_(), w2, b2))
+        raw = torch.stack(outs, 1)  # [B, E, L, P + 1]: later stages are fastest on this layout
+        return raw[..., :-1], raw[..., -1]

@@ -1,0 +1,87 @@
+"""Numba kernel of the road features' hot loop: the P closest candidate segments of every point, from the grids.
+
+`grid_closest` fuses what features.py otherwise does in three numpy passes (the 3x3-cell candidate lists
+padded to one width, their distances, the keyed partition): per point, the candidates are read straight from the
+cell CSR arrays, their squared distances computed with the same float32 operations in the same order (no fused
+multiply-adds: numba leaves fastmath off), and the same (distance bits, index) keys partitioned and sorted, so
+the picks and distances are identical to the numpy path's (tests/test_predictor_features.py checks it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = ["grid_closest"]
+
+_LOW32 = np.uint64(0xFFFFFFFF)
+
+
+@njit(cache=True)
+def _point_keys(px, py, cx, cy, nx, ny, base, starts, order, table, k):  # pragma: no cover - compiled
+    """(distance bits << 32 | index) keys of one point's candidates, padded with (inf, -1) to at least k."""
+    total = 0
+    for di in range(-1, 2):
+        x = cx + di
+        if x < 0 or x >= nx:
+            continue
+        for dj in range(-1, 2):
+            y = cy + dj
+            if 0 <= y < ny:
+                c = base + x * ny + y
+                total += starts[c + 1] - starts[c]
+    long_cell = base + nx * ny
+    total += starts[long_cell + 1] - starts[long_cell]
+    size = max(total, k)
+    d2 = np.full(size, np.inf, np.float32)
+    index = np.full(size, -1, np.int64)
+    j = 0
+    zero, one = np.float32(0.0), np.float32(1.0)
+    for cell_i in range(10):
+        if cell_i < 9:
+            x, y = cx + cell_i // 3 - 1, cy + cell_i % 3 - 1
+            if x < 0 or x >= nx or y < 0 or y >= ny:
+                continue
+            c = base + x * ny + y
+        else:
+            c = long_cell
+        for q in range(starts[c], starts[c + 1]):
+            s = order[q]
+            dx = px - table[0, s]
+            dy = py - table[1, s]
+            t = dx * table[2, s]
+            t = t + dy * table[3, s]
+            t = t * table[4, s]
+            if t < zero:
+                t = zero
+            elif t > one:
+                t = one
+            dx = dx - t * table[2, s]
+            dy = dy - t * table[3, s]
+            d2[j] = dx * dx + dy * dy
+            index[j] = s
+            j += 1
+    keys = (d2.view(np.uint32).astype(np.uint64) << np.uint64(32)) | (index.astype(np.uint64) & _LOW32)
+    return keys
+
+
+@njit(cache=True)
+def grid_closest(pos, cell_xy, shape, base, starts, order, table, k):  # pragma: no cover - compiled
+    """Global indices [n, k] (-1 where a point has fewer candidates) and squared distances [n, k] (inf there) of
+    the k closest candidate segments of points pos [n, 2] float32, nearest first, ties to the lower index.
+    cell_xy [n, 2]: each point's cell; shape [n, 2]: its scene's grid size; base [n]: its scene's first cell;
+    starts/order: the batch's cell CSR (each scene's long segments in the cell after its grid); table [5, S]."""
+    n = pos.shape[0]
+    pick = np.full((n, k), -1, np.int64)
+    dist = np.full((n, k), np.inf, np.float32)
+    for i in range(n):
+        keys = _point_keys(pos[i, 0], pos[i, 1], cell_xy[i, 0], cell_xy[i, 1], shape[i, 0], shape[i, 1], base[i],
+                           starts, order, table, k)
+        if keys.shape[0] > k:
+            keys = np.partition(keys, k - 1)[:k]
+        keys = np.sort(keys)
+        for q in range(k):
+            seg = keys[q] & _LOW32
+            pick[i, q] = -1 if seg == _LOW32 else np.int64(seg)
+        dist[i] = (keys >> np.uint64(32)).astype(np.uint32).view(np.float32)
+    return pick, dist

@@ -1,0 +1,76 @@
+"""The env's Forecaster: its shortcuts (truncated simulated views, rows decoded only when observed, road-only
+refreshes of road encodings) leave the prediction observation as the straightforward computation gives it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import mpp_env
+from mpp_env.data.random_scenario import random_scenario
+from mpp_env.envs import prediction
+from mpp_env.predictor import MultiPathPP
+from mpp_env.predictor.features import RoadCache, build_features
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see tests/conftest.py
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return [random_scenario(i, num_tracks=10 + 3 * i, num_steps=40, num_map_points=400 + 200 * i,
+                            num_polylines=20) for i in range(3)]
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return MultiPathPP("small").eval()
+
+
+def _rollout(scenes, model, steps: int = 12, **options) -> list[dict[str, np.ndarray]]:
+    env = mpp_env.make_vec(3, data=scenes, predictor=model, max_agents=4, **options)
+    env.reset(seed=1)
+    rng = np.random.default_rng(0)
+    out = []
+    for _ in range(steps):
+        obs, *_ = env.step(rng.uniform(-1, 1, env.action_space.shape))
+        out.append(obs["prediction"])
+    return out
+
+
+@pytest.mark.parametrize("every", [1, 3])
+def test_decoding_only_observed_rows_leaves_the_observation_unchanged(scenes, model, monkeypatch, every):
+    fast = _rollout(scenes, model, forecast_every=every)
+    original = prediction.Forecaster._predict
+    monkeypatch.setattr(prediction.Forecaster, "_predict",
+                        lambda self, engine, rows, observed=None: original(self, engine, rows, None))
+    full = _rollout(scenes, model, forecast_every=every)
+    for a, b in zip(fast, full):
+        assert a.keys() == b.keys()
+        for key in a:
+            np.testing.assert_allclose(a[key], b[key], atol=1e-6, rtol=1e-6, err_msg=key)
+        assert a["mask"].any()
+
+
+def test_windowed_simulated_view_gives_the_same_features(scenes, model):
+    """The Forecaster builds features from views holding only the history window [step - H, step]: the same
+    features as from the whole simulated scenario (except the step index itself, relative to the view)."""
+    env = mpp_env.make_vec(3, data=scenes, predictor=model, max_agents=4)
+    env.reset(seed=2)
+    rng = np.random.default_rng(1)
+    engine, history = env.engine, model.cfg.features.history_steps
+    for _ in range(14):
+        env.step(rng.uniform(-1, 1, env.action_space.shape))
+        for b in range(engine.B):
+            step = int(engine.state.step[b])
+            start = max(step - history, 0)
+            full = prediction.simulated_scenario(engine, b)
+            view = prediction.simulated_scenario(engine, b, upto=step, start=start)
+            assert view.num_steps == min(step + 1, full.num_steps) - start
+            agents = [np.flatnonzero(full.valid[:, step])]
+            a = build_features([full], agents, [step], model.cfg.features, cache=RoadCache())
+            c = build_features([view], agents, [step - start], model.cfg.features, cache=RoadCache())
+            for key in a:
+                if key != "step":
+                    assert torch.equal(a[key], c[key]), key

@@ -1,0 +1,161 @@
+"""The fused inference path (mpp_env/predictor/fused.py) against the modules it replaces with gradients off."""
+
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np
+import pytest
+import torch
+
+from mpp_env.data.random_scenario import random_scenario
+from mpp_env.predictor import MultiPathPP, PredictorConfig
+from mpp_env.predictor.decoder import kmeans_anchors
+from mpp_env.predictor.features import RoadCache, build_features, future_targets
+from mpp_env.predictor.fused import FusedPredictor
+
+FIELDS = ("embedding", "road_encoding", "raw_means", "raw_sigma_x", "raw_sigma_y", "raw_rho", "raw_log_probs",
+          "raw_headings", "means", "sigma_x", "sigma_y", "rho", "log_probs", "headings")
+
+
+def _scenes():
+    """Scenes covering the masked paths: sparse maps (fewer segments than P, far segments), fewer tracks than K,
+    late-appearing tracks (invalid history steps), a scene without an sdc."""
+    scenes, agents = [], []
+    for seed, tracks, points in ((0, 30, 3000), (1, 6, 40), (2, 12, 400), (3, 20, 2000)):
+        sc = random_scenario(seed, num_tracks=tracks, num_steps=40, num_map_points=points,
+                             num_polylines=max(points // 50, 2))
+        scenes.append(sc.replace(sdc_index=-1) if seed == 2 else sc)
+        agents.append(np.flatnonzero(sc.valid[:, sc.current_index])[:6])
+    return scenes, agents
+
+
+def _model(name: str, **overrides) -> tuple[MultiPathPP, dict[str, torch.Tensor]]:
+    torch.manual_seed(0)
+    cfg = PredictorConfig.preset(name, **overrides)
+    model = MultiPathPP(cfg)
+    scenes, agents = _scenes()
+    batch = build_features(scenes, agents, None, cfg.features, cache=RoadCache())
+    if cfg.anchor_kind == "kmeans":
+        targets, _ = future_targets(scenes, agents, None, cfg.horizon)
+        model.set_anchor_trajectories(kmeans_anchors(targets, None, cfg.num_anchors))
+    model.fit_normalization([batch])
+    return model.eval(), batch
+
+
+def _module_path(model: MultiPathPP, batch: dict[str, torch.Tensor], **kwargs):
+    """The forward pass through the modules: with gradients on the fused path is never used."""
+    with torch.enable_grad():
+        assert model.fused() is None
+        return model(batch, **kwargs).detach()
+
+
+@pytest.mark.parametrize("name", ["small", "small-mcg1", "small-mcg5", "small-kmeans-anchors", "small-e1-l6",
+                                  "small-e5-l64", "small-traj-raw"])
+def test_fused_forward_matches_the_modules(name, one_torch_thread):
+    model, batch = _model(name)
+    assert FusedPredictor.supports(model.cfg)
+    want = _module_path(model, batch)
+    with torch.inference_mode():
+        assert model.fused() is not None
+        got = model(batch)
+        cached = model(batch, road_encoding=want.road_encoding)
+        road = model.road_encodings(batch)
+    for field in FIELDS:
+        a, b = getattr(got, field), getattr(want, field)
+        if b is None:
+            assert a is None, field
+            continue
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-6, msg=field)
+        torch.testing.assert_close(getattr(cached, field), b, atol=1e-6, rtol=1e-6, msg=field)
+    torch.testing.assert_close(road, want.road_encoding, atol=1e-6, rtol=1e-6)
+
+
+def test_fused_path_follows_weight_changes(one_torch_thread):
+    model, batch = _model("small")
+    with torch.no_grad():
+        first = model.fused()
+        assert model.fused() is first  # cached while the weights stay
+        before = model(batch).embedding.clone()
+        model.road_encoder.segment_in[0].weight.mul_(1.5)  # an in-place update (as an optimiser step)
+        model.norm_road_std.mul_(2.0)
+        assert model.fused() is not first
+        after = model(batch).embedding
+    assert not torch.allclose(before, after)
+    torch.testing.assert_close(after, _module_path(model, batch).embedding, atol=1e-6, rtol=1e-6)
+
+
+def test_gradients_still_flow_through_the_modules():
+    model, batch = _model("small")
+    model.train()
+    out = model(batch, aggregate=False)
+    out.raw_means.sum().backward()
+    assert model.road_encoder.segment_in[0].weight.grad is not None
+    assert model.history_encoder.state_lstm.weight_ih_l0.grad is not None
+
+
+@pytest.mark.parametrize("name, overrides", [("paper", {}), ("small-transformer", {}), ("small-deepset", {}),
+                                             ("small", {"pool": "mean"}), ("small", {"mlp_layers": 1})])
+def test_unsupported_configs_use_the_modules(name, overrides):
+    cfg = PredictorConfig.preset(name, **overrides)
+    assert not FusedPredictor.supports(cfg)
+    with torch.no_grad():
+        assert MultiPathPP(cfg).fused() is None
+
+
+def test_fully_masked_sets_pool_to_zero(one_torch_thread):
+    """Rows without any neighbour or road segment: the fused pooling gives what the modules give (zeros pooled)."""
+    model, batch = _model("small")
+    batch = dict(batch)
+    batch["neighbors_mask"] = batch["neighbors_mask"].clone()
+    batch["neighbors_mask"][:3] = False
+    batch["road_mask"] = batch["road_mask"].clone()
+    batch["road_mask"][2:5] = False
+    batch["road_mask"][5, 1:] = False
+    want = _module_path(model, batch)
+    with torch.inference_mode():
+        got = model(batch)
+    torch.testing.assert_close(got.embedding, want.embedding, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(got.means, want.means, atol=1e-5, rtol=1e-5)
+
+
+def test_road_features_alone_equal_those_of_build_features(one_torch_thread):
+    """build_road_features (the Forecaster's road refresh) gives build_features' road entries, also for subsets
+    of rows and scenes without rows; model.road_encodings on them gives forward's road encodings."""
+    from mpp_env.predictor.features import build_road_features
+
+    model, _ = _model("small")
+    scenes, agents = _scenes()
+    cfg = model.cfg.features
+    for subset in (agents, [a[::2] for a in agents[:2]] + [agents[2][:0], agents[3][1:]]):
+        full = build_features(scenes, subset, None, cfg, cache=RoadCache())
+        road = build_road_features(scenes, subset, None, cfg, cache=RoadCache())
+        assert set(road) == {"road", "road_mask"}
+        assert torch.equal(road["road"], full["road"]) and torch.equal(road["road_mask"], full["road_mask"])
+        with torch.inference_mode():
+            sub = {k: full[k] for k in ("history", "history_diff", "history_valid")} | road
+            torch.testing.assert_close(model.road_encodings(sub), model(full).road_encoding, atol=0, rtol=0)
+
+
+def test_fused_path_after_copies_and_dtype_changes(one_torch_thread):
+    import copy
+
+    model, batch = _model("small")
+    with torch.no_grad():
+        model.fused()
+    twin = copy.deepcopy(model)
+    assert twin._fused_cache is None  # copies rebuild it from their own weights
+    before = model.weights_version()
+    model.double()  # moved tensors: rebuilt in float64
+    assert model.weights_version() != before
+    model.load_state_dict(model.state_dict())
+    loaded = model.weights_version()
+    assert loaded != before and model.weights_version() == loaded
+    batch64 = {k: v.double() if v.is_floating_point() and k != "pose" else v for k, v in batch.items()}
+    want = _module_path(model, batch64)
+    with torch.inference_mode():
+        got = model(batch64)
+        assert model.fused().decoder[0][0].dtype == torch.float64
+    torch.testing.assert_close(got.embedding, want.embedding, atol=1e-9, rtol=1e-9)
+    with torch.inference_mode():
+        torch.testing.assert_close(twin(batch).embedding, want.embedding.float(), atol=1e-5, rtol=1e-5)
