@@ -7,7 +7,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch
 
-from mpp_env.predictor.aggregation import aggregate_mixture, greedy_coverage_centroids
+from mpp_env.predictor.aggregation import aggregate_gmm, aggregate_mixture, greedy_coverage_centroids
 from mpp_env.predictor.output import covariance_from_sigmas
 
 
@@ -81,3 +81,40 @@ def test_headings_averaged_on_the_circle():
     headings[:, :4] = torch.tensor([3.1, -3.1, 3.1, -3.1])[None, :, None]
     _, _, _, out_h = aggregate_mixture(means, cov, log_w, 2, em_iters=3, headings=headings)
     assert (out_h.abs() > 3.0).all()  # mean of +-3.1 is pi, not 0
+
+
+def _random_mixture(b=16, n=24, h=30, seed=3):
+    g = torch.Generator().manual_seed(seed)
+    means = (torch.randn(b, n, h, 2, generator=g).cumsum(2) * 3 + 100.0).float()  # far from the origin too
+    sx = torch.rand(b, n, h, generator=g) + 0.05
+    sy = torch.rand(b, n, h, generator=g) + 0.05
+    rho = torch.rand(b, n, h, generator=g) * 1.8 - 0.9
+    log_w = torch.randn(b, n, generator=g)
+    headings = torch.randn(b, n, h, generator=g)
+    return means, sx, sy, rho, log_w, headings
+
+
+def test_inference_kernel_equals_the_differentiable_path():
+    """Without gradients aggregate_gmm runs the numba kernel; with them the torch ops: same mixture."""
+    means, sx, sy, rho, log_w, headings = _random_mixture()
+    for em_iters in (0, 1, 3):
+        for heads in (None, headings):
+            with torch.no_grad():
+                fast = aggregate_gmm(means, sx, sy, rho, log_w, 6, 2.0, em_iters, heads)
+            grad_means = means.clone().requires_grad_(True)
+            slow = aggregate_gmm(grad_means, sx, sy, rho, log_w, 6, 2.0, em_iters, heads)
+            assert slow[0].requires_grad and not fast[0].requires_grad
+            for name, a, b in zip(("means", "sx", "sy", "rho", "log_w", "headings"), fast, slow):
+                if b is None:
+                    assert a is None
+                    continue
+                assert a.shape == b.shape and a.dtype == b.dtype, name
+                torch.testing.assert_close(a, b.detach(), atol=1e-5, rtol=1e-5, msg=name)
+
+
+def test_inference_kernel_with_fewer_modes_than_asked():
+    means, sx, sy, rho, log_w, _ = _random_mixture(b=3, n=4)
+    with torch.no_grad():
+        out = aggregate_gmm(means, sx, sy, rho, log_w, 6, 2.0, 2)
+    assert out[0].shape == (3, 4, 30, 2) and torch.isfinite(out[0]).all()
+    torch.testing.assert_close(out[4].exp().sum(-1), torch.ones(3))

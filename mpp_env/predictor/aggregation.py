@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 __all__ = ["aggregate_gmm", "aggregate_mixture", "greedy_coverage_centroids", "trajectory_distance"]
@@ -116,6 +117,10 @@ def aggregate_gmm(
     computed in float64 whatever the input dtype (results in it): the expanded quadratic forms and second moments
     cancel catastrophically in float32 (errors up to 5e-4 in sigma and 2e-3 in rho on the shipped checkpoint).
     """
+    inputs = (means, sigma_x, sigma_y, rho, log_weights) + (() if headings is None else (headings,))
+    if (means.device.type == "cpu" and all(t.dtype == torch.float32 for t in inputs)
+            and not (torch.is_grad_enabled() and any(t.requires_grad for t in inputs))):
+        return _aggregate_without_grad(means, sigma_x, sigma_y, rho, log_weights, num_modes, tau, em_iters, headings)
     dtype, (b, n, h, _) = means.dtype, means.shape
     work = torch.float64
     p = _softmax_last(log_weights.to(work))
@@ -173,6 +178,26 @@ def aggregate_gmm(
             out_headings = torch.atan2(mom_cov[:, :, 3], mom_cov[:, :, 4] + 1e-12).to(headings.dtype)
     sd = sd.to(dtype)
     return out_means, sd[:, :, 0], sd[:, :, 1], out_rho.to(dtype), log_q.to(dtype), out_headings
+
+
+def _aggregate_without_grad(
+    means: torch.Tensor, sigma_x: torch.Tensor, sigma_y: torch.Tensor, rho: torch.Tensor, log_weights: torch.Tensor,
+    num_modes: int, tau: float, em_iters: int, headings: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """`aggregate_gmm` through the per-row numba kernel (float32 CPU inputs, no gradient): ~100 small tensor
+    operations become one pass per row; same algorithm and float64 work precision."""
+    from mpp_env.predictor.aggregation_kernel import aggregate_rows
+
+    b, n, h, _ = means.shape
+
+    def arr(t: torch.Tensor):
+        return t.detach().contiguous().numpy()
+
+    heads = arr(headings) if headings is not None else np.zeros((b, 1, 1), np.float32)
+    out = aggregate_rows(arr(means), arr(sigma_x), arr(sigma_y), arr(rho), arr(log_weights), heads,
+                         headings is not None, min(num_modes, n), float(tau), max(int(em_iters), 0))
+    mu, sx, sy, r, logw, hd = (torch.from_numpy(o) for o in out)
+    return mu, sx, sy, r, logw, (hd if headings is not None else None)
 
 
 def aggregate_mixture(
