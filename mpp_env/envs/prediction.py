@@ -258,9 +258,10 @@ class Forecaster:
         with torch.inference_mode():  # cheaper than no_grad; outputs leave as numpy, encodings stay inside
             batch = self.build_features(views, agents, steps, fcfg, road=False, cache=self.road_cache)
             road = None
+            state = self.model.state_embedding(batch)  # once: the road encoder's context and part of the embedding
             if self.model.road_encoder is not None:
-                road = self._road_encodings(views, agents, steps, keys, step_per_row, batch)
-            embedding, road = self.model.encode(batch, road)
+                road = self._road_encodings(views, agents, steps, keys, step_per_row, batch, state)
+            embedding, road = self.model.encode(batch, road, state=state)
             need = np.ones(len(keys), bool)
             if observed is not None:
                 need = np.concatenate([np.isin(ags, observed.get(b, ())) for (b, _), ags in zip(rows, agents)])
@@ -307,10 +308,10 @@ class Forecaster:
         self.has_forecast[slot, agent] = True
 
     def _road_encodings(self, views: list, agents: list[np.ndarray], steps: list[int], keys: list[tuple],
-                        step_per_row: list[int], batch: dict[str, Any]) -> Any:
+                        step_per_row: list[int], batch: dict[str, Any], state: Any) -> Any:
         """Road encodings [rows, W]: cached ones (at most `road_refresh` steps old) and, for the rest only, road
-        features and the road encoder run on just those rows (their histories taken from `batch`, the no-road
-        features of every row)."""
+        features and the road encoder run on just those rows (their state embeddings taken from `state`, that of
+        every row of `batch`, the no-road features)."""
         torch = self.torch
         store = self._road_store
         hits = [store.get(k) for k in keys]
@@ -323,8 +324,7 @@ class Forecaster:
             sub_agents = [ags[miss[ends[i] - len(ags): ends[i]]] for i, ags in enumerate(agents)]
             sub = self.build_road_features(views, sub_agents, steps, self.model.cfg.features, cache=self.road_cache)
             rows = torch.from_numpy(np.flatnonzero(miss))
-            sub.update({k: batch[k].index_select(0, rows) for k in ("history", "history_diff", "history_valid")})
-            enc = self.model.road_encodings(sub)
+            enc = self.model.road_encodings(sub, state.index_select(0, rows))
             if len(store) > 100_000:
                 store.clear()
             for j, i in enumerate(np.nonzero(miss)[0]):

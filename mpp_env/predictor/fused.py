@@ -161,10 +161,11 @@ class FusedPredictor:
         elems = F.linear(self._normalised(batch, "road", "road_mask"), lin.weight, lin.bias).relu_()
         return self.road_set(elems, batch["road_mask"], state)
 
-    def encode(self, batch: dict[str, torch.Tensor], road_encoding: torch.Tensor | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(embedding [B, D], road encoding or None), as MultiPathPP.encode on the raw batch."""
-        state = self.state(batch)
+    def encode(self, batch: dict[str, torch.Tensor], road_encoding: torch.Tensor | None = None,
+               state: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(embedding [B, D], road encoding or None), as MultiPathPP.encode on the raw batch (`state`: its
+        state embedding when already computed)."""
+        state = self.state(batch) if state is None else state
         parts = [state]
         if self.interaction is not None:
             parts.append(self.interaction_encoding(batch, state))

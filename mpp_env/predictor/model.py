@@ -172,23 +172,36 @@ class MultiPathPP(nn.Module):
         """Road encoding [B, width] of a normalised batch given the state embedding."""
         return self.road_encoder(state, batch["road"], batch["road_mask"])
 
-    def road_encodings(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Road encodings [B, width] of a raw `build_features` batch (what `forward` returns as road_encoding),
-        without the interaction encoder and decoder."""
+    def state_embedding(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The history encoder's state embedding [B, S] of a raw `build_features` batch (the context of the road
+        encoder: computed once, it can serve both `road_encodings` and `encode`)."""
         fused = self.fused()
         if fused is not None:
-            return fused.road_encoding(batch, fused.state(batch))
+            return fused.state(batch)
         nb = self.normalize(batch)
-        return self.encode_road(nb, self.history_encoder(nb["history"], nb["history_diff"], nb["history_valid"]))
+        return self.history_encoder(nb["history"], nb["history_diff"], nb["history_valid"])
+
+    def road_encodings(self, batch: dict[str, torch.Tensor], state: torch.Tensor | None = None) -> torch.Tensor:
+        """Road encodings [B, width] of a raw `build_features` batch (what `forward` returns as road_encoding),
+        without the interaction encoder and decoder; `state` = `state_embedding(batch)` when already known."""
+        fused = self.fused()
+        if fused is not None:
+            return fused.road_encoding(batch, fused.state(batch) if state is None else state)
+        nb = self.normalize(batch)
+        if state is None:
+            state = self.history_encoder(nb["history"], nb["history_diff"], nb["history_valid"])
+        return self.encode_road(nb, state)
 
     def encode(self, batch: dict[str, torch.Tensor], road_encoding: torch.Tensor | None = None,
-               normalized: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The agent embedding [B, D] (and the road part, reusable as `road_encoding`)."""
+               normalized: bool = False, state: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The agent embedding [B, D] (and the road part, reusable as `road_encoding`); `state` =
+        `state_embedding(batch)` when already computed."""
         fused = None if normalized else self.fused()
         if fused is not None:
-            return fused.encode(batch, road_encoding)
+            return fused.encode(batch, road_encoding, state)
         nb = batch if normalized else self.normalize(batch)
-        state = self.history_encoder(nb["history"], nb["history_diff"], nb["history_valid"])
+        if state is None:
+            state = self.history_encoder(nb["history"], nb["history_diff"], nb["history_valid"])
         parts = [state]
         if self.interaction_encoder is not None:
             parts.append(self.interaction_encoder(state, nb["neighbors"], nb["neighbors_mask"], nb["av"]))
