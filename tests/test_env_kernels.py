@@ -150,3 +150,52 @@ def test_vector_env_runs_with_kernels_on_every_dynamics():
         for _ in range(30):
             obs, reward, terminated, truncated, info = vec.step(info["expert_action"])
             assert all(np.isfinite(v).all() for v in obs.values()) and np.isfinite(reward).all()
+
+
+def _refresh_all(engine: SceneBatch, counts: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Forced candidate refresh of every agent of `engine` with the given block counts; its outputs (copies)."""
+    from mpp_env.data.enums import IS_LANE, IS_ROAD_EDGE
+
+    e = engine
+    xy, _, _ = e.ctrl_pose()
+    outs = [np.zeros_like(x) for x in (e.cand, e.cand_mask, e.cand_center, e.cand_a, e.cand_b, e.cand_type,
+                                       e.cand_lane, e.cand_edge)]
+    reach = np.full_like(e.cand_reach, -1.0)
+    fields = tuple(np.zeros_like(f) for f in e._seg_fields)
+    p = min(e.cfg.max_road_segments, e.map_seg.shape[2])
+    kernels.refresh_candidates(xy, e.ctrl_mask, np.ones_like(e.ctrl_mask), e.map_seg, e.seg_mask, e.seg_a, e.seg_b,
+                               e.seg_type, IS_LANE, IS_ROAD_EDGE, p, outs[0], outs[1], outs[2], reach, *outs[3:],
+                               fields, e.seg_box, counts)
+    return (*outs, reach, *fields)
+
+
+def test_pruned_candidate_search_equals_the_full_search():
+    cfg = EnvConfig(data=None, predictor=None)
+    scenes = [random_scenario(s, num_tracks=12, num_map_points=3000 + 500 * s) for s in range(4)]
+    engine = SceneBatch(cfg, 4, 2)
+    engine.load(list(range(4)), scenes, [np.array([0, 1])] * 4)
+    assert engine.seg_box.shape[1] == -(-engine.map_seg.shape[2] // kernels.SEGMENT_BLOCK)
+    for _ in range(5):  # the loaded positions, then random ones across and beyond each map
+        pruned = _refresh_all(engine, engine.seg_block_count)
+        full = _refresh_all(engine, np.zeros_like(engine.seg_block_count))  # no block counts: nothing pruned
+        for got, want in zip(pruned, full):
+            np.testing.assert_array_equal(got, want)
+        engine._now["ctrl_pose"] = (RNG.uniform(-150, 150, (4, 2, 2)),) + engine._now["ctrl_pose"][1:]
+
+
+def test_kernel_cache_is_keyed_on_helper_sources(tmp_path, monkeypatch):
+    import importlib
+
+    from mpp_env.sim.arrays import key_cache_on_sources
+
+    (tmp_path / "jit_helper.py").write_text("from numba import njit\n\n@njit(cache=True)\ndef one():\n    return 1\n")
+    (tmp_path / "jit_user.py").write_text("from numba import njit\nfrom jit_helper import one\n\n"
+                                          "@njit(cache=True)\ndef two():\n    return one() + 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    user = importlib.import_module("jit_user")
+    assert user.two() == 2
+    assert key_cache_on_sources(vars(user), "jit_helper")  # no digest yet: keyed now
+    assert not key_cache_on_sources(vars(user), "jit_helper")  # unchanged sources: the cache stays
+    assert (tmp_path / "__pycache__" / "jit_user.sources").exists()
+    (tmp_path / "jit_helper.py").write_text("from numba import njit\n\n@njit(cache=True)\ndef one():\n    return 5\n")
+    assert key_cache_on_sources(vars(user), "jit_helper")  # an edited helper: the user's cache is flushed

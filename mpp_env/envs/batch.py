@@ -158,6 +158,9 @@ class SceneBatch:
         self.seg_type = np.zeros((b, 1), np.int64)
         self.seg_mask = np.zeros((b, 1), bool)
         self.map_seg = np.ones((b, 5, 1))
+        # Bounding boxes and segment counts of blocks of kernels.SEGMENT_BLOCK map segments (the candidate search's).
+        self.seg_box = np.zeros((b, 1, 4))
+        self.seg_block_count = np.zeros((b, 1), np.int64)
         self.sig_xy = np.zeros((b, 1, 2))
         self.sig_group = np.zeros((b, 1, 1), np.int64)
         self.sig_valid = np.zeros((b, 1, 1), bool)
@@ -260,6 +263,7 @@ class SceneBatch:
         for b, sc, ctrl in zip(slots, scenarios, controlled):
             self._load_slot(b, sc, ctrl)
         rows = np.asarray(slots)
+        self._load_blocks(rows)
         self._load_controlled(rows)
         # The nearest-segment candidates and route start at the first step are fixed per scene: cached.
         keys = [self._prepared_key(sc, ctrl) for sc, ctrl in zip(scenarios, controlled)]
@@ -304,7 +308,8 @@ class SceneBatch:
         st = self.state
         p = self.paths
         return [*(getattr(st, f.name) for f in fields(SimState)), p.xy, p.s, p.count, p.desired_speed, self.idm_s,
-                self.idm_speed, self.seg_a, self.seg_b, self.seg_type, self.seg_mask, self.map_seg, self.sig_xy,
+                self.idm_speed, self.seg_a, self.seg_b, self.seg_type, self.seg_mask, self.map_seg, self.seg_box,
+                self.seg_block_count, self.sig_xy,
                 self.sig_group, self.sig_valid, self.ctrl, self.ctrl_mask, self.active, self.goal_xy,
                 self._route_total, self.goal_given, *self._c.values(), *self._start_arrays(), self.route_len,
                 self.progress]
@@ -399,6 +404,16 @@ class SceneBatch:
         self._route_total[b] = s_total
         self.goal_given[b] = False
 
+    def _load_blocks(self, rows: np.ndarray) -> None:
+        """The segment blocks' bounding boxes of the maps of `rows` (of every row when the map padding changed)."""
+        nb = -(-self.map_seg.shape[2] // kernels.SEGMENT_BLOCK)
+        if self.seg_box.shape[1] != nb:
+            self.seg_box = np.zeros((self.B, nb, 4))
+            self.seg_block_count = np.zeros((self.B, nb), np.int64)
+            rows = np.arange(self.B)
+        kernels.segment_blocks(self.map_seg, self.seg_mask, np.asarray(rows, np.int64), self.seg_box,
+                               self.seg_block_count)
+
     def _load_controlled(self, rows: np.ndarray) -> None:
         """The per-episode constants of the controlled agents of `rows` (all rows when the padding changed)."""
         st = self.state
@@ -475,7 +490,8 @@ class SceneBatch:
         if kernels.refresh_candidates(xy, self.ctrl_mask, force, self.map_seg, self.seg_mask, self.seg_a, self.seg_b,
                                       self.seg_type, IS_LANE, IS_ROAD_EDGE, p, self.cand, self.cand_mask,
                                       self.cand_center, self.cand_reach, self.cand_a, self.cand_b, self.cand_type,
-                                      self.cand_lane, self.cand_edge, self._seg_fields):
+                                      self.cand_lane, self.cand_edge, self._seg_fields, self.seg_box,
+                                      self.seg_block_count):
             self._now.pop("candidates", None)
             self._now.pop("cand_distance", None)
 

@@ -16,11 +16,13 @@ import numpy as np
 from numba import njit
 
 from mpp_env.sim.agents import path_position_into
-from mpp_env.sim.arrays import float_mod
+from mpp_env.sim.arrays import float_mod, key_cache_on_sources
 
 TIE_BREAK = 1e-9  # metres per index: breaks exact distance ties deterministically
 OBS_LIMIT = 1.0e4
 _HALF_PI = math.pi / 2
+SEGMENT_BLOCK = 32  # consecutive map segments per bounding box of the candidate search
+_PRUNE_MARGIN = 1e-3  # metres: far beyond rounding and the tie-break, so pruning never drops a candidate
 
 
 @njit(cache=True, inline="always")
@@ -199,19 +201,73 @@ def road_rows(xy: np.ndarray, heading: np.ndarray, cand_a: np.ndarray, cand_b: n
 
 
 @njit(cache=True)
+def segment_blocks(map_seg: np.ndarray, seg_mask: np.ndarray, rows: np.ndarray, boxes: np.ndarray,
+                   counts: np.ndarray) -> None:
+    """Bounding boxes [B,NB,4] (x_lo, y_lo, x_hi, y_hi) and real-segment counts [B,NB] of the map's consecutive
+    blocks of SEGMENT_BLOCK segments (prepared map_seg [B,5,S], mask [B,S]), written for the scenes `rows`."""
+    s_count = map_seg.shape[2]
+    for b in rows:
+        for k in range(boxes.shape[1]):
+            lo_x, lo_y, hi_x, hi_y, n = np.inf, np.inf, -np.inf, -np.inf, 0
+            for i in range(k * SEGMENT_BLOCK, min((k + 1) * SEGMENT_BLOCK, s_count)):
+                if not seg_mask[b, i]:
+                    continue
+                n += 1
+                ax, ay = map_seg[b, 0, i], map_seg[b, 1, i]
+                ex, ey = ax + map_seg[b, 2, i], ay + map_seg[b, 3, i]
+                lo_x, hi_x = min(lo_x, ax, ex), max(hi_x, ax, ex)
+                lo_y, hi_y = min(lo_y, ay, ey), max(hi_y, ay, ey)
+            boxes[b, k, 0], boxes[b, k, 1], boxes[b, k, 2], boxes[b, k, 3] = lo_x, lo_y, hi_x, hi_y
+            counts[b, k] = n
+
+
+@njit(cache=True)
+def _search_radius(x: float, y: float, boxes: np.ndarray, counts: np.ndarray, need: int, lower: np.ndarray,
+                   upper: np.ndarray) -> float:
+    """A radius around (x, y) holding at least `need` segments, from the blocks' bounding boxes [NB,4] (their
+    farthest corner), or inf when the blocks hold fewer; writes each block's nearest-point distance into lower."""
+    nb = boxes.shape[0]
+    for k in range(nb):
+        if counts[k] == 0:
+            lower[k] = upper[k] = np.inf
+            continue
+        lo_x, lo_y, hi_x, hi_y = boxes[k, 0], boxes[k, 1], boxes[k, 2], boxes[k, 3]
+        dx = max(lo_x - x, 0.0, x - hi_x)
+        dy = max(lo_y - y, 0.0, y - hi_y)
+        lower[k] = math.sqrt(dx * dx + dy * dy)
+        fx, fy = max(abs(x - lo_x), abs(x - hi_x)), max(abs(y - lo_y), abs(y - hi_y))
+        upper[k] = math.sqrt(fx * fx + fy * fy)
+    held = 0
+    for k in np.argsort(upper):
+        if not np.isfinite(upper[k]):
+            break
+        held += counts[k]
+        if held >= need:
+            return upper[k]
+    return np.inf
+
+
+@njit(cache=True)
 def refresh_candidates(xy: np.ndarray, ctrl_mask: np.ndarray, force: np.ndarray, map_seg: np.ndarray,
                        seg_mask: np.ndarray, seg_a: np.ndarray, seg_b: np.ndarray, seg_type: np.ndarray,
                        is_lane: np.ndarray, is_edge: np.ndarray, p: int, cand: np.ndarray, cand_mask: np.ndarray,
                        cand_center: np.ndarray, cand_reach: np.ndarray, cand_a: np.ndarray, cand_b: np.ndarray,
                        cand_type: np.ndarray, cand_lane: np.ndarray, cand_edge: np.ndarray,
-                       fields: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> int:
+                       fields: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+                       boxes: np.ndarray, counts: np.ndarray) -> int:
     """Recompute the C nearest-segment candidates (index order) of the agents that moved beyond the distance
     that keeps the P closest exact (half the gap between the P-th and the last candidate's distance), or
-    `force`d; returns how many were refreshed. All outputs [B,A,...] are written in place."""
+    `force`d; returns how many were refreshed. All outputs [B,A,...] are written in place.
+
+    Only the blocks of segments (boxes, counts: segment_blocks) that may lie within a radius holding C + 1
+    segments are measured; the others' keys are left out (their segments are all farther than the C + 1 nearest,
+    so the C nearest, the C-th distance and everything derived from them are unchanged)."""
     c_count = cand.shape[2]
     s_count = map_seg.shape[2]
     keys = np.empty(s_count)
     scratch = np.empty(max(s_count, c_count))
+    lower, upper = np.empty(boxes.shape[1]), np.empty(boxes.shape[1])
+    live = np.empty(s_count, np.int64)
     refreshed = 0
     for b in range(xy.shape[0]):
         for a in range(xy.shape[1]):
@@ -221,32 +277,39 @@ def refresh_candidates(xy: np.ndarray, ctrl_mask: np.ndarray, force: np.ndarray,
             if not need or not (ctrl_mask[b, a] or cand_reach[b, a] < 0):
                 continue
             refreshed += 1
-            for i in range(s_count):
-                if seg_mask[b, i]:
-                    apx, apy = x - map_seg[b, 0, i], y - map_seg[b, 1, i]
-                    abx, aby = map_seg[b, 2, i], map_seg[b, 3, i]
-                    t = min(max((apx * abx + apy * aby) / map_seg[b, 4, i], 0.0), 1.0)
-                    ex, ey = apx - t * abx, apy - t * aby
-                    keys[i] = math.sqrt(ex * ex + ey * ey) + TIE_BREAK * i
-                else:
-                    keys[i] = np.inf
+            prune = s_count > c_count
+            radius = _search_radius(x, y, boxes[b], counts[b], c_count + 1, lower, upper) if prune else np.inf
+            keys[:] = np.inf
+            n_live = 0
+            for k in range(boxes.shape[1]):  # the segments measured (index order): those of the blocks in reach
+                if prune and not lower[k] <= radius + _PRUNE_MARGIN:
+                    continue
+                for i in range(k * SEGMENT_BLOCK, min((k + 1) * SEGMENT_BLOCK, s_count)):
+                    if seg_mask[b, i]:
+                        apx, apy = x - map_seg[b, 0, i], y - map_seg[b, 1, i]
+                        abx, aby = map_seg[b, 2, i], map_seg[b, 3, i]
+                        t = min(max((apx * abx + apy * aby) / map_seg[b, 4, i], 0.0), 1.0)
+                        ex, ey = apx - t * abx, apy - t * aby
+                        keys[i] = math.sqrt(ex * ex + ey * ey) + TIE_BREAK * i
+                        live[n_live] = i
+                        n_live += 1
             cand[b, a] = 0
             cand_mask[b, a] = False
             if s_count > c_count:
                 # The C smallest keys (every key is unique; padding keys are inf and fill up to C).
                 m = 0
-                for i in range(s_count):
+                for i in live[:n_live]:
                     if np.isfinite(keys[i]):
                         scratch[m] = keys[i]
                         m += 1
                 thr = _kth(scratch, m, c_count - 1) if m > c_count else np.inf
                 m = 0
-                for i in range(s_count):  # below the threshold, then at it (up to C)
+                for i in live[:n_live]:  # below the threshold, then at it (up to C)
                     if keys[i] < thr:
                         cand[b, a, m] = i
                         cand_mask[b, a, m] = True
                         m += 1
-                for i in range(s_count):
+                for i in live[:n_live]:
                     if m >= c_count or not np.isfinite(thr):
                         break
                     if keys[i] == thr:
@@ -659,3 +722,7 @@ def advance_to(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, valid: np
                           new_speed)
         step[b] = t
 
+
+
+# These kernels inline / call jitted helpers from mpp_env.sim.agents and mpp_env.sim.arrays: re-key their cache.
+key_cache_on_sources(globals(), "mpp_env.sim.agents", "mpp_env.sim.arrays")

@@ -80,6 +80,7 @@ class MPPVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, num_envs)
         self._rng = np.random.default_rng()
         self._needs_reset = np.zeros(num_envs, bool)
+        self._scenario_index = np.zeros(num_envs, np.int64)  # each scene's scenario, as its index in the source
         # An episode's first observation depends only on the scenario, the controlled agent, the options
         # and the predictor's weights: autoresets splice it in from here instead of building it again.
         self._reset_obs: OrderedDict[tuple, tuple[Any, np.ndarray]] = OrderedDict()
@@ -92,6 +93,7 @@ class MPPVectorEnv(VectorEnv):
     def _load(self, slots: list[int], scenarios: list) -> None:
         ctrl = [choose_controlled(sc, self.cfg.agent, self._rng) for sc in scenarios]
         self.engine.load(slots, scenarios, ctrl)
+        self._scenario_index[slots] = [self.source.index_of(sc.scenario_id) for sc in scenarios]
 
     def _observation(self) -> dict[str, Any]:
         return _first_agent(build_observation(self.engine, self.with_prediction))
@@ -125,7 +127,7 @@ class MPPVectorEnv(VectorEnv):
             for b, (row, expert) in zip(slots, hits):
                 _put_rows(obs, int(b), row)
                 new_info["expert_action"][b] = expert
-                new_info["scenario_index"][b] = self.source.index_of(e.scenarios[b].scenario_id)
+                new_info["scenario_index"][b] = self._scenario_index[b]
             new_info["step"] = e.state.step.copy()
             new_info.update({f"metric_{k}": v[:, 0] for k, v in e.metrics.result().items()})
             self.reset_obs_hits += len(slots)
@@ -139,7 +141,7 @@ class MPPVectorEnv(VectorEnv):
         e = self.engine
         info: dict[str, Any] = {
             # Scenario ids as their index in the data source: numeric, so TorchRL can stack infos.
-            "scenario_index": np.array([self.source.index_of(sc.scenario_id) for sc in e.scenarios]),
+            "scenario_index": self._scenario_index.copy(),
             "step": e.state.step.copy(),
             "expert_action": e.expert_action()[:, 0],
         }

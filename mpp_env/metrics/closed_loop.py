@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 
 # ---- geometry ------------------------------------------------------------------------------
@@ -216,50 +217,74 @@ EPISODE_KEYS = (
 
 
 class EpisodeMetrics:
-    """Accumulates per-step metrics of `[B, A]` controlled agents into episode metrics."""
+    """Accumulates per-step metrics of `[B, A]` controlled agents into episode metrics.
+
+    Kept packed (sums of divergence, infeasible, |jerk|, steps, then max divergence and progress [6, B, A]; the
+    collision / offroad / goal flags [3, B, A]) so that an update is one kernel and a reset two writes."""
 
     def __init__(self, shape: tuple[int, ...]):
         self.shape = shape
-        self._sums = {k: np.zeros(shape) for k in ("divergence", "infeasible", "jerk", "steps")}
-        self._any = {k: np.zeros(shape, bool) for k in ("collision", "offroad", "goal_reached")}
-        self._max_div = np.zeros(shape)
-        self._progress = np.zeros(shape)
+        self._f = np.zeros((6, *shape))
+        self._any = np.zeros((3, *shape), bool)
         self._route_length = np.ones(shape)
 
     def reset(self, where: np.ndarray | slice = slice(None), route_length: np.ndarray | None = None) -> None:
         """Clear the entries `where` (a [B] or [B,A] mask or slice) for a new episode."""
-        for arr in (*self._sums.values(), self._max_div, self._progress):
-            arr[where] = 0.0
-        for arr in self._any.values():
-            arr[where] = False
+        self._f[:, where] = 0.0
+        self._any[:, where] = False
         if route_length is not None:
             self._route_length[where] = np.maximum(route_length[where] if np.ndim(route_length) else route_length, 1e-3)
 
     def update(self, step: dict[str, np.ndarray], active: np.ndarray) -> None:
         """Add one step's metrics (`collision, offroad, goal_reached, progress, log_divergence,
         infeasible, jerk`: [B,A]) for the `active` [B,A] entries."""
-        for key in self._any:
-            self._any[key] |= step[key] & active
-        self._sums["divergence"] += np.where(active, step["log_divergence"], 0.0)
-        self._sums["infeasible"] += np.where(active, step["infeasible"], 0.0)
-        self._sums["jerk"] += np.where(active, np.abs(step["jerk"]), 0.0)
-        self._sums["steps"] += active
-        self._max_div = np.where(active, np.maximum(self._max_div, step["log_divergence"]), self._max_div)
-        self._progress = np.where(active, step["progress"], self._progress)
+        shape = self.shape
+
+        def flat(x: np.ndarray) -> np.ndarray:
+            return x.reshape(-1) if x.shape == shape else np.broadcast_to(x, shape).reshape(-1)
+
+        _episode_update(self._f.reshape(6, -1), self._any.reshape(3, -1), flat(step["collision"]),
+                        flat(step["offroad"]), flat(step["goal_reached"]), flat(step["log_divergence"]),
+                        flat(step["infeasible"]), flat(step["jerk"]), flat(step["progress"]), flat(np.asarray(active)))
 
     def result(self) -> dict[str, np.ndarray]:
         """The episode metrics so far, each [B,A]."""
-        steps = np.maximum(self._sums["steps"], 1)
+        f = self._f
+        steps = np.maximum(f[3], 1)
+        means = f[:3] / steps
+        flags = self._any.copy()
         return {
-            "collision": self._any["collision"].copy(),
-            "offroad": self._any["offroad"].copy(),
-            "goal_reached": self._any["goal_reached"].copy(),
-            "progress": self._progress.copy(),
+            "collision": flags[0],
+            "offroad": flags[1],
+            "goal_reached": flags[2],
+            "progress": f[5].copy(),
             # A route shorter than half a metre (a parked vehicle's log) counts as complete.
-            "progress_ratio": np.where(self._route_length > 0.5, self._progress / self._route_length, 1.0),
-            "log_divergence": self._sums["divergence"] / steps,
-            "max_log_divergence": self._max_div.copy(),
-            "infeasible_rate": self._sums["infeasible"] / steps,
-            "mean_abs_jerk": self._sums["jerk"] / steps,
-            "steps": self._sums["steps"].astype(np.int64),
+            "progress_ratio": np.where(self._route_length > 0.5, f[5] / self._route_length, 1.0),
+            "log_divergence": means[0],
+            "max_log_divergence": f[4].copy(),
+            "infeasible_rate": means[1],
+            "mean_abs_jerk": means[2],
+            "steps": f[3].astype(np.int64),
         }
+
+
+@njit(cache=True)
+def _episode_update(f: np.ndarray, flags: np.ndarray, collision: np.ndarray, offroad: np.ndarray, goal: np.ndarray,
+                    divergence: np.ndarray, infeasible: np.ndarray, jerk: np.ndarray, progress: np.ndarray,
+                    active: np.ndarray) -> None:
+    """EpisodeMetrics.update on flat [M] entries (f [6,M], flags [3,M]): the same sums, in the same order, as
+    the numpy formulas (inactive entries add 0.0; the maximum propagates NaN as np.maximum does)."""
+    for m in range(active.shape[0]):
+        act = active[m]
+        flags[0, m] |= collision[m] and act
+        flags[1, m] |= offroad[m] and act
+        flags[2, m] |= goal[m] and act
+        d = divergence[m]
+        f[0, m] += d if act else 0.0
+        f[1, m] += (1.0 if infeasible[m] else 0.0) if act else 0.0
+        f[2, m] += abs(jerk[m]) if act else 0.0
+        f[3, m] += 1.0 if act else 0.0
+        if act:
+            old = f[4, m]
+            f[4, m] = d if d != d else (old if old != old or old >= d else d)
+            f[5, m] = progress[m]

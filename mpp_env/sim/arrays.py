@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import hashlib
+import importlib.util
 import math
+from pathlib import Path
 
 import numpy as np
 from numba import njit
+from numba.core.dispatcher import Dispatcher
 
 _GRIDS: dict[tuple, tuple[np.ndarray, ...]] = {}
 
@@ -43,3 +47,33 @@ def clip_float(x: float, low: float, high: float) -> float:
     if x != x:
         return x
     return min(max(x, low), high)
+
+
+def key_cache_on_sources(namespace: dict, *modules: str) -> bool:
+    """Flush the numba-cached kernels defined in `namespace` (a module's globals()) when its source or that of
+    `modules` (where the jitted helpers its kernels inline or call live) changed since they were cached.
+
+    numba keys a cached kernel on its own file's timestamp only, so an edited helper from another module would
+    otherwise keep running from the stale cache. A digest of the sources is kept beside numba's cache files
+    (`<module>.sources`). Returns whether it flushed."""
+    name = namespace["__name__"]
+    kernels = [v for v in namespace.values() if isinstance(v, Dispatcher) and v.py_func.__module__ == name
+               and hasattr(getattr(v, "_cache", None), "_cache_path")]
+    if not kernels:
+        return False
+    files = [namespace["__file__"], *(importlib.util.find_spec(m).origin for m in modules)]
+    digest = hashlib.sha1(b"".join(Path(f).read_bytes() for f in files)).hexdigest()
+    stamp = Path(kernels[0]._cache._cache_path) / f"{name.rsplit('.', 1)[-1]}.sources"
+    try:
+        if stamp.read_text() == digest:
+            return False
+    except OSError:
+        pass
+    for kernel in kernels:
+        kernel._cache.flush()
+    try:
+        stamp.parent.mkdir(parents=True, exist_ok=True)
+        stamp.write_text(digest)
+    except OSError:  # a read-only install: numba then caches elsewhere or not at all
+        pass
+    return True

@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit
 
 from mpp_env.data.scenario import wrap_angle
-from mpp_env.sim.arrays import clip_float, float_mod, gather
+from mpp_env.sim.arrays import clip_float, float_mod, gather, key_cache_on_sources
 
 _EPS = 1e-3
 
@@ -333,3 +333,7 @@ def expert_actions(
     width = len(model.action_names)
     acts = np.stack(actions, -2) if actions else np.zeros(xy.shape[:-2] + (0, width))
     return acts, np.stack(positions, -2)
+
+
+# The kernels above inline clip_float / float_mod from mpp_env.sim.arrays: re-key their cache on its source too.
+key_cache_on_sources(globals(), "mpp_env.sim.arrays")
