@@ -43,3 +43,20 @@ def constant_motion_scenario(num_steps: int = 41) -> Scenario:
         valid=np.ones((n, num_steps), bool), object_type=np.ones(n), track_id=np.arange(n),
         tracks_to_predict=np.arange(n), origin=np.array([1000.0, -2000.0]),
     ).validate()
+
+
+def random_gmm(seed: int, b: int = 4, n: int = 24, h: int = 30, step: float = 0.5, offset: float = 0.0,
+               sigma_min: float = 0.3, rho_max: float = 0.4):
+    """A seeded random input mixture for the aggregation: means [b,n,h,2] (random walks of `step`-scaled
+    steps, shifted by `offset`), sigma_x/sigma_y in [sigma_min, sigma_min + 1), rho in [-rho_max, rho_max),
+    log-weights [b,n] and headings [b,n,h] (float32 torch tensors)."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    means = torch.randn(b, n, h, 2, generator=g).mul(step).cumsum(2) + offset
+    sx = torch.rand(b, n, h, generator=g) + sigma_min
+    sy = torch.rand(b, n, h, generator=g) + sigma_min
+    rho = torch.rand(b, n, h, generator=g) * (2 * rho_max) - rho_max
+    logw = torch.randn(b, n, generator=g)
+    heads = torch.randn(b, n, h, generator=g)
+    return means, sx, sy, rho, logw, heads

@@ -6,6 +6,7 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch
+from helpers import random_gmm
 
 from mpp_env.predictor.aggregation import aggregate_gmm, aggregate_mixture, greedy_coverage_centroids
 from mpp_env.predictor.output import covariance_from_sigmas
@@ -84,14 +85,8 @@ def test_headings_averaged_on_the_circle():
 
 
 def _random_mixture(b=16, n=24, h=30, seed=3):
-    g = torch.Generator().manual_seed(seed)
-    means = (torch.randn(b, n, h, 2, generator=g).cumsum(2) * 3 + 100.0).float()  # far from the origin too
-    sx = torch.rand(b, n, h, generator=g) + 0.05
-    sy = torch.rand(b, n, h, generator=g) + 0.05
-    rho = torch.rand(b, n, h, generator=g) * 1.8 - 0.9
-    log_w = torch.randn(b, n, generator=g)
-    headings = torch.randn(b, n, h, generator=g)
-    return means, sx, sy, rho, log_w, headings
+    """Far from the origin too (offset 100 m), wide sigma and correlation ranges."""
+    return random_gmm(seed, b, n, h, step=3.0, offset=100.0, sigma_min=0.05, rho_max=0.9)
 
 
 def test_inference_kernel_equals_the_differentiable_path():

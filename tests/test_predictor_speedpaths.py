@@ -5,19 +5,13 @@ from __future__ import annotations
 import math
 
 import torch
+from helpers import random_gmm
 
 from mpp_env.predictor.aggregation import aggregate_gmm, greedy_coverage_centroids
 
 
 def _inputs(seed: int, b: int = 4, n: int = 24, h: int = 30):
-    g = torch.Generator().manual_seed(seed)
-    means = torch.randn(b, n, h, 2, generator=g).mul(0.5).cumsum(2)
-    sx = torch.rand(b, n, h, generator=g) + 0.3
-    sy = torch.rand(b, n, h, generator=g) + 0.3
-    rho = torch.rand(b, n, h, generator=g) * 0.8 - 0.4
-    logw = torch.randn(b, n, generator=g)
-    heads = torch.randn(b, n, h, generator=g)
-    return means, sx, sy, rho, logw, heads
+    return random_gmm(seed, b, n, h)
 
 
 def _slow_greedy(mu: torch.Tensor, p: torch.Tensor, m: int, tau: float) -> list[int]:

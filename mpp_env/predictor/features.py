@@ -312,6 +312,19 @@ DEFAULT_ROAD_CACHE = RoadCache()
 
 
 # ---- helpers -----------------------------------------------------------------------------------
+def _prepare(scenarios: Sequence[Scenario], agents: Sequence[np.ndarray] | None, steps: Sequence[int] | int | None,
+             cfg: FeatureConfig | None, cache: RoadCache | None, caller: str
+             ) -> tuple[list[Scenario], list[np.ndarray], np.ndarray, FeatureConfig, RoadCache]:
+    """The shared argument handling of the feature builders: defaults, a non-empty scene list, checked agents
+    and steps."""
+    scenarios = list(scenarios)
+    if not scenarios:
+        raise ValueError(f"{caller}: no scenarios")
+    agent_arrs, step_arr = _normalise_inputs(scenarios, agents, steps)
+    return (scenarios, agent_arrs, step_arr, cfg or FeatureConfig(),
+            cache if cache is not None else DEFAULT_ROAD_CACHE)
+
+
 def _normalise_inputs(
     scenarios: Sequence[Scenario], agents: Sequence[np.ndarray] | None, steps: Sequence[int] | int | None
 ) -> tuple[list[np.ndarray], np.ndarray]:
@@ -583,12 +596,7 @@ def build_features(
     av_valid [B,H+1], road [B,P,ROAD_DIM], road_mask [B,P], pose [B,3] float64 global (x, y, heading),
     scene_index [B], agent_index [B], step [B], agent_type [B], agent_size [B,2], current_speed [B], is_av [B].
     """
-    cfg = cfg or FeatureConfig()
-    cache = cache if cache is not None else DEFAULT_ROAD_CACHE
-    scenarios = list(scenarios)
-    if not scenarios:
-        raise ValueError("build_features: no scenarios")
-    agent_arrs, step_arr = _normalise_inputs(scenarios, agents, steps)
+    scenarios, agent_arrs, step_arr, cfg, cache = _prepare(scenarios, agents, steps, cfg, cache, "build_features")
     h, k_count = cfg.history_steps, cfg.num_neighbors
     tracks = _stack_tracks(scenarios, step_arr, h)
     scene_index = np.repeat(np.arange(len(scenarios)), [a.size for a in agent_arrs])
@@ -687,12 +695,8 @@ def build_road_features(
 ) -> dict[str, torch.Tensor]:
     """Only the "road" [B,P,ROAD_DIM] and "road_mask" [B,P] entries of `build_features` (same arguments, same
     values): for refreshing road encodings of some rows without rebuilding their histories and neighbours."""
-    cfg = cfg or FeatureConfig()
-    cache = cache if cache is not None else DEFAULT_ROAD_CACHE
-    scenarios = list(scenarios)
-    if not scenarios:
-        raise ValueError("build_road_features: no scenarios")
-    agent_arrs, step_arr = _normalise_inputs(scenarios, agents, steps)
+    scenarios, agent_arrs, step_arr, cfg, cache = _prepare(scenarios, agents, steps, cfg, cache,
+                                                           "build_road_features")
     # The agent frames exactly as build_features takes them (float64 of the stored float32 pose at the step).
     local = np.concatenate([np.concatenate([sc.xy[ag, st].astype(np.float64), sc.heading[ag, st].astype(np.float64)[
         :, None]], -1) for sc, ag, st in zip(scenarios, agent_arrs, step_arr)]).reshape(-1, 3)
