@@ -139,7 +139,9 @@ def script_commands(out: Path, data: str, scenarios: int) -> list[tuple[str, lis
         "store": ["--scenarios", "50", "--reads", "300"],
         "convert": ["--womd", "20", "--gpudrive", "10", "--scenarionet", "6", "--workers", "0,1"],
         "env_throughput": ["--seconds", "2", "--predictor", predictor],
-        "predictor_throughput": ["--threads", "2"],
+        # the shipped checkpoint on the benchmark's data (random weights and dense random maps give lower figures)
+        "predictor_throughput": ["--threads", "2"] + (["--checkpoint", "default", "--data", data]
+                                                      if predictor == "default" else []),
         "predictor": ["--interaction-minutes", "2"],
         "render": ["--frames", "91"],
         "train_throughput": [],
