@@ -19,6 +19,20 @@ from tensordict import TensorDict
 C = TypeVar("C")
 
 
+@dataclasses.dataclass
+class RunConfig:
+    """The settings every RL trainer shares (each trainer's Config subclasses it, overriding defaults)."""
+
+    data: str = "default"
+    out: str = "runs/run"
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 1  # torch CPU threads (the CPUs are shared)
+    minutes: float = 10.0  # wall-clock budget of the training loop
+    max_iters: int = 0  # stop after this many iterations (0 = time budget only)
+    init: str = ""  # a policy checkpoint (e.g. from train.bc) to start from
+
+
 def parse_config(cls: type[C], argv: Sequence[str] | None = None, prog: str | None = None) -> C:
     """The dataclass `cls` with every field settable as `--field-name VALUE` (bools: true/false)."""
     parser = argparse.ArgumentParser(prog=prog, description=(cls.__doc__ or "").strip())

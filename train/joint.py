@@ -46,22 +46,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from train.common import format_metrics
+from train.common import RunConfig, format_metrics
 
 PREDICTOR_METRICS = ("minADE6", "minFDE6", "miss_rate6", "loss")
 
 
 @dataclass
-class Config:
+class Config(RunConfig):
     """PPO + lambda x predictor NLL, the predictor as a TorchRL Transform (or frozen) on the batched MPPReplay env."""
 
-    data: str = "default"
     out: str = "runs/joint"
-    seed: int = 0
-    device: str = "cpu"
-    threads: int = 1  # torch CPU threads (the CPUs are shared)
-    minutes: float = 10.0  # wall-clock budget of the training loop
-    max_iters: int = 0  # stop after this many iterations (0 = time budget only)
     init: str = "policies/checkpoints/set_aware.pt"  # policy checkpoint to start from ("" = fresh set policy)
     predictor: str = "default"  # the predictor to train jointly: "default" or a checkpoint path
     lambda_nll: float = 1.0  # weight of the predictor's NLL on replayed log windows

@@ -33,22 +33,16 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from train.common import format_metrics
+from train.common import RunConfig, format_metrics
 
 GROUP = "vehicle"  # agents are named vehicle_0 ... by the parallel env
 
 
 @dataclass
-class Config:
+class Config(RunConfig):
     """MAPPO (PettingZooWrapper + Collector + GAE + ClipPPOLoss, shared parameters) on the parallel env."""
 
-    data: str = "default"
     out: str = "runs/mappo"
-    seed: int = 0
-    device: str = "cpu"
-    threads: int = 1  # torch CPU threads (the CPUs are shared)
-    minutes: float = 10.0  # wall-clock budget of the training loop
-    max_iters: int = 0  # stop after this many iterations (0 = time budget only)
     init: str = ""  # a single-agent policy checkpoint (train.bc / train.ppo) to start from
     kind: str = "set"  # without --init: set | mlp
     use_prediction: bool = True  # without --init

@@ -28,21 +28,14 @@ from typing import Any
 
 import torch
 
-from train.common import format_metrics
+from train.common import RunConfig, format_metrics
 
 
 @dataclass
-class Config:
+class Config(RunConfig):
     """SAC (TorchRL Collector + replay buffer + SACLoss) on the batched MPPReplay env."""
 
-    data: str = "default"
     out: str = "runs/sac"
-    seed: int = 0
-    device: str = "cpu"
-    threads: int = 1  # torch CPU threads (the CPUs are shared)
-    minutes: float = 10.0  # wall-clock budget of the training loop
-    max_iters: int = 0  # stop after this many iterations (collector batches; 0 = time budget only)
-    init: str = ""  # a policy checkpoint (e.g. from train.bc) to start from
     kind: str = "set"  # without --init: set | mlp
     use_prediction: bool = True  # without --init
     predictor: str = "default"
