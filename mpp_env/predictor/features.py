@@ -19,11 +19,7 @@ import torch
 from mpp_env.data.enums import IS_POLYGON, NUM_POLYLINE_TYPES, ObjectType, SignalState
 from mpp_env.data.scenario import Scenario
 from mpp_env.predictor.config import FeatureConfig
-
-try:  # the fused candidate search (same results); numpy passes where numba is missing
-    from mpp_env.predictor.road_kernels import grid_closest as _grid_closest_kernel
-except ImportError:  # pragma: no cover - numba is a dependency
-    _grid_closest_kernel = None
+from mpp_env.predictor.road_kernels import grid_closest as _grid_closest_kernel  # numpy passes: its reference
 
 __all__ = [
     "DIFF_DIM",
