@@ -33,6 +33,37 @@ class RunConfig:
     init: str = ""  # a policy checkpoint (e.g. from train.bc) to start from
 
 
+@dataclasses.dataclass
+class PPOSettings(RunConfig):
+    """RunConfig + the clipped-PPO hyperparameters train.ppo, train.mappo and train.joint share."""
+
+    epochs: int = 4
+    minibatch_size: int = 256
+    lr: float = 3e-5  # fine-tuning a BC policy: 1e-4 traded collisions for speed in train.ppo's measured runs
+    critic_lr: float = 5e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_epsilon: float = 0.2
+    entropy_coeff: float = 0.0
+    critic_coeff: float = 0.5
+    max_grad_norm: float = 0.5
+
+
+def ppo_loss(cfg: PPOSettings, actor: torch.nn.Module, critic: torch.nn.Module) -> torch.nn.Module:
+    """TorchRL's ClipPPOLoss with the config's clip, entropy and critic weights (l2 critic, normalised advantages)."""
+    from torchrl.objectives import ClipPPOLoss
+
+    return ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_bonus=cfg.entropy_coeff > 0,
+                       entropy_coeff=cfg.entropy_coeff, critic_coeff=cfg.critic_coeff,
+                       loss_critic_type="l2", normalize_advantage=True)
+
+
+def actor_critic_groups(cfg: PPOSettings, actor: torch.nn.Module, critic: torch.nn.Module) -> list[dict]:
+    """Adam parameter groups: the actor at `lr`, the critic at `critic_lr`."""
+    return [{"params": list(actor.parameters()), "lr": cfg.lr},
+            {"params": list(critic.parameters()), "lr": cfg.critic_lr}]
+
+
 def parse_config(cls: type[C], argv: Sequence[str] | None = None, prog: str | None = None) -> C:
     """The dataclass `cls` with every field settable as `--field-name VALUE` (bools: true/false)."""
     parser = argparse.ArgumentParser(prog=prog, description=(cls.__doc__ or "").strip())

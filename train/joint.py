@@ -46,13 +46,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from train.common import RunConfig, format_metrics
+from train.common import PPOSettings, actor_critic_groups, format_metrics, ppo_loss
 
 PREDICTOR_METRICS = ("minADE6", "minFDE6", "miss_rate6", "loss")
 
 
 @dataclass
-class Config(RunConfig):
+class Config(PPOSettings):
     """PPO + lambda x predictor NLL, the predictor as a TorchRL Transform (or frozen) on the batched MPPReplay env."""
 
     out: str = "runs/joint"
@@ -75,16 +75,6 @@ class Config(RunConfig):
     max_eval_scenarios: int = 48
     num_envs: int = 8
     rollout_steps: int = 64
-    epochs: int = 4
-    minibatch_size: int = 256
-    lr: float = 3e-5  # fine-tuning from a BC policy (as train.ppo's measured runs)
-    critic_lr: float = 5e-4
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_epsilon: float = 0.2
-    entropy_coeff: float = 0.0
-    critic_coeff: float = 0.5
-    max_grad_norm: float = 0.5
     critic_warmup_iters: int = 2  # with --init: iterations fitting only the critic (and the predictor)
     eval_every: int = 10
     width: int = 64  # without --init
@@ -150,7 +140,6 @@ def run(cfg: Config) -> dict[str, Any]:
     """Train for `cfg.minutes`; returns before/after held-out policy and predictor metrics (also out/metrics.json)."""
     from torchrl.collectors import Collector
     from torchrl.envs import TransformedEnv
-    from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
 
     from mpp_env.predictor import MultiPathPP
@@ -211,12 +200,9 @@ def run(cfg: Config) -> dict[str, Any]:
     collector = Collector(env, actor, frames_per_batch=base.num_envs * cfg.rollout_steps, total_frames=-1,
                           device=cfg.device, auto_register_policy_transforms=False)
     advantage = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
-    loss_module = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_bonus=cfg.entropy_coeff > 0,
-                              entropy_coeff=cfg.entropy_coeff, critic_coeff=cfg.critic_coeff,
-                              loss_critic_type="l2", normalize_advantage=True)
+    loss_module = ppo_loss(cfg, actor, critic)
     policy_params = list(actor.parameters()) + list(critic.parameters())
-    groups = [{"params": list(actor.parameters()), "lr": cfg.lr},
-              {"params": list(critic.parameters()), "lr": cfg.critic_lr}]
+    groups = actor_critic_groups(cfg, actor, critic)
     if not cfg.freeze_predictor:
         groups.append({"params": list(model.parameters()), "lr": cfg.predictor_lr})
     optim = torch.optim.Adam(groups)

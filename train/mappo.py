@@ -33,13 +33,13 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from train.common import RunConfig, format_metrics
+from train.common import PPOSettings, actor_critic_groups, format_metrics, ppo_loss
 
 GROUP = "vehicle"  # agents are named vehicle_0 ... by the parallel env
 
 
 @dataclass
-class Config(RunConfig):
+class Config(PPOSettings):
     """MAPPO (PettingZooWrapper + Collector + GAE + ClipPPOLoss, shared parameters) on the parallel env."""
 
     out: str = "runs/mappo"
@@ -56,16 +56,8 @@ class Config(RunConfig):
     max_eval_scenarios: int = 12
     eval_steps: int = 0  # steps per evaluation episode (0 = to the end of the log)
     rollout_steps: int = 160  # env steps per iteration (each step holds up to max_controlled agent-steps)
-    epochs: int = 4
     minibatch_size: int = 256  # live agent-steps per gradient step
     lr: float = 1e-4
-    critic_lr: float = 5e-4
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_epsilon: float = 0.2
-    entropy_coeff: float = 0.0
-    critic_coeff: float = 0.5
-    max_grad_norm: float = 0.5
     critic_warmup_iters: int = 2  # with --init: iterations fitting only the critic
     init_log_std: float = 0.0  # with --init, if < 0: the actor's log-std set to this (BC's own spread is wide)
     eval_every: int = 10  # iterations between evaluations
@@ -256,7 +248,6 @@ def evaluate_agents(env: Any, controller: Controller, scenario_ids: Sequence[str
 def run(cfg: Config) -> dict[str, Any]:
     """Train for `cfg.minutes` (or `cfg.max_iters`); returns before/after held-out metrics (also out/metrics.json)."""
     from torchrl.collectors import Collector
-    from torchrl.objectives import ClipPPOLoss
 
     import mpp_env
     from policies import load_policy, make_actor_critic, save_policy
@@ -304,13 +295,8 @@ def run(cfg: Config) -> dict[str, Any]:
     collector = Collector(env, policy, frames_per_batch=cfg.rollout_steps, total_frames=-1, device=cfg.device,
                           auto_register_policy_transforms=False)
     advantage = make_gae(cfg.gamma, cfg.gae_lambda)
-    loss_module = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_bonus=cfg.entropy_coeff > 0,
-                              entropy_coeff=cfg.entropy_coeff, critic_coeff=cfg.critic_coeff,
-                              loss_critic_type="l2", normalize_advantage=True)
-    optim = torch.optim.Adam([
-        {"params": list(actor.parameters()), "lr": cfg.lr},
-        {"params": list(critic.parameters()), "lr": cfg.critic_lr},
-    ])
+    loss_module = ppo_loss(cfg, actor, critic)
+    optim = torch.optim.Adam(actor_critic_groups(cfg, actor, critic))
     warmup = cfg.critic_warmup_iters if cfg.init else 0
     start, frames, agent_frames, it = time.time(), 0, 0, 0
     history = []

@@ -30,11 +30,11 @@ from typing import Any
 
 import torch
 
-from train.common import RunConfig, format_metrics
+from train.common import PPOSettings, actor_critic_groups, format_metrics, ppo_loss
 
 
 @dataclass
-class Config(RunConfig):
+class Config(PPOSettings):
     """PPO (TorchRL Collector + GAE + ClipPPOLoss) on the batched MPPReplay env."""
 
     out: str = "runs/ppo"
@@ -61,16 +61,6 @@ class Config(RunConfig):
     collector_workers: int = 1  # collection processes (multi / distributed), num_envs scenes each
     num_envs: int = 8
     rollout_steps: int = 64  # steps per env per iteration: frames_per_batch = num_envs x rollout_steps
-    epochs: int = 4
-    minibatch_size: int = 256
-    lr: float = 3e-5  # fine-tuning a BC policy: 1e-4 traded collisions for speed in the measured runs
-    critic_lr: float = 5e-4
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_epsilon: float = 0.2
-    entropy_coeff: float = 0.0
-    critic_coeff: float = 0.5
-    max_grad_norm: float = 0.5
     target_kl: float = 0.02  # stop an iteration's epochs once the mean approximate KL exceeds this (0 = off)
     critic_warmup_iters: int = 5  # with --init: iterations fitting only the critic
     eval_every: int = 5  # iterations between closed-loop evaluations
@@ -154,7 +144,6 @@ def split_three(store: Any, cfg: Config) -> tuple[list[str], list[str], list[str
 def run(cfg: Config) -> dict[str, Any]:
     """Train for `cfg.minutes` of collection + updates; returns test metrics before (init), after (the best
     validated checkpoint) and final, with standard errors and paired changes (also in out/metrics.json)."""
-    from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
 
     from mpp_env.data.store import ScenarioStore
@@ -241,13 +230,8 @@ def run(cfg: Config) -> dict[str, Any]:
     frames_per_batch = workers * min(cfg.num_envs, len(train_ids)) * cfg.rollout_steps
     collector = make_collector(cfg, env_fn, actor, frames_per_batch)
     advantage = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
-    loss_module = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_bonus=cfg.entropy_coeff > 0,
-                              entropy_coeff=cfg.entropy_coeff, critic_coeff=cfg.critic_coeff,
-                              loss_critic_type="l2", normalize_advantage=True)
-    optim = torch.optim.Adam([
-        {"params": list(actor.parameters()), "lr": cfg.lr},
-        {"params": list(critic.parameters()), "lr": cfg.critic_lr},
-    ])
+    loss_module = ppo_loss(cfg, actor, critic)
+    optim = torch.optim.Adam(actor_critic_groups(cfg, actor, critic))
     warmup = cfg.critic_warmup_iters if cfg.init else 0
     train_seconds, frames, it = 0.0, 0, 0
     wall_start, cpu_start = time.time(), time.process_time()
