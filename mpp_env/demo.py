@@ -24,10 +24,9 @@ from mpp_env.data.store import ScenarioStore
 ENV_ID = "MPPReplay-v0"
 MAX_EPISODE_STEPS = 300
 _METRIC_KEYS = ("episode_metrics", "metrics", "episode")
-# --controller name -> shipped checkpoint file in policies/checkpoints/ (None: the logged expert action)
-# (the BC policies fine-tuned by PPO; the BC ones themselves: "policy_bc", "policy_blind_bc")
-CONTROLLERS: dict[str, str | None] = {"policy": "set_aware_ppo.pt", "policy_blind": "set_blind_ppo.pt",
-                                      "policy_bc": "set_aware.pt", "policy_blind_bc": "set_blind.pt", "expert": None}
+# --controller name -> shipped checkpoint file in policies/checkpoints/ (None: the logged expert action): the
+# behaviour-cloned prediction-aware policy and its blind twin (observation version 2).
+CONTROLLERS: dict[str, str | None] = {"policy": "set_aware.pt", "policy_blind": "set_blind.pt", "expert": None}
 Controller = Callable[[Any, dict[str, Any]], np.ndarray]  # (observation, info) -> action
 
 

@@ -12,7 +12,8 @@ from torchrl.modules import ProbabilisticActor, ValueOperator
 
 from policies.factory import PolicyConfig, actor_critic_from_config
 
-CHECKPOINT_VERSION = 1
+# 2: MPPReplay observation version 2 (no logged position in `ego`) and forecasts read per agent row.
+CHECKPOINT_VERSION = 2
 
 
 def save_policy(
@@ -52,7 +53,10 @@ def load_policy(
     except Exception as e:  # noqa: BLE001 - name the file whatever torch raised
         raise ValueError(f"{path}: not a readable policy checkpoint ({e})") from e
     if not isinstance(payload, dict) or payload.get("version") != CHECKPOINT_VERSION or "config" not in payload:
-        raise ValueError(f"{path}: not a policy checkpoint of version {CHECKPOINT_VERSION}")
+        found = payload.get("version") if isinstance(payload, dict) else None
+        old = isinstance(found, int) and found < CHECKPOINT_VERSION
+        hint = " (an older observation layout: retrain it)" if old else ""
+        raise ValueError(f"{path}: not a policy checkpoint of version {CHECKPOINT_VERSION}, found {found}{hint}")
     actor, critic = actor_critic_from_config(PolicyConfig.from_dict(payload["config"]))
     actor.load_state_dict(payload["actor"])
     if payload.get("critic") is not None:

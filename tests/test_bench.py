@@ -199,8 +199,10 @@ def test_cli_json_shape_on_two_scenarios():
     assert obj["scenarios"] == 2 and obj["seeds"] == 1
     assert set(obj["agents"]) >= {"expert", "constant_velocity", "idm"}
     for metrics in obj["agents"].values():
-        assert set(metrics) == set(METRICS)
-        for m in metrics.values():
+        assert set(metrics) == set(METRICS) | {"n"}
+        assert metrics["n"] == {"scenes": 2, "seeds": 1, "training_seeds": 1}
+        for k in METRICS:
+            m = metrics[k]
             assert set(m) == {"mean", "ci"} and m["ci"][0] <= m["mean"] <= m["ci"][1]
     if "policy_blind" not in obj["agents"]:  # until the shipped policy exists: reported as missing
         assert "policy_blind" in obj["missing"]
@@ -273,3 +275,15 @@ def test_bench_agents_reports_bad_data_without_traceback(tmp_path, capsys) -> No
     assert main(["bench", "agents", "--data", str(tmp_path / "missing"), "--scenarios", "1", "--json"]) == 2
     err = capsys.readouterr().err
     assert "mpp bench agents:" in err and "missing" in err and "Traceback" not in err
+
+
+def test_too_many_scenarios_is_an_error_not_a_cap(cruise, rear_end, capsys) -> None:
+    from mpp_env.bench.runner import ScenarioCountError
+    from mpp_env.cli import main
+
+    with pytest.raises(ScenarioCountError, match="3 scenarios asked for.*only 2"):
+        run_benchmark(BenchConfig(data=[cruise, rear_end], holdout_fraction=0.0, scenarios=3), [parse_agent("expert")],
+                      log=lambda text: None)
+    assert main(["bench", "agents", "--data", "default", "--scenarios", "49", "--json", "--agents", "expert"]) == 2
+    err = capsys.readouterr().err
+    assert "49 scenarios" in err and "only 48" in err and "Traceback" not in err

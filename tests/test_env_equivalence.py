@@ -2,6 +2,9 @@
 multi-agent envs, recorded from the code before the throughput work (tests/env_pinned.json), so that
 every speed-up is proven to change nothing (observations within 1e-5 per element).
 
+The rollouts opt in to `log_position` (the observation before version 2), so the pinned `ego` rows are the
+12-feature ones; the default 10-feature row is checked against their first 10 columns below.
+
 Regenerate (only for an intended behaviour change): python tests/test_env_equivalence.py --write
 """
 
@@ -33,7 +36,7 @@ def _checksum(x: np.ndarray) -> list:
 
 
 def _vector_rollout(**options) -> dict:
-    vec = mpp_env.make_vec(3, data=_scenes(), predictor=None, **options)
+    vec = mpp_env.make_vec(3, data=_scenes(), predictor=None, observation={"log_position": True}, **options)
     obs, info = vec.reset(seed=11)
     rng = np.random.default_rng(7)
     res: dict = {"obs": {}, "reward": [], "done": []}
@@ -50,7 +53,8 @@ def _vector_rollout(**options) -> dict:
 
 
 def _multi_agent_rollout() -> dict:
-    env = mpp_env.parallel_env(data=_scenes(), predictor=None, max_controlled=4, terminate_on=())
+    env = mpp_env.parallel_env(data=_scenes(), predictor=None, max_controlled=4, terminate_on=(),
+                               observation={"log_position": True})
     obs, _ = env.reset(seed=3)
     rng = np.random.default_rng(5)
     res: dict = {"obs": {}, "reward": []}
@@ -85,6 +89,21 @@ def _assert_close(got, want, path: str) -> None:
 def test_seeded_rollout_matches_pinned_values(name: str) -> None:
     want = json.loads(PINNED.read_text())[name]
     _assert_close(json.loads(json.dumps(ROLLOUTS[name]())), want, name)
+
+
+def test_default_ego_is_the_opt_in_row_without_the_logged_position() -> None:
+    runs = {}
+    for opt_in in (False, True):
+        vec = mpp_env.make_vec(3, data=_scenes(), predictor=None, observation={"log_position": opt_in}, terminate_on=())
+        obs, info = vec.reset(seed=11)
+        rows = [obs["ego"]]
+        for _ in range(5):
+            obs, *_ = vec.step(np.full((3, 2), 0.7, np.float32))
+            rows.append(obs["ego"])
+        runs[opt_in] = np.stack(rows)
+    assert runs[False].shape[-1] == 10 and runs[True].shape[-1] == 12
+    np.testing.assert_array_equal(runs[False], runs[True][..., :10])
+    assert np.abs(runs[True][..., 10:]).max() > 0  # the opt-in columns carry something
 
 
 if __name__ == "__main__":

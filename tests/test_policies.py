@@ -139,7 +139,56 @@ def test_blind_twin_ignores_prediction_entirely():
     blind_names = {n for n, _ in blind.named_parameters()}
     aware_names = {n for n, _ in aware.named_parameters()}
     assert blind_names < aware_names
-    assert all("forecast" in n or "mode_embed" in n or "embedding_encoder" in n for n in aware_names - blind_names)
+    assert all("forecast" in n or "mode_embed" in n or "embedding_" in n for n in aware_names - blind_names)
+
+
+def test_forecasts_are_read_with_the_agent_row_they_describe():
+    # Forecasts permuted between agent slots (the agents rows left in place) change the action: each forecast is
+    # tied to its agent, not pooled as a separate set.
+    from policies.observation import ObservationLayout, nested_key
+    from policies.set_policy import SetEncoder
+
+    torch.manual_seed(0)
+    encoder = SetEncoder(ObservationLayout.from_space(observation_space())).eval()
+    td = observation_td()
+    td["agents_mask"][:] = 1
+    td["prediction", "mask"][:] = 1
+    shuffled = td.clone()
+    perm = torch.roll(torch.arange(K), 1)
+    for key in ("means", "covariances", "probs"):
+        shuffled["prediction", key] = td["prediction", key][:, perm]
+
+    def features(t):
+        with torch.no_grad():
+            return encoder(*[t[nested_key(k)] for k in encoder.in_keys])
+
+    base = features(td)
+    assert (base - features(shuffled)).abs().max() > 1e-3 * base.abs().max()  # exactly equal if not tied
+    torch.testing.assert_close(base, features(td.clone()))
+
+
+def test_forecast_features_show_the_departure_from_constant_velocity():
+    from policies.set_policy import FORECAST_DT, forecast_mode_features, forecast_read_steps
+
+    assert forecast_read_steps(30) == [4, 9, 14, 19, 24, 29]
+    assert forecast_read_steps(7) == [4, 6]
+    agents = torch.zeros(1, 2, 15)
+    agents[0, :, 0:2] = torch.tensor([[10.0, 2.0], [-5.0, 0.0]])
+    agents[0, :, 4:6] = torch.tensor([[3.0, 0.0], [0.0, 1.0]])
+    t = (torch.arange(H) + 1.0) * FORECAST_DT
+    cv = agents[0, :, None, 0:2] + agents[0, :, None, 4:6] * t[:, None]  # [K, H, 2]
+    means = cv[None, :, None].repeat(1, 1, 3, 1, 1)  # [1, K, M, H, 2]: every mode on the CV path
+    cov = torch.ones(1, 2, 3, H, 3) * 0.5
+    steps = forecast_read_steps(H)
+    feats = forecast_mode_features(agents, means, cov, steps).reshape(1, 2, 3, len(steps), 7)
+    torch.testing.assert_close(feats[..., 0:2], torch.zeros_like(feats[..., 0:2]))  # no departure
+    # 2 m to the left of the CV path at every step: departure 2 / t (symlog'd) in y.
+    bent = means.clone()
+    bent[..., 1] += 2.0
+    feats = forecast_mode_features(agents, bent, cov, steps).reshape(1, 2, 3, len(steps), 7)
+    t_read = t[steps]
+    expected = torch.log1p(2.0 / t_read)
+    torch.testing.assert_close(feats[0, 0, 0, :, 1], expected)
 
 
 def test_aware_policy_needs_prediction_keys():

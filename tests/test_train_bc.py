@@ -35,7 +35,15 @@ def test_expert_pairs_cover_every_step_of_every_scene():
     assert pairs["expert_action"].abs().max() <= 1.0
     assert set(pairs.keys()) >= {"ego", "agents", "agents_mask", "road", "road_mask", "route", "expert_action"}
     assert "prediction" not in pairs.keys()
+    assert pairs["ego"].shape[-1] == 10  # no logged position by default (observation version 2)
+
+
+def test_expert_pairs_with_the_opt_in_log_position():
+    scs = tiny_scenarios(2)
+    env = make_vec(2, data=scs, predictor=None, observation={"log_position": True})
+    pairs = collect_expert_pairs(env, [s.scenario_id for s in scs])
     # Replaying the expert keeps the ego on its log: the logged position now (ego[10:12]) stays near zero.
+    assert pairs["ego"].shape[-1] == 12
     assert pairs["ego"][:, 10:12].norm(dim=-1).median() < 1.0
 
 

@@ -40,7 +40,7 @@ def test_torchrl_env_specs_and_partial_reset():
     env = MPPTorchEnv(3, seed=0, data=tiny_scenarios(), predictor=None)
     check_env_specs(env)
     td = env.reset()
-    assert td["ego"].shape == (3, 12) and td["done"].shape == (3, 1)
+    assert td["ego"].shape == (3, 10) and td["done"].shape == (3, 1)
     td = env.rand_step(td)
     stepped_ego = td["next", "ego"].clone()
     # As a collector does: the current step's data plus the mask of the scenes to reset.

@@ -343,7 +343,7 @@ def test_demo_drives_with_the_shipped_policy_on_the_real_env(small_store, tmp_pa
     result = demo.run_demo(tmp_path / "d", scenario="random-0", data=str(small_store.path), size=64)
     printed = capsys.readouterr().out
     episode = result["episode"]
-    assert result["mode"] == "MPPReplay-v0 episode" and episode["controller"] == "policy (set_aware_ppo.pt)"
+    assert result["mode"] == "MPPReplay-v0 episode" and episode["controller"] == "policy (set_aware.pt)"
     assert episode["prediction"] and "policy_error" not in episode and episode["steps"] > 0
     assert "episode metrics: collision=" in printed and "progress=" in printed
     assert result["picture"].suffix == ".png" and result["video"].is_file()
@@ -353,7 +353,7 @@ def test_demo_blind_policy_runs_without_forecasts(small_store, tmp_path) -> None
     from mpp_env import demo
 
     result = demo.run_demo(tmp_path / "d", scenario="random-0", data=str(small_store.path), controller="policy_blind")
-    assert result["episode"]["controller"] == "policy_blind (set_blind_ppo.pt)" and not result["episode"]["prediction"]
+    assert result["episode"]["controller"] == "policy_blind (set_blind.pt)" and not result["episode"]["prediction"]
 
 
 def test_demo_falls_back_to_the_expert_when_the_policy_cannot_be_loaded(

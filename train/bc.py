@@ -39,7 +39,7 @@ class Config:
     seed: int = 0
     device: str = "cpu"
     threads: int = 1  # torch CPU threads (the CPUs are shared)
-    minutes: float = 5.0  # training wall-clock budget (data collection and evaluation not counted)
+    minutes: float = 5.0  # training wall-clock budget (data collection and evaluation not counted; unused with max_steps)
     kind: str = "set"  # policy encoder: set | mlp
     use_prediction: bool = True  # False: the prediction-blind twin (env built without `prediction`)
     predictor: str = "default"  # predictor checkpoint for the env's forecasts ("none": no predictor)
@@ -59,7 +59,8 @@ class Config:
     width: int = 64
     num_blocks: int = 2
     eval_every_minutes: float = 2.5
-    max_steps: int = 0  # stop after this many gradient steps (0 = time budget only)
+    max_steps: int = 0  # > 0: exactly this many gradient steps, the lr schedule over them (twins get equal steps)
+    forecast_dropout: float = 0.1  # share of agents' forecasts masked in each training batch (aware policy only)
     dataset_cache: str = ""  # a file for the expert pairs: loaded if it exists, else written after collection
     collect_only: bool = False  # stop after writing dataset_cache
 
@@ -102,6 +103,17 @@ def collect_expert_pairs(env: Any, scenario_ids: Sequence[str], noise: float = 0
             obs, _, terminated, truncated, info = env.step(np.clip(action, -1.0, 1.0))
             alive &= ~(terminated | truncated)
     return torch.cat(chunks, 0)
+
+
+def drop_forecasts(batch: TensorDict, rate: float, generator: torch.Generator) -> TensorDict:
+    """`batch` with each agent's forecast masked with probability `rate` (`prediction/mask` zeroed): the policy
+    learns to drive when a forecast is missing instead of relying on every slot having one."""
+    if rate <= 0 or ("prediction", "mask") not in batch.keys(include_nested=True):
+        return batch
+    mask = batch["prediction", "mask"]
+    keep = torch.rand(mask.shape, generator=generator) >= rate
+    batch["prediction", "mask"] = mask * keep.to(mask.dtype)
+    return batch
 
 
 def bc_loss(actor: Any, batch: TensorDict, kind: str = "nll") -> tuple[torch.Tensor, dict[str, float]]:
@@ -199,9 +211,12 @@ def run(cfg: Config) -> dict[str, Any]:
         for i in range(0, len(perm) - bs + 1, bs):
             batch = data[perm[i : i + bs].to(cfg.device)]
             elapsed = time.time() - start - eval_seconds  # the budget counts training only
-            # Cosine learning-rate decay over the time budget.
+            # Cosine learning-rate decay over the step budget (or the time budget without one).
+            progress = step / cfg.max_steps if cfg.max_steps else elapsed / budget
             for group in optim.param_groups:
-                group["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * min(elapsed / budget, 1.0)))
+                group["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
+            if cfg.use_prediction:
+                batch = drop_forecasts(batch, cfg.forecast_dropout, g)
             loss, stats = bc_loss(actor, batch, cfg.loss)
             optim.zero_grad()
             loss.backward()
@@ -220,7 +235,7 @@ def run(cfg: Config) -> dict[str, Any]:
                 history.append({"step": step, **metrics})
                 save_policy(out / "policy.pt", actor, critic, extra={"step": step, "config": asdict(cfg)})
                 next_eval += cfg.eval_every_minutes * 60.0
-            if elapsed >= budget or (cfg.max_steps and step >= cfg.max_steps):
+            if (step >= cfg.max_steps) if cfg.max_steps else (elapsed >= budget):
                 done = True
                 break
     final = evaluate(eval_env, policy_controller(actor, cfg.device), eval_ids)

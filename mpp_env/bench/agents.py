@@ -7,6 +7,8 @@ Built-in agents (all drive the bicycle model's normalised (acceleration, curvatu
   nearest agent ahead on that path, pure pursuit of a point on the path for the curvature.
 - `policy` / `policy_blind`: the shipped prediction-aware `set` policy and its prediction-blind twin
   (looked up in SHIPPED_POLICY_DIRS); `NAME=PATH` names any `policies.save_policy` checkpoint.
+- `NAME=PATH1,PATH2,...`: a group of checkpoints of one recipe trained with different seeds (training
+  seeds); each is evaluated, the report averages over them (see mpp_env.bench.stats).
 A controller maps (env, observation, info) of a batched MPPReplay to actions [num_envs, action_dim].
 """
 
@@ -25,6 +27,7 @@ Controller = Callable[[Any, dict[str, Any], dict[str, Any]], np.ndarray]
 BUILTIN = ("expert", "constant_velocity", "idm")
 SHIPPED = ("policy", "policy_blind")
 DEFAULT_AGENTS = ("expert", "constant_velocity", "idm", "policy", "policy_blind")
+RESERVED_NAMES = ("scenes", "paired", "n")  # keys beside the agent names in the report's JSON blocks
 REPO_ROOT = Path(__file__).resolve().parents[2]
 # Where the shipped policies are looked for, first hit wins: file names per shipped agent, in these folders.
 SHIPPED_POLICY_DIRS = (REPO_ROOT / "policies" / "checkpoints", REPO_ROOT / "mpp_env" / "policies" / "checkpoints")
@@ -40,20 +43,43 @@ class CheckpointMissingError(FileNotFoundError):
 
 @dataclass(frozen=True)
 class AgentSpec:
-    """One benchmarked agent: its report name, its kind (a built-in name or `policy`) and checkpoint path."""
+    """One benchmarked agent: its report name, its kind (a built-in name or `policy`) and checkpoint path;
+    `group` lists every checkpoint of a training-seed group (`path` is its first), empty for one checkpoint."""
 
     name: str
     kind: str
     path: Path | None = None
+    group: tuple[Path, ...] = ()
+
+    @property
+    def training_seeds(self) -> int:
+        """How many checkpoints (training seeds) the agent stands for."""
+        return max(len(self.group), 1)
+
+    def members(self) -> list[AgentSpec]:
+        """One single-checkpoint spec per training seed (the spec itself when it is not a group)."""
+        if not self.group:
+            return [self]
+        return [AgentSpec(self.name, self.kind, p) for p in self.group]
 
 
 def parse_agent(text: str) -> AgentSpec:
-    """`expert`, `constant_velocity`, `idm`, `policy`, `policy_blind`, `NAME=BUILTIN` or `NAME=PATH`."""
+    """`expert`, `constant_velocity`, `idm`, `policy`, `policy_blind`, `NAME=BUILTIN`, `NAME=PATH` or
+    `NAME=PATH1,PATH2,...` (a training-seed group; each item a path or a shipped policy name)."""
     name, sep, target = text.partition("=")
     name, target = name.strip(), target.strip()
-    if not name or (sep and not target):
-        raise ValueError(f"agent spec {text!r}: expected NAME, NAME=BUILTIN or NAME=PATH")
+    if not name or (sep and not target) or any(c in name for c in "[],") or name in RESERVED_NAMES:
+        raise ValueError(f"agent spec {text!r}: expected NAME, NAME=BUILTIN, NAME=PATH or NAME=PATH1,PATH2,... "
+                         f"(NAME without brackets or commas, not {' or '.join(RESERVED_NAMES)})")
     target = target if sep else name
+    if sep and "," in target:
+        items = [t.strip() for t in target.split(",") if t.strip()]
+        if any(t in BUILTIN for t in items):
+            raise ValueError(f"agent spec {text!r}: a training-seed group lists policy checkpoints, not built-ins")
+        paths = tuple(shipped_policy_path(t) if t in SHIPPED else Path(t).expanduser() for t in items)
+        if len(paths) == 1:
+            return AgentSpec(name, "policy", paths[0])
+        return AgentSpec(name, "policy", paths[0], paths)
     if target in BUILTIN:
         return AgentSpec(name, target)
     if target in SHIPPED:
@@ -74,7 +100,9 @@ def shipped_policy_path(which: str) -> Path:
 
 
 def check_available(spec: AgentSpec) -> None:
-    """Raise CheckpointMissingError when a policy agent's checkpoint file does not exist."""
+    """Raise CheckpointMissingError when a policy agent's checkpoint file (any of a group's) does not exist."""
+    for member in spec.members() if spec.group else ():
+        check_available(member)
     if spec.kind == "policy" and (spec.path is None or not spec.path.is_file()):
         searched = ""
         if spec.path is not None and spec.path.parent in SHIPPED_POLICY_DIRS:
@@ -95,7 +123,8 @@ class LoadedAgent:
 
 
 def build_agent(spec: AgentSpec, device: str = "cpu") -> LoadedAgent:
-    """The controller of `spec`; policy checkpoints are loaded here (CheckpointMissingError if absent)."""
+    """The controller of `spec` (of its first checkpoint for a group); policy checkpoints are loaded here
+    (CheckpointMissingError if absent, or a shipped one made for another observation layout)."""
     if spec.kind == "expert":
         return LoadedAgent(spec, expert_controller)
     if spec.kind == "constant_velocity":
@@ -106,7 +135,13 @@ def build_agent(spec: AgentSpec, device: str = "cpu") -> LoadedAgent:
         check_available(spec)
         from policies import load_policy
 
-        actor, _, extra = load_policy(spec.path, map_location=device)
+        try:
+            actor, _, extra = load_policy(spec.path, map_location=device)
+        except ValueError as e:
+            if spec.path is not None and spec.path.parent in SHIPPED_POLICY_DIRS:
+                # A shipped checkpoint for another observation layout: not available, like a missing one.
+                raise CheckpointMissingError(f"agent {spec.name!r}: {e}") from e
+            raise
         actor.eval()
         config = actor.policy_config
         options = _policy_env_options(extra)

@@ -1,6 +1,7 @@
 """`mpp bench agents|all`: the closed-loop agents benchmark, and one report of every benchmark figure.
 
     mpp bench agents --data default --scenarios 20 --json
+    mpp bench agents --data bench --agents policy policy_blind --forecasts intact,cv,oracle --scenarios 0 --json
     mpp bench all --out bench_out        # agents benchmark + benchmarks/*.py -> bench_out/BENCHMARKS.md
 """
 
@@ -29,19 +30,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = bench_sub.add_parser(
         "agents", help="evaluate agents in closed loop on the same held-out scenarios and seeds",
         description="Each agent drives the same held-out scenarios (the first N of the store's last 20% of ids, "
-        "the split train/ holds out) under the same seeds (seed 0: the sdc; seed k: a tracks_to_predict vehicle "
-        "drawn with k). Metrics per agent with 95% bootstrap intervals over scenarios. Agents: expert, "
-        "constant_velocity, idm, policy, policy_blind, NAME=BUILTIN or NAME=PATH (a policies checkpoint). "
+        "the split train/ holds out; all of `--data bench`) under the same seeds (seed 0: the sdc; seed k: a "
+        "tracks_to_predict vehicle drawn with k). Metrics per agent with 95% bootstrap intervals over scenarios "
+        "(and training seeds), overall and per stratum (scene kind, interactive). Agents: expert, "
+        "constant_velocity, idm, policy, policy_blind, NAME=BUILTIN, NAME=PATH (a policies checkpoint) or "
+        "NAME=PATH1,PATH2,... (checkpoints of one recipe trained with different seeds). "
         "Progress goes to stderr; --json prints one JSON object on stdout.",
     )
-    p.add_argument("--data", default="default", help="store path or dataset name (default: the embedded set)")
+    p.add_argument("--data", default="default",
+                   help="store path or dataset name (default: the embedded set; `bench`: the 512-scene benchmark "
+                   "set, generated into $MPP_CACHE_DIR/bench_v1 or ~/.cache/mpp_env/bench_v1 on first use)")
     p.add_argument("--agents", nargs="+", default=list(DEFAULT_AGENTS), metavar="NAME=SPEC",
                    help=f"agents to evaluate (default: {' '.join(DEFAULT_AGENTS)})")
-    p.add_argument("--scenarios", type=int, default=20, help="held-out scenarios (0: all; default 20)")
+    p.add_argument("--scenarios", type=int, default=20,
+                   help="held-out scenarios (0: all; more than the data holds out: an error; default 20)")
     p.add_argument("--seeds", type=int, default=1, help="seeds per scenario (default 1)")
     p.add_argument("--sim-agents", default="log", choices=SIM_AGENTS, help="the other agents (default log replay)")
-    p.add_argument("--holdout-fraction", type=float, default=0.2,
-                   help="share of the store's ids, from the end, held out (0: evaluate all; default 0.2)")
+    p.add_argument("--holdout-fraction", type=float, default=None,
+                   help="share of the store's ids, from the end, held out (0: evaluate all; default 0.2, "
+                   "0 for --data bench)")
+    p.add_argument("--forecasts", default="intact", metavar="ARMS",
+                   help="comma-separated forecast arms for agents that read forecasts: intact,zeros,cv,shuffled,"
+                   "oracle (default intact; intact always runs; reported as NAME[ARM])")
     p.add_argument("--predictor", default="default", help="predictor checkpoint for agents that read forecasts")
     p.add_argument("--num-envs", type=int, default=32, help="scenes stepped together (default 32)")
     p.add_argument("--out", default=None, help="write report.md, summary.json, charts and videos here")
@@ -64,6 +74,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run_agents(args: argparse.Namespace) -> int:
     from mpp_env.bench.agents import parse_agent
+    from mpp_env.bench.forecast_arms import parse_arms
     from mpp_env.bench.report import summary, write_report
     from mpp_env.bench.runner import BenchConfig, run_benchmark
     from mpp_env.data.store import StoreError
@@ -75,11 +86,13 @@ def run_agents(args: argparse.Namespace) -> int:
         return 2
     try:
         specs = [parse_agent(text) for text in args.agents]
+        arms = parse_arms(args.forecasts)
     except ValueError as e:
         print(f"mpp bench agents: {e}", file=sys.stderr)
         return 2
     cfg = BenchConfig(data=args.data, scenarios=args.scenarios, seeds=args.seeds, sim_agents=args.sim_agents,
-                      holdout_fraction=args.holdout_fraction, predictor=args.predictor, num_envs=args.num_envs)
+                      holdout_fraction=args.holdout_fraction, predictor=args.predictor, num_envs=args.num_envs,
+                      forecasts=arms)
     command = "mpp bench agents " + " ".join(shlex.quote(a) for a in sys.argv[3:]) if sys.argv[1:3] == [
         "bench", "agents"] else ""
     # Anything a library prints (pygame's banner, trainers' notes) goes to stderr: stdout is the JSON alone.
@@ -97,10 +110,13 @@ def run_agents(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(stats))
     else:
-        from mpp_env.bench.report import markdown_table, verdict
+        from mpp_env.bench.report import forecast_arms_table, markdown_table, strata_table, verdict
 
         print(markdown_table(stats) if stats["agents"] else "no agent could be evaluated")
         print(verdict(stats))
+        for table in (forecast_arms_table(stats), strata_table(stats)):
+            if table:
+                print(table)
         for name, why in result.missing.items():
             print(f"missing {name}: {why}")
     return 0

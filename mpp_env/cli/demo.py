@@ -18,7 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", default=None, help="scenario id (or index) (default: the first of the store)")
     p.add_argument("--data", default="default", help="store folder or dataset name (default: `default`)")
     p.add_argument("--controller", default="policy",
-                   choices=["policy", "policy_blind", "policy_bc", "policy_blind_bc", "expert"],
+                   choices=["policy", "policy_blind", "expert"],
                    help="who drives: the shipped prediction-aware policy (BC + PPO, default), its prediction-blind "
                    "twin, the BC-only pair, or the logged expert action (inverse dynamics)")
     p.add_argument("--replay-only", action="store_true", help="replay the log even when the environment exists")

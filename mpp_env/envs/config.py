@@ -10,7 +10,10 @@ from typing import Any
 from mpp_env.data.scenario import Scenario
 from mpp_env.data.store import ScenarioStore
 
-OBSERVATION_PARTS = ("ego", "agents", "road", "route", "traffic_lights", "prediction")
+OBSERVATION_PARTS = ("ego", "agents", "road", "route", "traffic_lights", "prediction", "log_position")
+# Parts a user must ask for: `log_position` appends where the log puts the controlled vehicle NOW to `ego`, the
+# expert's timed plan (for imitation studies only: a policy that follows it never needs a forecast).
+OFF_BY_DEFAULT = ("log_position",)
 REWARD_TERMS = ("progress", "collision", "offroad", "log_divergence", "comfort", "goal")
 # Reward = sum of weight x term. Terms: progress (metres along the logged route this step),
 # collision / offroad (1 when it happens), log_divergence (metres from the logged position),
@@ -74,7 +77,7 @@ class EnvConfig:
         return {**DEFAULT_REWARD, **self.reward}
 
     def part(self, name: str) -> bool:
-        return bool(self.observation.get(name, True))
+        return bool(self.observation.get(name, name not in OFF_BY_DEFAULT))
 
 
 class ScenarioSource:

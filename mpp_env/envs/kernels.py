@@ -587,8 +587,10 @@ def ego_rows(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, sim_speed: 
              dt: np.ndarray, kinematics_from_history: bool, size: np.ndarray, goal_xy: np.ndarray, log_xy: np.ndarray,
              log_valid: np.ndarray, progress: np.ndarray, route_s0: np.ndarray, route_len: np.ndarray,
              lane: np.ndarray, active: np.ndarray, out: np.ndarray) -> None:
-    """The `ego` observation rows [B,A,12] (see observation.py's docstring), zero where not `active`."""
+    """The `ego` observation rows [B,A,10] (see observation.py's docstring), zero where not `active`; rows of
+    width 12 also get the logged position now (the opt-in `log_position` part)."""
     t_count = sim_speed.shape[2]
+    with_log = out.shape[2] > 10
     for b in range(xy.shape[0]):
         d_t = dt[b]
         t_now = step[b]
@@ -614,6 +616,8 @@ def ego_rows(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, sim_speed: 
             row[7] = _finite32((last_step[b] - t_now) * d_t)
             row[8] = _finite32((progress[b, a] - route_s0[b, a]) / route_len[b, a])
             row[9] = _finite32(lane[b, a])
+            if not with_log:
+                continue
             if log_valid[b, a, t_now]:
                 lx, ly = log_xy[b, a, t_now, 0] - ox, log_xy[b, a, t_now, 1] - oy
                 row[10] = _finite32(c * lx + s * ly)

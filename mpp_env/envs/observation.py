@@ -2,9 +2,10 @@
 for all `[B, A]` controlled agents at once, and the gymnasium space that describes one of them exactly.
 
 Parts (features per row, in this order):
-- `ego [12]`: speed, acceleration, yaw rate, length, width, goal x, goal y (the final logged
+- `ego [10]`: speed, acceleration, yaw rate, length, width, goal x, goal y (the final logged
   position), time left (s), progress ratio along the logged route, distance to the nearest lane
-  centre, logged position now x, y.
+  centre. With `observation={"log_position": True}` (off by default), `ego [12]` also carries the logged
+  position now (x, y): the expert's timed plan, for imitation studies only.
 - `agents [K, 15]` + `agents_mask [K]`: the K nearest other valid agents, nearest first: x, y,
   cos and sin of relative heading, vx, vy, length, width, distance, object type one-hot (5),
   controlled-by-a-policy flag.
@@ -18,6 +19,9 @@ Parts (features per row, in this order):
   `covariances [K,M,H,3]` = (sigma_x, sigma_y, rho) of each Gaussian, `probs [K,M]`, `mask [K]`}
   for the same K agents as `agents`, in the controlled agent's frame, from the simulated history.
 Every value is finite and clipped to +-OBS_LIMIT; masked slots are zero.
+
+OBSERVATION_VERSION counts layout changes that make trained policies incompatible (2: no logged position in
+`ego` by default).
 """
 
 from __future__ import annotations
@@ -34,7 +38,9 @@ from mpp_env.envs.config import EnvConfig
 from mpp_env.sim.arrays import gather
 
 OBS_LIMIT = 1.0e4
-EGO_DIM = 12
+OBSERVATION_VERSION = 2
+EGO_DIM = 10
+EGO_LOG_POSITION_DIM = 12  # with observation={"log_position": True}
 AGENT_DIM = 9 + len(ObjectType) + 1
 ROAD_DIM = 7 + NUM_POLYLINE_TYPES
 TRAFFIC_LIGHT_DIM = 8
@@ -49,7 +55,7 @@ def observation_space(cfg: EnvConfig, prediction_dims: tuple[int, int, int] | No
     k, p = cfg.max_agents, cfg.max_road_segments
     parts: dict[str, spaces.Space] = {}
     if cfg.part("ego"):
-        parts["ego"] = _box((EGO_DIM,))
+        parts["ego"] = _box((ego_dim(cfg),))
     if cfg.part("agents"):
         parts["agents"] = _box((k, AGENT_DIM))
         parts["agents_mask"] = spaces.MultiBinary(k)
@@ -70,6 +76,11 @@ def observation_space(cfg: EnvConfig, prediction_dims: tuple[int, int, int] | No
             "mask": spaces.MultiBinary(k),
         })
     return spaces.Dict(parts)
+
+
+def ego_dim(cfg: EnvConfig) -> int:
+    """Features of the `ego` row: 10, or 12 with the opt-in logged position."""
+    return EGO_LOG_POSITION_DIM if cfg.part("log_position") else EGO_DIM
 
 
 def _finite(x: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
@@ -116,7 +127,7 @@ def build_observation(engine: SceneBatch, with_prediction: bool) -> dict[str, An
     if cfg.part("ego"):
         c = engine.ctrl_constant
         lane = engine.step_metrics.get("lane_distance")
-        obs["ego"] = np.empty(active.shape + (EGO_DIM,), np.float32)
+        obs["ego"] = np.empty(active.shape + (ego_dim(cfg),), np.float32)
         kernels.ego_rows(xy, heading, speed, st.speed, st.heading, st.valid, engine._csel, st.step, st.start_step,
                          st.last_step, st.dt, bool(engine.kinematics_from_history), c("size"), engine.goal_xy,
                          c("log_xy"), c("log_valid"), engine.progress, engine.route_s0, engine.route_len,

@@ -10,7 +10,7 @@ from gymnasium import spaces
 
 from mpp_env.envs.batch import SceneBatch, choose_controlled
 from mpp_env.envs.config import EnvConfig, ScenarioSource
-from mpp_env.envs.observation import build_observation, observation_space
+from mpp_env.envs.observation import OBSERVATION_VERSION, build_observation, observation_space
 from mpp_env.envs.prediction import make_forecaster
 from mpp_env.envs.rendering import render_scene
 
@@ -33,7 +33,8 @@ class MPPReplay(gym.Env):
       sim_agents: `log` (replay), `idm`, `constant_velocity` or `predictor` for the other agents.
       dynamics: `bicycle` (acceleration, curvature) or `delta` (dx, dy, dyaw); actions in [-1, 1].
       reward: weights of the terms (see `mpp_env.envs.config.DEFAULT_REWARD`).
-      observation: {part: bool} to switch parts off (`{"prediction": False}`: prediction-blind).
+      observation: {part: bool} to switch parts off (`{"prediction": False}`: prediction-blind), or the opt-in
+        `log_position` on (the logged position now in `ego`, for imitation studies; off by default).
       forecast_horizon: forecast steps kept (H); forecast_every: steps between predictor refreshes.
       max_agents (K), max_road_segments (P), render_mode (`rgb_array` or `human`),
       and the other EnvConfig fields (terminate_on, goal_radius, route_points, ...).
@@ -41,7 +42,7 @@ class MPPReplay(gym.Env):
     `reset(options={"scenario": id})` picks a scenario; otherwise one is drawn with the env's seed.
     """
 
-    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 10, "observation_version": OBSERVATION_VERSION}
 
     def __init__(self, data: Any = "default", predictor: Any = "default", agent: str | int = "sdc",
                  sim_agents: str = "log", dynamics: Any = "bicycle", reward: dict[str, float] | None = None,

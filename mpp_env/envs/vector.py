@@ -14,7 +14,7 @@ from gymnasium.vector.utils import batch_space
 
 from mpp_env.envs.batch import SceneBatch, choose_controlled
 from mpp_env.envs.config import REWARD_TERMS, EnvConfig, ScenarioSource
-from mpp_env.envs.observation import build_observation, observation_space
+from mpp_env.envs.observation import OBSERVATION_VERSION, build_observation, observation_space
 from mpp_env.envs.prediction import make_forecaster
 from mpp_env.envs.rendering import render_scene
 
@@ -55,7 +55,8 @@ class MPPVectorEnv(VectorEnv):
     `reset(options={"reset_mask": mask})`).
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10, "autoreset_mode": AutoresetMode.SAME_STEP}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10, "autoreset_mode": AutoresetMode.SAME_STEP,
+                "observation_version": OBSERVATION_VERSION}
 
     def __init__(self, num_envs: int, data: Any = "default", predictor: Any = "default", render_mode: str | None = None,
                  autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP, **options: Any):
