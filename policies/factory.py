@@ -32,6 +32,7 @@ class PolicyConfig:
     width: int = 64  # set encoder width
     num_blocks: int = 2  # CG blocks per MCG
     mlp_layers: int = 0  # hidden layers inside each set-encoder MLP (0: one Linear, as the small predictor)
+    read_embedding: bool = False  # set encoder with forecasts: also read the predictor's embedding of the ego
     hidden: list[int] = field(default_factory=lambda: [256, 256])  # mlp encoder layers
 
     def __post_init__(self) -> None:
@@ -82,7 +83,7 @@ def make_encoder(config: PolicyConfig) -> nn.Module:
         return MLPEncoder(config.layout, tuple(config.hidden))
     return SetEncoder(
         ObservationLayout.from_dict(config.observation), config.width, config.num_blocks, config.use_prediction,
-        config.mlp_layers,
+        config.mlp_layers, config.read_embedding,
     )
 
 
@@ -113,7 +114,7 @@ def make_actor_critic(
 
     `observation_spec_or_space`: a gymnasium Dict space, a TorchRL Composite spec, or an ObservationLayout.
     `action_spec`: a gymnasium Box/Discrete space or a TorchRL spec.
-    `sizes`: width, num_blocks, mlp_layers (set encoder), hidden (mlp encoder).
+    `sizes`: width, num_blocks, mlp_layers, read_embedding (set encoder), hidden (mlp encoder).
     """
     layout = ObservationLayout.from_any(observation_spec_or_space)
     config = PolicyConfig(

@@ -7,8 +7,10 @@ forecast is read where what it says beyond constant velocity is visible: for eac
 the departure of the mode's mean from the agent's constant-velocity extrapolation (x + vx t, y + vy t, from the
 same `agents` row) divided by t (m/s, so a 2 m departure at 3 s is 0.67), next to the symlog position, the
 log-sigmas, rho and the mode's probability; the modes are pooled by probability. The predictor's own embedding
-of the ego agent enters layer-normalised. The network is deterministic (trainers that want forecast dropout mask
-`prediction/mask` in their batches, as train.bc does). `use_prediction=False` builds the same network without
+of the ego agent is read only with `read_embedding=True` (layer-normalised): by default the policy's use of the
+predictor is the forecasts alone (with the embedding read, a behaviour-cloned policy reacted mostly to the
+embedding and to forecasts being present, not to what they say). The network is deterministic (trainers that
+want forecast dropout mask `prediction/mask` in their batches, as train.bc does). `use_prediction=False` builds the same network without
 the forecast branch and without reading any `prediction` key: the prediction-blind twin.
 """
 
@@ -75,6 +77,7 @@ class SetEncoder(nn.Module):
         num_blocks: int = 2,
         use_prediction: bool = True,
         hidden: int = 0,
+        read_embedding: bool = False,
     ):
         super().__init__()
         for key in SET_KEYS + (("ego",),):
@@ -94,7 +97,8 @@ class SetEncoder(nn.Module):
         self.ego_keys: list[Key] = [("ego",)] + [k for k in self.layout.keys if k not in structured and k != ("ego",)]
         self.in_keys: list[Key] = list(self.ego_keys) + list(SET_KEYS)
         if use_prediction:
-            self.in_keys += [k for k in PREDICTION_KEYS] + ([P_EMBEDDING] if P_EMBEDDING in layout else [])
+            self.has_embedding = bool(read_embedding) and P_EMBEDDING in layout
+            self.in_keys += [k for k in PREDICTION_KEYS] + ([P_EMBEDDING] if self.has_embedding else [])
 
         ego_dim = sum(self.layout.num_features(k) for k in self.ego_keys)
         agent_dim = self.layout.num_features(AGENTS) // self.layout.shape(AGENTS)[0]
@@ -114,7 +118,6 @@ class SetEncoder(nn.Module):
             self.read_steps = forecast_read_steps(h)
             self.mode_embed = MLP(7 * len(self.read_steps) + 1, width, deep, final_act=True)  # + the mode's prob
             self.forecast_embed = MLP(width, width, hidden)
-            self.has_embedding = P_EMBEDDING in layout
             if self.has_embedding:
                 d = self.layout.num_features(P_EMBEDDING)
                 self.embedding_norm = nn.LayerNorm(d)

@@ -276,3 +276,15 @@ def test_reads_gymwrapper_keys(kind):
     rollout = env.rollout(4, actor)
     assert rollout["action"].shape == (4, 2)
     assert critic(rollout)["state_value"].shape == (4, 1)
+
+
+@pytest.mark.parametrize("read_embedding", [False, True])
+def test_the_predictor_embedding_is_read_only_when_asked(read_embedding):
+    torch.manual_seed(0)
+    actor, _ = make_actor_critic(observation_space(), ACTION_SPACE, kind="set", read_embedding=read_embedding)
+    assert (("prediction", "embedding") in actor.in_keys) == read_embedding
+    td = observation_td()
+    other = td.clone()
+    other["prediction", "embedding"] = observation_td(seed=3)["prediction", "embedding"]
+    same = torch.allclose(loc_of(actor, td), loc_of(actor, other))
+    assert same != read_embedding

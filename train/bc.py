@@ -39,7 +39,7 @@ class Config:
     seed: int = 0
     device: str = "cpu"
     threads: int = 1  # torch CPU threads (the CPUs are shared)
-    minutes: float = 5.0  # training wall-clock budget (data collection and evaluation not counted; unused with max_steps)
+    minutes: float = 5.0  # training wall-clock budget (collection and evaluation not counted; unused with max_steps)
     kind: str = "set"  # policy encoder: set | mlp
     use_prediction: bool = True  # False: the prediction-blind twin (env built without `prediction`)
     predictor: str = "default"  # predictor checkpoint for the env's forecasts ("none": no predictor)
@@ -58,6 +58,8 @@ class Config:
     weight_decay: float = 1e-5
     width: int = 64
     num_blocks: int = 2
+    read_embedding: bool = False  # the aware policy also reads the predictor's embedding (measured: it then reacts
+    # to forecasts being present more than to what they say; see policies/checkpoints/README.md)
     eval_every_minutes: float = 2.5
     max_steps: int = 0  # > 0: exactly this many gradient steps, the lr schedule over them (twins get equal steps)
     forecast_dropout: float = 0.1  # share of agents' forecasts masked in each training batch (aware policy only)
@@ -196,7 +198,8 @@ def run(cfg: Config) -> dict[str, Any]:
 
     actor, critic = make_actor_critic(train_env.single_observation_space, train_env.single_action_space,
                                       kind=cfg.kind, use_prediction=cfg.use_prediction,
-                                      width=cfg.width, num_blocks=cfg.num_blocks)
+                                      width=cfg.width, num_blocks=cfg.num_blocks,
+                                      **({"read_embedding": cfg.read_embedding} if cfg.kind == "set" else {}))
     actor.to(cfg.device)
     critic.to(cfg.device)
     optim = torch.optim.AdamW(actor.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
