@@ -10,8 +10,8 @@ log-sigmas, rho and the mode's probability; the modes are pooled by probability.
 of the ego agent is read only with `read_embedding=True` (layer-normalised): by default the policy's use of the
 predictor is the forecasts alone (with the embedding read, a behaviour-cloned policy reacted mostly to the
 embedding and to forecasts being present, not to what they say). The network is deterministic (trainers that
-want forecast dropout mask `prediction/mask` in their batches, as train.bc does). `use_prediction=False` builds the same network without
-the forecast branch and without reading any `prediction` key: the prediction-blind twin.
+want forecast dropout mask `prediction/mask` in their batches, as train.bc does). `use_prediction=False` builds
+the same network without the forecast branch and without reading any `prediction` key: the prediction-blind twin.
 """
 
 from __future__ import annotations
