@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 
 from mpp_env.data import write_store
 from mpp_env.data.random_scenario import random_scenario
@@ -117,3 +118,29 @@ def test_dataset_cache_is_reused(tiny_store, tmp_path):
     assert cache.exists()
     second = run(Config(out=str(tmp_path / "b"), **common))
     assert second["pairs"] == first["pairs"]
+
+
+def test_forecast_dropout_only_masks_forecasts():
+    from train.bc import drop_forecasts
+
+    mask = torch.ones(400, 8, dtype=torch.int8)
+    mask[:, 6:] = 0
+    batch = TensorDict({"prediction": {"mask": mask.clone()}, "ego": torch.zeros(400, 10)}, batch_size=[400])
+    g = torch.Generator().manual_seed(0)
+    same = drop_forecasts(batch.clone(), 0.0, g)
+    assert torch.equal(same["prediction", "mask"], mask)
+    dropped = drop_forecasts(batch.clone(), 0.25, g)["prediction", "mask"]
+    assert (dropped <= mask).all()  # never switches a missing forecast on
+    share = 1 - dropped[:, :6].float().mean().item()
+    assert 0.2 < share < 0.3
+    blind = TensorDict({"ego": torch.zeros(4, 10)}, batch_size=[4])
+    assert drop_forecasts(blind, 0.5, g) is blind
+
+
+def test_a_dataset_cache_file_is_refused_not_unpickled(tiny_store, tmp_path):
+    cache = tmp_path / "pairs.pt"
+    cache.write_bytes(b"not a tensordict")
+    cfg = Config(data=str(tiny_store.path), out=str(tmp_path / "a"), predictor="none", use_prediction=False,
+                 max_steps=1, num_envs=2, holdout_fraction=0.4, dataset_cache=str(cache))
+    with pytest.raises(ValueError, match="not a folder of expert pairs"):
+        run(cfg)

@@ -162,7 +162,10 @@ def run(cfg: Config) -> dict[str, Any]:
     loaded = cache is not None and cache.exists()
     if loaded:
         # Pairs collected with forecasts also serve the prediction-blind twin (its observation is a subset).
-        data = TensorDict.load_memmap(cache) if cache.is_dir() else torch.load(cache, weights_only=False)
+        if not cache.is_dir():  # only the memmap folder this trainer writes: a pickled file could run code
+            raise ValueError(f"dataset cache {cache}: not a folder of expert pairs written by train.bc "
+                             "(--dataset-cache DIR with --collect-only true)")
+        data = TensorDict.load_memmap(cache)
         if not cfg.use_prediction:
             data = data.exclude("prediction")
         print(f"bc: loaded {len(data)} expert pairs from {cache}", flush=True)
