@@ -100,7 +100,7 @@ def _minibatch_loss(freeze: bool, rows: str = "ego"):
     model = MultiPathPP.from_pretrained("default")
     env = transformed_env(model, num_envs=2, freeze=freeze)
     actor, critic = make_actor_critic(env.observation_spec, env.action_spec, kind="set", use_prediction=True,
-                                      width=16, num_blocks=1)
+                                      width=16, num_blocks=1, read_embedding=rows == "ego")
     with torch.no_grad():
         data = env.rollout(6, actor)
         GAE(gamma=0.99, lmbda=0.95, value_network=critic, average_gae=False, deactivate_vmap=True)(data)
@@ -126,6 +126,18 @@ def test_policy_loss_alone_reaches_the_predictor_encoder(rows, one_torch_thread)
     decoder = [p.grad for n, p in model.named_parameters() if n.startswith("decoder")]
     # Only `all` recomputes the K agents' forecasts, so only then does the policy loss reach the decoder.
     assert any(g is not None and float(g.abs().sum()) > 0 for g in decoder) == (rows == "all")
+
+
+def test_policy_grad_rows_follow_what_the_policy_reads():
+    from types import SimpleNamespace
+
+    from train.joint import policy_grad_rows
+
+    reads, ignores = (SimpleNamespace(policy_config=SimpleNamespace(read_embedding=r)) for r in (True, False))
+    assert policy_grad_rows("auto", reads) == "ego" and policy_grad_rows("auto", ignores) == "all"
+    assert policy_grad_rows("all", reads) == "all"
+    with pytest.raises(ValueError, match="cannot reach the predictor"):
+        policy_grad_rows("ego", ignores)
 
 
 def test_frozen_predictor_gets_no_gradient(one_torch_thread):

@@ -14,9 +14,11 @@ lambda x its GMM NLL, one batch per minibatch. `--freeze-predictor true` keeps t
 recomputation: the collected forecasts are exact). Both checkpoints are saved (policy.pt, predictor.pt).
 Evaluation before training, every `eval_every` iterations and at the end: the policy in closed loop on held-out
 scenes (the eval env runs the live predictor) and the predictor's minADE6/minFDE6 on held-out windows.
-`--policy-grad ego` (default) recomputes with gradients only the controlled agent's embedding (the predictor's
+`--policy-grad ego` recomputes with gradients only the controlled agent's embedding (the predictor's
 encoder: about 1/(K+1) of the cost); `all` also recomputes the K agents' forecasts, so the policy loss reaches
-the decoder too (on this CPU ~7x slower per iteration: 2 critic warm-up iterations in 10 minutes).
+the decoder too (on this CPU ~7x slower per iteration: 2 critic warm-up iterations in 10 minutes). `auto` (the
+default) is `ego` for a policy that reads the embedding and `all` for one that reads the forecasts only (the
+shipped policies since observation version 2), so that the policy loss always reaches the predictor.
 
 When it helps (default store, set_aware init, seed 0, 1 thread on a CPU shared by ~7 jobs, 10-minute budgets,
 48 held-out scenes in closed loop, 400 held-out predictor windows; one seed, so policy figures are noisy):
@@ -60,7 +62,7 @@ class Config(PPOSettings):
     predictor: str = "default"  # the predictor to train jointly: "default" or a checkpoint path
     lambda_nll: float = 1.0  # weight of the predictor's NLL on replayed log windows
     freeze_predictor: bool = False  # keep the predictor fixed (no gradient, no NLL)
-    policy_grad: str = "ego"  # forecasts the policy loss recomputes with gradients: ego (embedding) | all (~9x cost)
+    policy_grad: str = "auto"  # recomputed with gradients: ego (embedding) | all (~9x cost) | auto (ego if read)
     predictor_lr: float = 2e-5  # 1e-4 drifted the forecasts (minFDE6 +2% in 10 minutes); 2e-5 did not
     predictor_batch_size: int = 64  # predictor windows per PPO minibatch
     predictor_grad_clip: float = 5.0
@@ -114,6 +116,20 @@ def predictor_nll(model: Any, batch: tuple[dict[str, torch.Tensor], ...]) -> tor
     loss = model.loss(out, targets, valid, target_headings=headings)["loss"]
     model.train(was_training)
     return loss
+
+
+def policy_grad_rows(policy_grad: str, actor: Any) -> str:
+    """The forecast rows recomputed with gradients: `auto` -> `ego` when the policy reads the predictor's embedding,
+    else `all`; `ego` for a policy that does not read it is an error (no path from its loss to the predictor)."""
+    reads_embedding = bool(getattr(actor.policy_config, "read_embedding", True))
+    if policy_grad == "auto":
+        return "ego" if reads_embedding else "all"
+    if policy_grad == "ego" and not reads_embedding:
+        raise ValueError("--policy-grad ego: this policy does not read prediction/embedding, so its loss cannot reach "
+                         "the predictor through it; use --policy-grad all (or auto)")
+    if policy_grad not in ("ego", "all"):
+        raise ValueError(f"--policy-grad must be auto, ego or all, got {policy_grad!r}")
+    return policy_grad
 
 
 def joint_loss(mb: Any, loss_module: Any, transform: Any, predictor_batch: Any, lambda_nll: float,
@@ -172,6 +188,8 @@ def run(cfg: Config) -> dict[str, Any]:
                                           width=cfg.width, num_blocks=cfg.num_blocks)
     actor.to(cfg.device)
     critic.to(cfg.device)
+    cfg.policy_grad = policy_grad_rows(cfg.policy_grad, actor)
+    print(f"joint: the policy loss reaches the predictor through rows={cfg.policy_grad}")
 
     # Held-out evaluation: closed loop (the eval env runs the live predictor) and open-loop forecasting.
     eval_env = evaluation_env(min(16, len(eval_ids)), data=eval_scenes, predictor=model,
