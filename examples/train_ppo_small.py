@@ -7,7 +7,8 @@ OUT/curves.png; the tuned policy to OUT/policy.pt (load it with `policies.load_p
     python examples/train_ppo_small.py --init scratch     # a fresh `set` policy instead
     python examples/train_ppo_small.py --quick            # one tiny iteration (seconds; what the tests run)
 
-Measured here (2 shared CPU cores, 3 minutes from set_aware.pt, 30 iterations, 15,360 frames, 200 s in all):
+Measured here with the observation-version-1 set_aware.pt (2 shared CPU cores, 3 minutes, 30 iterations, 15,360
+frames, 200 s in all):
 held-out return 5.82 -> 1.92, collision 0.000 -> 0.062, offroad 0.125 -> 0.188 (constant velocity: -6.82, 0.688):
 a 3-minute fine-tune does not beat the BC initialisation; the example shows the workflow, not a better policy.
 
