@@ -127,17 +127,9 @@ def logged_future(log_xy: np.ndarray, log_valid: np.ndarray, step: np.ndarray, i
     return np.take_along_axis(xy, pick[..., None], 2), ok.any(-1)
 
 
-def to_ego_frame(xy: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> np.ndarray:
-    """Points xy [B,...,2] into the frames with origin [B,2] and heading [B] (rotation by -heading)."""
-    extra = (1,) * (xy.ndim - 2)
-    c = np.cos(heading).reshape((-1,) + extra)
-    s = np.sin(heading).reshape((-1,) + extra)
-    d = xy - origin.reshape((origin.shape[0],) + extra + (2,))
-    return np.stack([c * d[..., 0] + s * d[..., 1], c * d[..., 1] - s * d[..., 0]], -1)
-
-
 def oracle_forecasts(pred: dict[str, np.ndarray], engine: Any) -> dict[str, np.ndarray]:
     """The `oracle` arm: the logged future of the K agents of the observation (the engine's nearest agents)."""
+    from mpp_env.envs.batch import to_frame
     from mpp_env.envs.observation import nearest_agents
 
     b, k, m, h = pred["means"].shape[:4]
@@ -145,7 +137,7 @@ def oracle_forecasts(pred: dict[str, np.ndarray], engine: Any) -> dict[str, np.n
     st = engine.state
     future, has = logged_future(st.log_xy, st.log_valid, st.step, idx[:, 0], h)
     xy, heading, _ = engine.ctrl_pose()
-    means = to_ego_frame(future, xy[:, 0], heading[:, 0])
+    means = to_frame(future[:, None], xy[:, :1], heading[:, :1])[:, 0]  # into the controlled agent's frame
     mask = near[:, 0] & has
     return {"embedding": pred["embedding"], **_certain_mode(means, np.full((b, k, h), ORACLE_SIGMA), mask, m)}
 
