@@ -42,8 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "set, generated into $MPP_CACHE_DIR/bench_v1 or ~/.cache/mpp_env/bench_v1 on first use)")
     p.add_argument("--agents", nargs="+", default=list(DEFAULT_AGENTS), metavar="NAME=SPEC",
                    help=f"agents to evaluate (default: {' '.join(DEFAULT_AGENTS)})")
-    p.add_argument("--scenarios", type=int, default=20,
-                   help="held-out scenarios (0: all; more than the data holds out: an error; default 20)")
+    p.add_argument("--scenarios", type=int, default=0,
+                   help="the first N held-out scenarios (default 0: all of them, whatever the store's size; more than "
+                   "the data holds out: an error)")
     p.add_argument("--seeds", type=int, default=1, help="seeds per scenario (default 1)")
     p.add_argument("--sim-agents", default="log", choices=SIM_AGENTS, help="the other agents (default log replay)")
     p.add_argument("--holdout-fraction", type=float, default=None,
