@@ -10,6 +10,7 @@ from typing import Any
 import torch
 from torchrl.modules import ProbabilisticActor, ValueOperator
 
+from mpp_env.checkpoint_io import load_checkpoint
 from policies.factory import PolicyConfig, actor_critic_from_config
 
 # 2: MPPReplay observation version 2 (no logged position in `ego`) and forecasts read per agent row.
@@ -46,12 +47,7 @@ def load_policy(
 ) -> tuple[ProbabilisticActor, ValueOperator, dict[str, Any]]:
     """(actor, critic, extra) from `save_policy`'s file; the critic keeps fresh weights if none were saved."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no policy checkpoint")
-    try:
-        payload = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:  # noqa: BLE001 - name the file whatever torch raised
-        raise ValueError(f"{path}: not a readable policy checkpoint ({e})") from e
+    payload = load_checkpoint(path, "policy checkpoint", map_location)
     if not isinstance(payload, dict) or payload.get("version") != CHECKPOINT_VERSION or "config" not in payload:
         found = payload.get("version") if isinstance(payload, dict) else None
         old = isinstance(found, int) and found < CHECKPOINT_VERSION

@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 import time
@@ -28,6 +29,40 @@ import torch
 from tensordict import TensorDict
 
 from train.common import format_metrics
+
+
+def _check_cache_meta(cache: Path) -> None:
+    """Refuse a memmap folder holding anything but tensors and nested TensorDicts (no pickled leaves)."""
+    metas = sorted(cache.rglob("meta.json"))
+    if not (cache / "meta.json").is_file():
+        raise ValueError(f"dataset cache {cache}: not a folder of expert pairs written by train.bc "
+                         "(--dataset-cache DIR with --collect-only true)")
+    for meta_path in metas:
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, ValueError) as e:
+            raise ValueError(f"dataset cache {meta_path}: unreadable ({e})") from e
+        if meta.get("_class") != "tensordict:TensorDict":
+            raise ValueError(f"dataset cache {meta_path}: field _class is {meta.get('_class')!r}, "
+                             "expected a plain TensorDict")
+        for key, entry in meta.items():
+            if key.startswith("_") or key in ("shape", "device"):
+                continue
+            if not isinstance(entry, dict) or not ("dtype" in entry or entry.get("type") == "TensorDict"):
+                raise ValueError(f"dataset cache {meta_path}: entry {key!r} is not a tensor "
+                                 f"({entry!r}); only tensors are loaded, never pickled objects")
+    pickled = sorted(str(p.relative_to(cache)) for p in cache.rglob("*.pickle"))
+    if pickled:
+        raise ValueError(f"dataset cache {cache}: holds pickled files {pickled[:3]}; refused")
+
+
+def load_pair_cache(cache: Path) -> TensorDict:
+    """Expert pairs from a memmap folder written by this trainer; nothing in it can run code."""
+    if not cache.is_dir():  # only the memmap folder this trainer writes: a pickled file could run code
+        raise ValueError(f"dataset cache {cache}: not a folder of expert pairs written by train.bc "
+                         "(--dataset-cache DIR with --collect-only true)")
+    _check_cache_meta(cache)
+    return TensorDict.load_memmap(cache, allow_pickle=False)
 
 
 @dataclass
@@ -162,10 +197,7 @@ def run(cfg: Config) -> dict[str, Any]:
     loaded = cache is not None and cache.exists()
     if loaded:
         # Pairs collected with forecasts also serve the prediction-blind twin (its observation is a subset).
-        if not cache.is_dir():  # only the memmap folder this trainer writes: a pickled file could run code
-            raise ValueError(f"dataset cache {cache}: not a folder of expert pairs written by train.bc "
-                             "(--dataset-cache DIR with --collect-only true)")
-        data = TensorDict.load_memmap(cache)
+        data = load_pair_cache(cache)
         if not cfg.use_prediction:
             data = data.exclude("prediction")
         print(f"bc: loaded {len(data)} expert pairs from {cache}", flush=True)

@@ -26,6 +26,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from mpp_env.checkpoint_io import load_checkpoint
+
 if TYPE_CHECKING:  # torch and the model load lazily, so `mpp --help` stays fast
     import torch
 
@@ -333,7 +335,7 @@ def train(args: Args) -> dict[str, Any]:
     step, elapsed_before = 0, 0.0
     spath = state_path(args.out)
     if args.resume and spath.exists():
-        st = torch.load(spath, map_location=device, weights_only=True)
+        st = load_checkpoint(spath, "predictor training state", device)
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
         step, elapsed_before = int(st["step"]), float(st["elapsed"])

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from mpp_env.checkpoint_io import load_checkpoint
 from mpp_env.predictor.output import PredictorOutput
 
 __all__ = ["ConstantVelocity", "KMeansAnchorModel", "fit_kmeans_anchor_model", "kmeans_anchors"]
@@ -155,7 +156,7 @@ class KMeansAnchorModel(nn.Module):
 
     @classmethod
     def load(cls, path: str | Path) -> KMeansAnchorModel:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        ckpt = load_checkpoint(path, "k-means anchor model")
         state = ckpt["state_dict"]
         anchors = state["anchors"]
         in_dim = ckpt["history_len"]

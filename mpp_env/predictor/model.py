@@ -14,6 +14,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from mpp_env.checkpoint_io import load_checkpoint
 from mpp_env.predictor.aggregation import aggregate_gmm
 from mpp_env.predictor.config import PredictorConfig
 from mpp_env.predictor.decoder import AnchorDecoder
@@ -372,7 +373,7 @@ class MultiPathPP(nn.Module):
             path = CHECKPOINT_DIR / f"{name_or_path}.pt"
         if not path.exists():
             raise FileNotFoundError(f"no predictor checkpoint at {path}")
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+        ckpt = load_checkpoint(path, "predictor checkpoint", map_location)
         return cls.from_checkpoint(ckpt, str(path))
 
 
