@@ -64,7 +64,7 @@ class PredictionObservation(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env, predictor: Any = "default", observation: dict[str, bool] | None = None,
-                 max_agents: int = 8, max_road_segments: int = 64, forecast_horizon: int = 30,
+                 max_agents: int = 8, max_road_segments: int = 64, forecast_horizon: int | None = None,
                  route_steps: int = 80, **options: Any):
         super().__init__(env)
         from mpp_env.envs.batch import SceneBatch
@@ -72,7 +72,7 @@ class PredictionObservation(gym.Wrapper):
         from mpp_env.envs.observation import observation_space
         from mpp_env.envs.prediction import make_forecaster
 
-        self.cfg = EnvConfig(predictor=predictor, observation=dict(observation or {}), max_agents=max_agents,
+        self.cfg = EnvConfig(predictor=predictor, observation=observation or {}, max_agents=max_agents,
                              max_road_segments=max_road_segments, forecast_horizon=forecast_horizon,
                              forecast_every=1, **options)
         self.forecaster = make_forecaster(self.cfg, predictor)

@@ -134,7 +134,8 @@ def test_predictor_none_has_no_prediction_and_default_needs_a_checkpoint(scenes)
 
 
 def test_forecast_every_reuses_and_shifts_forecasts(scenes, model):
-    env = MPPReplay(data=scenes, predictor=model, forecast_every=5, forecast_horizon=6)
+    # No termination: random scenes may put another box on the ego, and this test needs 5 steps of one episode.
+    env = MPPReplay(data=scenes, predictor=model, forecast_every=5, forecast_horizon=6, terminate_on=())
     obs, info = env.reset(seed=0)
     calls = env.forecaster.calls
     for _ in range(4):
@@ -199,7 +200,8 @@ def test_idm_agents_brake_for_a_stopped_ego():
 
 
 def test_predictor_sim_agents_run(scenes, model):
-    env = MPPReplay(data=scenes, predictor=model, sim_agents="predictor", observation={"prediction": False})
+    env = MPPReplay(data=scenes, predictor=model, sim_agents="predictor", observation={"prediction": False},
+                   terminate_on=())  # random scenes may put a box on the ego at once
     obs, info = env.reset(seed=0)
     for _ in range(3):
         obs, reward, *_ , info = env.step(info["expert_action"])

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
+
+import numpy as np
 
 from mpp_env.data.scenario import Scenario
 from mpp_env.data.store import ScenarioStore
@@ -29,6 +32,23 @@ DEFAULT_REWARD = {
 TERMINATIONS = ("collision", "offroad", "goal")
 
 
+# Integer options and their smallest allowed value; positive real options.
+DEFAULT_FORECAST_HORIZON = 30  # steps of forecast observed when forecast_horizon is not given
+_INT_OPTIONS = {"forecast_horizon": 1, "forecast_every": 1, "max_agents": 1, "max_road_segments": 1,
+                "max_traffic_lights": 0, "route_points": 1, "road_candidates": 1, "max_controlled": 1}
+_POSITIVE_OPTIONS = ("route_spacing", "goal_radius", "max_lane_distance")
+
+
+def _is_finite_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def check_int_option(name: str, value: Any, low: int) -> None:
+    """An integer option: a whole number (numpy integers too, not bool or 2.5) of at least `low`."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
+        raise ValueError(f"{name} must be a whole number of at least {low}, got {value!r}")
+
+
 @dataclass
 class EnvConfig:
     """Options of MPPReplay (single, vector and multi-agent): see the MPPReplay docstring for each."""
@@ -40,7 +60,7 @@ class EnvConfig:
     dynamics: Any = "bicycle"
     reward: dict[str, float] = field(default_factory=dict)
     observation: dict[str, bool] = field(default_factory=dict)
-    forecast_horizon: int = 30
+    forecast_horizon: int | None = None  # None: the predictor's horizon, at most DEFAULT_FORECAST_HORIZON
     forecast_every: int = 1
     max_agents: int = 8
     max_road_segments: int = 64
@@ -55,6 +75,29 @@ class EnvConfig:
     render_mode: str | None = None
 
     def __post_init__(self) -> None:
+        for name in ("reward", "observation"):
+            value = getattr(self, name)
+            if not isinstance(value, dict):
+                raise ValueError(f"{name} must be a dict of name -> value, e.g. "
+                                 f"{name}={{'{'prediction' if name == 'observation' else 'collision'}': "
+                                 f"{'False' if name == 'observation' else '-5.0'}}}, got {value!r}")
+        self.reward, self.observation = dict(self.reward), dict(self.observation)  # the caller's dicts stay theirs
+        bad_flags = {k: v for k, v in self.observation.items() if not isinstance(v, bool | np.bool_)}
+        if bad_flags:
+            raise ValueError(f"observation values must be True or False, got {bad_flags}")
+        bad_weights = {k: v for k, v in self.reward.items() if not _is_finite_number(v)}
+        if bad_weights:
+            raise ValueError(f"reward weights must be finite numbers, got {bad_weights}")
+        for name, low in _INT_OPTIONS.items():
+            if not (name == "forecast_horizon" and self.forecast_horizon is None):
+                check_int_option(name, getattr(self, name), low)
+        for name in _POSITIVE_OPTIONS:
+            value = getattr(self, name)
+            if not _is_finite_number(value) or value <= 0:
+                raise ValueError(f"{name} must be a finite number above 0, got {value!r}")
+        if isinstance(self.terminate_on, str):
+            raise ValueError(f"terminate_on must be a list of {', '.join(TERMINATIONS)}, got the string "
+                             f"{self.terminate_on!r} (write terminate_on=({self.terminate_on!r},))")
         unknown = set(self.reward) - set(REWARD_TERMS)
         if unknown:
             raise ValueError(f"unknown reward terms {sorted(unknown)}; known: {', '.join(REWARD_TERMS)}")
@@ -66,10 +109,6 @@ class EnvConfig:
             raise ValueError(f"unknown terminate_on {sorted(bad)}; known: {', '.join(TERMINATIONS)}")
         if self.sim_agents not in ("log", "idm", "constant_velocity", "predictor"):
             raise ValueError(f"unknown sim_agents {self.sim_agents!r}; use log, idm, constant_velocity or predictor")
-        if self.forecast_every < 1 or self.forecast_horizon < 1:
-            raise ValueError("forecast_every and forecast_horizon must be at least 1")
-        if self.max_agents < 1 or self.max_road_segments < 1:
-            raise ValueError("max_agents and max_road_segments must be at least 1")
         self.road_candidates = max(self.road_candidates, 2 * self.max_road_segments)
 
     @property

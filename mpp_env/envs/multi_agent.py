@@ -29,8 +29,8 @@ class MPPParallelEnv(ParallelEnv):
         observation = options.pop("observation", None)
         reward = options.pop("reward", None)
         options.pop("agent", None)
-        self.cfg = EnvConfig(data=data, predictor=predictor, agent="all", observation=dict(observation or {}),
-                             reward=dict(reward or {}), max_controlled=max_controlled, render_mode=render_mode,
+        self.cfg = EnvConfig(data=data, predictor=predictor, agent="all", observation=observation or {},
+                             reward=reward or {}, max_controlled=max_controlled, render_mode=render_mode,
                              **options)
         self.render_mode = render_mode
         self.source = ScenarioSource(data)
@@ -89,10 +89,15 @@ class MPPParallelEnv(ParallelEnv):
 
     def step(self, actions: dict[str, np.ndarray]):
         e = self.engine
+        if not self.agents:
+            raise RuntimeError("step() with no live agents (the episode ended, or reset() was never called): "
+                               "call reset() first")
+        done_agents = sorted(set(actions) - set(self.agents))
+        if done_agents:
+            raise ValueError(f"actions for agents that are not live: {done_agents}; live: {self.agents}")
         batch = np.zeros((1, e.A, e.action_dim))
         for a, act in actions.items():
-            if a in self.agents:
-                batch[0, self._slot(a)] = act
+            batch[0, self._slot(a)] = act
         out = e.step(batch)
         slots = [self._slot(a) for a in self.agents]
         rewards = {a: float(out["reward"][0, i]) for a, i in zip(self.agents, slots)}

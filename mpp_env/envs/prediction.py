@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from mpp_env.envs.batch import SceneBatch, take, to_frame
-from mpp_env.envs.config import EnvConfig
+from mpp_env.envs.config import DEFAULT_FORECAST_HORIZON, EnvConfig
 from mpp_env.sim.arrays import gather
 
 
@@ -108,7 +108,13 @@ class Forecaster:
         self.model = model.eval()
         self.cfg = cfg
         self.model_horizon = int(model.cfg.horizon)
-        self.horizon = min(cfg.forecast_horizon, self.model_horizon)
+        if cfg.forecast_horizon is None:
+            self.horizon = min(DEFAULT_FORECAST_HORIZON, self.model_horizon)
+        elif cfg.forecast_horizon > self.model_horizon:
+            raise ValueError(f"forecast_horizon={cfg.forecast_horizon} is longer than the predictor's horizon "
+                             f"({self.model_horizon} steps): use at most {self.model_horizon}, or leave it unset")
+        else:
+            self.horizon = cfg.forecast_horizon
         self.stored = min(self.model_horizon, self.horizon + cfg.forecast_every - 1)
         self.road_cache = RoadCache(max_scenes=64)  # bounded: a WOMD-sized map is megabytes
         self.road_refresh = road_refresh  # steps a cached road encoding is reused (it depends on the agent's pose)

@@ -35,7 +35,8 @@ class MPPReplay(gym.Env):
       reward: weights of the terms (see `mpp_env.envs.config.DEFAULT_REWARD`).
       observation: {part: bool} to switch parts off (`{"prediction": False}`: prediction-blind), or the opt-in
         `log_position` on (the logged position now in `ego`, for imitation studies; off by default).
-      forecast_horizon: forecast steps kept (H); forecast_every: steps between predictor refreshes.
+      forecast_horizon: forecast steps kept (H; unset: the predictor's horizon, at most 30; longer than the
+        predictor's is an error); forecast_every: steps between predictor refreshes.
       max_agents (K), max_road_segments (P), render_mode (`rgb_array` or `human`),
       and the other EnvConfig fields (terminate_on, goal_radius, route_points, ...).
     Episodes run from the scenario's current_index to the end of its log (truncated there).
@@ -46,12 +47,13 @@ class MPPReplay(gym.Env):
 
     def __init__(self, data: Any = "default", predictor: Any = "default", agent: str | int = "sdc",
                  sim_agents: str = "log", dynamics: Any = "bicycle", reward: dict[str, float] | None = None,
-                 observation: dict[str, bool] | None = None, forecast_horizon: int = 30, forecast_every: int = 1,
+                 observation: dict[str, bool] | None = None, forecast_horizon: int | None = None,
+                 forecast_every: int = 1,
                  max_agents: int = 8, max_road_segments: int = 64, render_mode: str | None = None, **options: Any):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
         self.cfg = EnvConfig(data=data, predictor=predictor, agent=agent, sim_agents=sim_agents, dynamics=dynamics,
-                             reward=dict(reward or {}), observation=dict(observation or {}),
+                             reward=reward or {}, observation=observation or {},
                              forecast_horizon=forecast_horizon, forecast_every=forecast_every, max_agents=max_agents,
                              max_road_segments=max_road_segments, render_mode=render_mode, **options)
         self.render_mode = render_mode
@@ -93,6 +95,7 @@ class MPPReplay(gym.Env):
             sc = self.source[int(self.np_random.integers(len(self.source)))]
         ctrl = choose_controlled(sc, self.cfg.agent, self.np_random)
         self.engine.load([0], [sc], [ctrl])
+        self._episode_over = False
         if self.render_mode == "human":
             self.render()
         return self._observation(), self._info(None)
@@ -100,7 +103,10 @@ class MPPReplay(gym.Env):
     def step(self, action: np.ndarray):
         if self.engine.state is None:
             raise RuntimeError("call reset() before step()")
+        if self._episode_over:
+            raise RuntimeError("step() after the episode ended (terminated or truncated): call reset() first")
         out = self.engine.step(np.asarray(action, np.float64)[None, None])
+        self._episode_over = bool(out["terminated"][0, 0] or out["truncated"][0, 0])
         obs = self._observation()
         info = self._info(out)
         if self.render_mode == "human":

@@ -13,7 +13,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from mpp_env.envs.batch import SceneBatch, choose_controlled
-from mpp_env.envs.config import REWARD_TERMS, EnvConfig, ScenarioSource
+from mpp_env.envs.config import REWARD_TERMS, EnvConfig, ScenarioSource, check_int_option
 from mpp_env.envs.observation import OBSERVATION_VERSION, build_observation, observation_space
 from mpp_env.envs.prediction import make_forecaster
 from mpp_env.envs.rendering import render_scene
@@ -60,12 +60,11 @@ class MPPVectorEnv(VectorEnv):
 
     def __init__(self, num_envs: int, data: Any = "default", predictor: Any = "default", render_mode: str | None = None,
                  autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP, **options: Any):
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        check_int_option("num_envs", num_envs, 1)
         observation = options.pop("observation", None)
         reward = options.pop("reward", None)
-        self.cfg = EnvConfig(data=data, predictor=predictor, observation=dict(observation or {}),
-                             reward=dict(reward or {}), render_mode=render_mode, **options)
+        self.cfg = EnvConfig(data=data, predictor=predictor, observation=observation or {},
+                             reward=reward or {}, render_mode=render_mode, **options)
         self.num_envs = num_envs
         self.render_mode = render_mode
         self.autoreset_mode = AutoresetMode(autoreset_mode)
