@@ -197,15 +197,14 @@ def test_cli_json_shape_on_two_scenarios():
     assert rc == 0
     obj = json.loads(out.getvalue())  # stdout holds exactly one JSON object
     assert obj["scenarios"] == 2 and obj["seeds"] == 1
-    assert set(obj["agents"]) >= {"expert", "constant_velocity", "idm"}
+    assert set(obj["agents"]) == {"expert", "constant_velocity", "idm", "policy_blind"}
     for metrics in obj["agents"].values():
         assert set(metrics) == set(METRICS) | {"n"}
         assert metrics["n"] == {"scenes": 2, "seeds": 1, "training_seeds": 1}
         for k in METRICS:
             m = metrics[k]
             assert set(m) == {"mean", "ci"} and m["ci"][0] <= m["mean"] <= m["ci"][1]
-    if "policy_blind" not in obj["agents"]:  # until the shipped policy exists: reported as missing
-        assert "policy_blind" in obj["missing"]
+    assert "policy_blind" in obj["agents"] and not obj.get("missing")  # the shipped blind policy ran
     assert "bench:" in err.getvalue()
 
 

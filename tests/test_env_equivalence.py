@@ -1,6 +1,9 @@
 """Pinned seeded rollouts: observations, rewards, terminations and episode metrics of the batched and
-multi-agent envs, recorded from the code before the throughput work (tests/env_pinned.json), so that
-every speed-up is proven to change nothing (observations within 1e-5 per element).
+multi-agent envs, every element (tests/env_pinned.npz), so that every speed-up is proven to change nothing:
+each element within 1e-5 (absolute) of the pinned value.
+
+History: first pinned as row checksums before the throughput work; re-recorded element by element on
+8b86315 after that checksum pin still held, so the elements equal the pre-throughput code's to its 1e-4.
 
 The rollouts opt in to `log_position` (the observation before version 2), so the pinned `ego` rows are the
 12-feature ones; the default 10-feature row is checked against their first 10 columns below.
@@ -10,7 +13,6 @@ Regenerate (only for an intended behaviour change): python tests/test_env_equiva
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -20,19 +22,12 @@ import pytest
 import mpp_env
 from mpp_env.data.random_scenario import random_scenario
 
-PINNED = Path(__file__).with_name("env_pinned.json")
+PINNED = Path(__file__).with_name("env_pinned.npz")
 
 
 def _scenes() -> list:
     return [random_scenario(i, num_tracks=6 + 7 * i, num_steps=30 + 9 * i, num_map_points=200 + 400 * i,
                             num_polylines=10 + 15 * i) for i in range(4)]
-
-
-def _checksum(x: np.ndarray) -> list:
-    """Per row: sum of |x| and a position-weighted sum (catches permutations within a row)."""
-    x = np.asarray(x, np.float64).reshape(len(x), -1)
-    w = 1.0 + (np.arange(x.shape[1]) % 7)
-    return np.round(np.stack([np.abs(x).sum(1), (x * w).sum(1)], 1), 6).tolist()
 
 
 def _vector_rollout(**options) -> dict:
@@ -42,13 +37,13 @@ def _vector_rollout(**options) -> dict:
     res: dict = {"obs": {}, "reward": [], "done": []}
     for t in range(40):
         if t in (0, 1, 9, 25, 39):
-            res["obs"][str(t)] = {k: _checksum(v) for k, v in sorted(obs.items())}
+            res["obs"][str(t)] = {k: np.array(v) for k, v in sorted(obs.items())}
         act = info["expert_action"] if t % 4 == 0 else rng.uniform(-1, 1, (3, vec.engine.action_dim))
         obs, reward, terminated, truncated, info = vec.step(act)
-        res["reward"].append(np.round(reward, 6).tolist())
-        res["done"].append((np.asarray(terminated, int) + 2 * np.asarray(truncated, int)).tolist())
-    res["metrics"] = {k[7:]: np.round(v.astype(np.float64), 6).tolist() for k, v in sorted(info.items())
-                      if k.startswith("metric_")}
+        res["reward"].append(np.asarray(reward, np.float64))
+        res["done"].append(np.asarray(terminated, int) + 2 * np.asarray(truncated, int))
+    res["reward"], res["done"] = np.stack(res["reward"]), np.stack(res["done"])
+    res["metrics"] = {k[7:]: np.asarray(v, np.float64) for k, v in sorted(info.items()) if k.startswith("metric_")}
     return res
 
 
@@ -60,10 +55,10 @@ def _multi_agent_rollout() -> dict:
     res: dict = {"obs": {}, "reward": []}
     for t in range(12):
         if t in (0, 11):
-            res["obs"][str(t)] = {a: {k: _checksum(v[None]) for k, v in sorted(o.items())}
-                                  for a, o in sorted(obs.items())}
+            res["obs"][str(t)] = {a: {k: np.array(v) for k, v in sorted(o.items())} for a, o in sorted(obs.items())}
         obs, reward, _, _, _ = env.step({a: rng.uniform(-1, 1, 2) for a in env.agents})
-        res["reward"].append([round(float(reward[a]), 6) for a in sorted(reward)])
+        res["reward"].append(np.array([reward[a] for a in sorted(reward)], np.float64))
+    res["reward"] = np.concatenate(res["reward"])  # agents drop out, so rows differ in length
     return res
 
 
@@ -75,20 +70,31 @@ ROLLOUTS = {
 }
 
 
-def _assert_close(got, want, path: str) -> None:
-    if isinstance(want, dict):
-        assert sorted(got) == sorted(want), path
-        for k in want:
-            _assert_close(got[k], want[k], f"{path}/{k}")
-    else:
-        np.testing.assert_allclose(np.asarray(got, np.float64), np.asarray(want, np.float64), rtol=1e-6, atol=1e-4,
-                                   err_msg=path)
+def _flatten(tree, prefix: str = "") -> dict[str, np.ndarray]:
+    """{"a/b/c": array} from nested dicts of arrays (the npz keys)."""
+    if isinstance(tree, dict):
+        out: dict[str, np.ndarray] = {}
+        for k, v in tree.items():
+            out.update(_flatten(v, f"{prefix}/{k}" if prefix else str(k)))
+        return out
+    return {prefix: np.asarray(tree)}
+
+
+@pytest.fixture(scope="module")
+def pinned() -> dict[str, np.ndarray]:
+    with np.load(PINNED) as f:
+        return {k: f[k] for k in f.files}
 
 
 @pytest.mark.parametrize("name", sorted(ROLLOUTS))
-def test_seeded_rollout_matches_pinned_values(name: str) -> None:
-    want = json.loads(PINNED.read_text())[name]
-    _assert_close(json.loads(json.dumps(ROLLOUTS[name]())), want, name)
+def test_seeded_rollout_matches_pinned_values(name: str, pinned) -> None:
+    got = _flatten(ROLLOUTS[name](), name)
+    want = {k: v for k, v in pinned.items() if k.split("/", 1)[0] == name}
+    assert sorted(got) == sorted(want)
+    for key, value in want.items():
+        assert got[key].shape == value.shape, key
+        np.testing.assert_allclose(got[key].astype(np.float64), value.astype(np.float64), rtol=0, atol=1e-5,
+                                   err_msg=key)
 
 
 def test_default_ego_is_the_opt_in_row_without_the_logged_position() -> None:
@@ -108,5 +114,8 @@ def test_default_ego_is_the_opt_in_row_without_the_logged_position() -> None:
 
 if __name__ == "__main__":
     if "--write" in sys.argv:
-        PINNED.write_text(json.dumps({k: f() for k, f in ROLLOUTS.items()}, indent=None, separators=(",", ":")))
+        flat = {}
+        for name, rollout in ROLLOUTS.items():
+            flat.update(_flatten(rollout(), name))
+        np.savez_compressed(PINNED, **flat)
         print(f"wrote {PINNED}")

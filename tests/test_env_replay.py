@@ -223,10 +223,10 @@ def test_no_arguments_uses_the_default_dataset():
 
     if not (DEFAULT_DATASET_DIR / "store.json").exists() or not len(ScenarioStore("default")):
         pytest.fail("the embedded default dataset is missing (mpp_env/data/default)")
-    if (CHECKPOINT_DIR / "default.pt").exists():
-        env = gym.make("MPPReplay-v0")
-        obs, _ = env.reset(seed=0)
-        assert "prediction" in obs
+    assert (CHECKPOINT_DIR / "default.pt").is_file(), "the shipped predictor checkpoint is missing"
+    env = gym.make("MPPReplay-v0")
+    obs, _ = env.reset(seed=0)
+    assert "prediction" in obs and env.observation_space.contains(obs)
     env = gym.make("MPPReplay-v0", predictor=None)
     obs, info = env.reset(seed=0)
     assert env.observation_space.contains(obs)

@@ -271,7 +271,7 @@ def test_numba_candidate_search_equals_the_numpy_passes(monkeypatch):
     keyed partition give, on dense and sparse maps, with off-map points (fallback rows) and ties."""
     from mpp_env.predictor import features
 
-    assert features._grid_closest_kernel is not None
+    kernel, calls = features._grid_closest_kernel, []
     rng = np.random.default_rng(5)
     scenes = [random_scenario(s, num_tracks=4, num_steps=12, num_map_points=n, num_polylines=p)
               for s, (n, p) in enumerate(((2000, 60), (300, 80), (40, 4)))]
@@ -284,7 +284,10 @@ def test_numba_candidate_search_equals_the_numpy_passes(monkeypatch):
         scene += [i] * 24
     pos, scene = np.concatenate(pos).astype(np.float32), np.array(scene)
     for p_count in (64, 7):
+        monkeypatch.setattr(features, "_grid_closest_kernel", lambda *a: calls.append(1) or kernel(*a))
         fast = features._batch_closest(pos, scene, batch, p_count, 200.0)
+        assert len(calls) == 1  # the default path really ran the kernel
+        calls.clear()
         monkeypatch.setattr(features, "_grid_closest_kernel", None)
         slow = features._batch_closest(pos, scene, batch, p_count, 200.0)
         monkeypatch.undo()

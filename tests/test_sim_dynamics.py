@@ -93,15 +93,10 @@ def test_expert_replay_random_scenarios():
 
 
 def test_expert_replay_synthetic_default():
-    from mpp_env.data.store import DEFAULT_DATASET_DIR, ScenarioStore
+    from mpp_env.data.store import ScenarioStore
 
-    store = ScenarioStore("default") if (DEFAULT_DATASET_DIR / "store.json").exists() else []
-    if len(store):
-        scenarios = list(store)
-    else:  # until the embedded dataset is generated, record one scene of each kind
-        from mpp_env.data.synthetic import KINDS, simulate_scene
-
-        scenarios = [simulate_scene(kind, 0) for kind in KINDS]
+    scenarios = list(ScenarioStore("default"))  # the embedded dataset ships: its absence is a failure
+    assert scenarios
     # Every scene's sdc at once: expert_actions is vectorised over leading axes (scenes of one length).
     groups: dict[tuple, list[Scenario]] = {}
     for sc in scenarios:
