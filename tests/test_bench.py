@@ -286,3 +286,15 @@ def test_too_many_scenarios_is_an_error_not_a_cap(cruise, rear_end, capsys) -> N
     assert main(["bench", "agents", "--data", "default", "--scenarios", "49", "--json", "--agents", "expert"]) == 2
     err = capsys.readouterr().err
     assert "49 scenarios" in err and "only 48" in err and "Traceback" not in err
+
+
+def test_a_one_scenario_store_is_benchmarked_and_says_why(tmp_path, capsys) -> None:
+    from mpp_env.cli import main
+    from mpp_env.data.store import ScenarioStore, write_store
+
+    write_store(tmp_path / "one", [ScenarioStore("default")[0]])
+    assert main(["bench", "agents", "--data", str(tmp_path / "one"), "--agents", "expert", "constant_velocity",
+                 "--json"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["scenarios"] == 1
+    assert "single scenario" in captured.err and "--holdout-fraction 0" in captured.err

@@ -16,6 +16,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from mpp_env.data.splits import split_ids
+
 C = TypeVar("C")
 
 
@@ -90,20 +92,6 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
-
-
-def split_ids(ids: Sequence[str], holdout_fraction: float) -> tuple[list[str], list[str]]:
-    """(train ids, held-out ids): the last `holdout_fraction` of the store's order is held out.
-
-    The default store is ordered by generation seed, so this holds out the highest seeds.
-    """
-    ids = list(ids)
-    n_hold = int(round(len(ids) * holdout_fraction))
-    if holdout_fraction > 0 and n_hold == 0 and len(ids) > 1:
-        n_hold = 1
-    if n_hold >= len(ids):
-        raise ValueError(f"holdout_fraction {holdout_fraction} leaves no training scenario out of {len(ids)}")
-    return ids[: len(ids) - n_hold], ids[len(ids) - n_hold :]
 
 
 def split_store(store: Any, holdout_fraction: float, holdout_seeds_from: int = -1) -> tuple[list[str], list[str]]:

@@ -31,6 +31,7 @@ from mpp_env.bench.agents import AgentSpec, CheckpointMissingError, LoadedAgent,
 from mpp_env.bench.forecast_arms import ActionDeltaProbe, ForecastArmController, arm_name, parse_arms
 from mpp_env.data.bench_set import BENCH_NAME
 from mpp_env.data.scenario import Scenario
+from mpp_env.data.splits import split_ids
 
 # Report name -> episode metric of the env (info["metric_<name>"]); `return` is the summed reward.
 METRICS = {
@@ -134,14 +135,12 @@ def resolve_data(data: Any, generate: bool = False, log: Callable[[str], None] |
 
 
 def heldout_ids(ids: Sequence[str], holdout_fraction: float = HOLDOUT_FRACTION) -> list[str]:
-    """The last `holdout_fraction` of `ids` in store order (at least one): train.common.split_ids' held-out part."""
+    """The last `holdout_fraction` of `ids` in store order: the held-out part of the trainers' split
+    (`mpp_env.data.splits.split_ids`); every id when the fraction is 0 or there is a single id."""
     ids = list(ids)
-    if holdout_fraction <= 0:
+    if holdout_fraction <= 0 or len(ids) < 2:
         return ids
-    n_hold = max(int(round(len(ids) * holdout_fraction)), 1 if len(ids) > 1 else 0)
-    if n_hold >= len(ids):
-        raise ValueError(f"holdout_fraction {holdout_fraction} leaves no training scenario out of {len(ids)}")
-    return ids[len(ids) - n_hold:]
+    return split_ids(ids, holdout_fraction)[1]
 
 
 def benchmark_scenarios(cfg: BenchConfig, log: Callable[[str], None] | None = None) -> list[Scenario]:
@@ -153,7 +152,11 @@ def benchmark_scenarios(cfg: BenchConfig, log: Callable[[str], None] | None = No
     if cfg.scenario_ids is not None:
         ids = list(cfg.scenario_ids)
     else:
-        ids = heldout_ids(bench_ids() if _is_bench(cfg.data) else source.ids, cfg.holdout())
+        pool = bench_ids() if _is_bench(cfg.data) else source.ids
+        ids = heldout_ids(pool, cfg.holdout())
+        if len(pool) == 1 and cfg.holdout() > 0 and log is not None:
+            log(f"data {source.name} holds a single scenario: nothing can be held out, so it is benchmarked "
+                "itself (a policy trained on it is scored on its training scene; --holdout-fraction 0 says so)")
         if cfg.scenarios > len(ids):
             name = cfg.data if isinstance(cfg.data, str) else source.name
             raise ScenarioCountError(f"{cfg.scenarios} scenarios asked for, but data {name} holds out only {len(ids)}; "
