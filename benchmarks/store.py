@@ -1,11 +1,12 @@
 """Random-access speed and size of the ScenarioStore against other layouts, on WOMD-sized scenarios.
 
 Prints, for each layout, the median and p95 time of `store[i]` at random i (cold first touch of
-each scenario, then warm) and the bytes per scenario; then the time to open a 100,000-scenario
-store. The store's raw memory-mapped layout is the one the package uses; zlib is what the
-embedded dataset uses to stay small.
+each scenario, then warm) and the bytes per scenario; then the cost of checksum verification (the
+raw store read with and without crc32 checks, in alternating rounds in this one process); then the
+time to open a 100,000-scenario store. The store's raw memory-mapped layout is the one the package
+uses; zlib is what the embedded dataset uses to stay small.
 
-    python benchmarks/store.py [--scenarios 200] [--reads 2000]
+    python benchmarks/store.py [--scenarios 200] [--reads 2000] [--rounds 10]
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import os
 import shutil
 import tempfile
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +26,7 @@ import pyarrow as pa
 from mpp_env.data import ScenarioStore, write_store
 from mpp_env.data.random_scenario import random_scenario
 from mpp_env.data.scenario import ARRAY_FIELDS, Scenario
+from mpp_env.data.store import FORMAT_VERSION
 
 
 def folder_bytes(path: Path) -> int:
@@ -83,8 +86,8 @@ def open_time_100k(tmp: Path) -> tuple[float, float]:
         name = f"shard-{k:05d}.mpps"
         if k:
             os.link(root / first["file"], root / name)
-        shards.append({"file": name, "bytes": first["bytes"], "ids": [f"s{k}-{j}" for j in range(100)]})
-    (root / "manifest.json").write_text(json.dumps({"version": 1, "shards": shards}))
+        shards.append({"file": name, "bytes": first["bytes"], "ids": first["ids"]})  # a shard's ids are checked
+    (root / "manifest.json").write_text(json.dumps({"version": FORMAT_VERSION, "shards": shards}))
     t0 = time.perf_counter()
     store = ScenarioStore(root)
     opened = time.perf_counter() - t0
@@ -95,10 +98,22 @@ def open_time_100k(tmp: Path) -> tuple[float, float]:
     return opened, first_read
 
 
+def verification_cost(path: Path, reads: int, rounds: int) -> dict[bool, np.ndarray]:
+    """Read times of `store[i]` with and without crc32 checks, alternating rounds (and which goes first)."""
+    stores = {True: ScenarioStore(path, verify=True), False: ScenarioStore(path, verify=False)}
+    times: dict[bool, list[np.ndarray]] = {True: [], False: []}
+    for r in range(rounds):
+        for verify in ((True, False) if r % 2 == 0 else (False, True)):
+            store = stores[verify]
+            times[verify].append(time_reads(store.__getitem__, len(store), reads // rounds, seed=1000 + r))
+    return {verify: np.concatenate(t) for verify, t in times.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenarios", type=int, default=200)
     parser.add_argument("--reads", type=int, default=2000)
+    parser.add_argument("--rounds", type=int, default=10, help="alternating rounds of the verification comparison")
     args = parser.parse_args()
     scenarios = [random_scenario(i) for i in range(args.scenarios)]
     sc0 = scenarios[0]
@@ -115,8 +130,8 @@ def main() -> None:
             write_store(path, scenarios, shard_size=64, codec=codec)
             write_s = time.perf_counter() - t0
             store = ScenarioStore(path)
-            rows.append((f"ScenarioStore ({codec})", time_reads(store.__getitem__, len(store), args.reads),
-                         folder_bytes(path), write_s))
+            times = time_reads(store.__getitem__, len(store), args.reads)
+            rows.append((f"ScenarioStore ({codec}, crc32-checked)", times, folder_bytes(path), write_s))
         npz_path = tmp / "npz"
         t0 = time.perf_counter()
         write_npz(npz_path, scenarios)
@@ -137,6 +152,20 @@ def main() -> None:
                 f"| {name} | {np.median(times) * 1e3:.3f} | {np.percentile(times, 95) * 1e3:.3f} | "
                 f"{nbytes / len(scenarios):,.0f} | {len(scenarios) / write_s:,.0f} |"
             )
+        cost = verification_cost(tmp / "store-raw", args.reads, args.rounds)
+        print(f"\nchecksum verification, raw codec, {args.rounds} alternating rounds, {args.reads} reads in all:")
+        print("| reads | median store[i] (ms) | p95 (ms) |")
+        print("|---|---|---|")
+        for verify, label in ((True, "crc32 of every array checked (default)"), (False, "unchecked (verify=False)")):
+            print(f"| {label} | {np.median(cost[verify]) * 1e3:.3f} | {np.percentile(cost[verify], 95) * 1e3:.3f} |")
+        blobs = [np.ascontiguousarray(a).tobytes() for a in sc0.arrays().values()]
+        t0 = time.perf_counter()
+        for _ in range(100):
+            for blob in blobs:
+                zlib.crc32(blob)
+        crc_ms = (time.perf_counter() - t0) * 10
+        print(f"median cost of verification: {(np.median(cost[True]) - np.median(cost[False])) * 1e3:.3f} ms; "
+              f"crc32 of one scenario's {sum(map(len, blobs)):,} bytes: {crc_ms:.3f} ms")
         opened, first_read = open_time_100k(tmp)
         print(f"\nopen a 100,000-scenario store: {opened * 1e3:.1f} ms; "
               f"first read of a shard: {first_read * 1e3:.2f} ms")

@@ -12,10 +12,30 @@ def register(sub: argparse._SubParsersAction) -> None:
     data = sub.add_parser("data", help="generate, convert and inspect scenario stores")
     data_sub = data.add_subparsers(dest="data_command", metavar="DATA_COMMAND", required=True)
 
-    info = data_sub.add_parser("info", help="describe a store (a path, or `default` for the embedded dataset)")
+    info = data_sub.add_parser(
+        "info",
+        help="describe a store (a path, or `default` for the embedded dataset)",
+        description="Reads every scenario (checking each array's checksum) and summarises the store. Exit status: "
+        "0 intact, 1 --verify found damage (one line per problem on stderr), 2 the store cannot be read.",
+    )
     info.add_argument("store", metavar="PATH_OR_NAME")
     info.add_argument("--json", action="store_true", help="print exactly one JSON object")
+    info.add_argument(
+        "--verify",
+        action="store_true",
+        help="check everything: checksums, ids against the manifest, decoding, validation, padding, unlisted shards",
+    )
     info.set_defaults(func=run_info)
+
+    repair = data_sub.add_parser(
+        "repair",
+        help="rebuild a store's manifest from its intact shards",
+        description="Reads and checks every shard-*.mpps in the folder, lists the intact ones in a new manifest.json "
+        "and renames damaged ones to NAME.damaged. Exit status: 0 all shards intact, 1 some were set aside "
+        "(their scenarios are gone from the store), 2 the folder is not a store or another writer holds it.",
+    )
+    repair.add_argument("store", metavar="PATH")
+    repair.set_defaults(func=run_repair)
 
     gen = data_sub.add_parser(
         "generate",
@@ -76,18 +96,31 @@ def scenario_summary(sc: Any) -> dict[str, Any]:
 
 
 def run_info(args: argparse.Namespace) -> int:
-    from mpp_env.data.store import ScenarioStore, StoreError
+    from mpp_env.data.store import ScenarioStore, StoreError, verify_store
 
     try:
         store = ScenarioStore(args.store)
+        problems = verify_store(store.path) if args.verify else []
+        summaries = [] if problems else [scenario_summary(sc) for sc in store]
     except StoreError as e:
         print(f"mpp data info: {e}", file=sys.stderr)
         return 2
-    summaries = [scenario_summary(sc) for sc in store]
+    if problems:
+        for problem in problems:
+            print(f"mpp data info: {problem}", file=sys.stderr)
+        print(f"mpp data info: {store.path}: {len(problems)} problems found", file=sys.stderr)
+        return 1
+    checksums = (
+        "crc32 per array, checked on every read"
+        if store.checksummed
+        else f"none (format version {store.version} store, written before checksums; read unchecked)"
+    )
     if args.json:
-        print(json.dumps({"path": str(store.path), "num_scenarios": len(store), "scenarios": summaries}))
+        print(json.dumps({"path": str(store.path), "num_scenarios": len(store), "format_version": store.version,
+                          "checksums": store.checksummed, "verified": bool(args.verify), "scenarios": summaries}))
         return 0
     print(f"{store.path}: {len(store)} scenarios")
+    print(f"format version {store.version}; checksums: {checksums}" + ("; verified: intact" if args.verify else ""))
     sources: dict[str, int] = {}
     for s in summaries:
         sources[s["source"]] = sources.get(s["source"], 0) + 1
@@ -97,6 +130,24 @@ def run_info(args: argparse.Namespace) -> int:
         print(f"tracks per scenario: min {min(tracks)}, mean {sum(tracks) / len(tracks):.1f}, max {max(tracks)}")
         print(f"steps: {sorted({s['num_steps'] for s in summaries})}, dt: {sorted({s['dt'] for s in summaries})}")
     return 0
+
+
+def run_repair(args: argparse.Namespace) -> int:
+    from mpp_env.data.store import StoreError, rebuild_manifest
+
+    try:
+        report = rebuild_manifest(args.store)
+    except StoreError as e:
+        print(f"mpp data repair: {e}", file=sys.stderr)
+        return 2
+    for name, problem in report.set_aside:
+        print(f"mpp data repair: set aside {report.path / name}: {problem}", file=sys.stderr)
+    if report.duplicate_ids:
+        print(f"mpp data repair: {len(report.duplicate_ids)} scenario ids are in more than one shard, e.g. "
+              f"{report.duplicate_ids[0]!r}", file=sys.stderr)
+    print(f"mpp data repair: {report.path}: manifest rebuilt: {len(report.kept)} shards, {report.num_scenarios} "
+          f"scenarios; {len(report.set_aside)} damaged shards set aside")
+    return 1 if report.set_aside else 0
 
 
 def run_generate(args: argparse.Namespace) -> int:
