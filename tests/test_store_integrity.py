@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -363,6 +364,8 @@ def test_version_1_stores_open_unchecked_and_say_so(tmp_path: Path, capsys: pyte
     assert all(a.equals(b) for a, b in zip(store, scenarios))
     assert main(["data", "info", str(path)]) == 0
     assert "checksums: none (format version 1 store" in capsys.readouterr().out
+    assert main(["data", "info", str(path), "--verify"]) == 0
+    assert "verified: decodes and validates (no checksums to compare)" in capsys.readouterr().out
     assert verify_store(path) == []
     with ScenarioStoreWriter(path) as writer:  # grows in its own format: one store, one version
         writer.add(small(7))
@@ -387,3 +390,44 @@ def test_the_shipped_default_store_is_checksummed_and_intact() -> None:
     store = ScenarioStore("default")
     assert store.checksummed and len(store) == 240
     assert verify_store("default") == []
+
+
+# ---- a footer that checks out but lies (crafted, with its checksums recomputed) ----------------------
+def rewrite_footer(store: Path, edit) -> None:
+    """Apply `edit` to the footer of shard-00000 and rewrite the shard with valid crc32s and manifest size."""
+    shard = store / "shard-00000.mpps"
+    data = shard.read_bytes()
+    offset, length = (int(v) for v in np.frombuffer(data[-32:-16], "<u8"))
+    footer = json.loads(data[offset : offset + length])
+    edit(footer)
+    body = json.dumps(footer).encode()
+    head = np.array([offset, len(body)], "<u8").tobytes() + np.uint32(zlib.crc32(body)).astype("<u4").tobytes()
+    shard.write_bytes(data[:offset] + body + head + np.uint32(zlib.crc32(head)).astype("<u4").tobytes() + b"MPPEND02")
+    manifest = json.loads((store / "manifest.json").read_text())
+    manifest["shards"][0]["bytes"] = shard.stat().st_size
+    (store / "manifest.json").write_text(json.dumps(manifest))
+
+
+def _set_array(name: str, index: int, value) -> object:
+    def edit(footer: dict) -> None:
+        footer["scenarios"][0]["arrays"][name][index] = value
+    return edit
+
+
+@pytest.mark.parametrize(
+    ("codec", "edit", "message"),
+    [
+        ("raw", _set_array("xy", 0, 10**9), "array 'xy': blob .* outside the shard's data"),
+        ("raw", _set_array("xy", 2, "|O"), "array 'xy': stored as object"),
+        ("raw", _set_array("xy", 3, [600, 15, 2]), "array 'xy': .* bytes for shape"),
+        ("zlib", _set_array("points", 3, [4000, 3]), "array 'points': inflates to a size other than shape"),
+        ("raw", _set_array("xy", 4, "lz4"), "array 'xy': unknown codec"),
+        ("raw", lambda f: f["scenarios"][0].pop("scalars"), "shard footer has a scenario entry without an id"),
+    ],
+)
+def test_a_consistent_but_lying_footer_is_a_store_error(tmp_path: Path, codec: str, edit, message: str) -> None:
+    path = tmp_path / "s"
+    write_store(path, [small(0)], codec=codec)
+    rewrite_footer(path, edit)
+    with pytest.raises(StoreCorruptError, match=message):
+        ScenarioStore(path)[0]

@@ -120,7 +120,9 @@ def run_info(args: argparse.Namespace) -> int:
                           "checksums": store.checksummed, "verified": bool(args.verify), "scenarios": summaries}))
         return 0
     print(f"{store.path}: {len(store)} scenarios")
-    print(f"format version {store.version}; checksums: {checksums}" + ("; verified: intact" if args.verify else ""))
+    verified = "intact" if store.checksummed else "decodes and validates (no checksums to compare)"
+    suffix = f"; verified: {verified}" if args.verify else ""
+    print(f"format version {store.version}; checksums: {checksums}{suffix}")
     sources: dict[str, int] = {}
     for s in summaries:
         sources[s["source"]] = sources.get(s["source"], 0) + 1
