@@ -15,6 +15,23 @@ from policies.factory import PolicyConfig, actor_critic_from_config
 
 # 2: MPPReplay observation version 2 (no logged position in `ego`) and forecasts read per agent row.
 CHECKPOINT_VERSION = 2
+PREDICTOR_CHECKPOINT_FORMAT = "mpp-predictor-checkpoint"  # mpp_env.predictor.model.CHECKPOINT_FORMAT
+
+
+class PolicyCheckpointError(ValueError):
+    """A file that is not a loadable policy checkpoint; the message names the file and what it holds."""
+
+
+def _what_it_holds(payload: Any) -> str:
+    """A short description of a torch file that is not a policy checkpoint, for the error message."""
+    if not isinstance(payload, dict):
+        return f"a {type(payload).__name__}"
+    if payload.get("format") == PREDICTOR_CHECKPOINT_FORMAT:
+        return "a MultiPath++ predictor checkpoint (load it with MultiPathPP.from_pretrained)"
+    if "format" in payload:
+        return f"a {payload['format']!r} file"
+    keys = sorted(str(k) for k in payload)
+    return f"a dict with keys {keys[:6]}{' ...' if len(keys) > 6 else ''}"
 
 
 def save_policy(
@@ -45,16 +62,33 @@ def save_policy(
 def load_policy(
     path: str | os.PathLike[str], map_location: str | torch.device = "cpu"
 ) -> tuple[ProbabilisticActor, ValueOperator, dict[str, Any]]:
-    """(actor, critic, extra) from `save_policy`'s file; the critic keeps fresh weights if none were saved."""
+    """(actor, critic, extra) from `save_policy`'s file; the critic keeps fresh weights if none were saved.
+
+    Raises FileNotFoundError for a missing file and PolicyCheckpointError (a ValueError naming the file)
+    for anything else that is not a loadable policy checkpoint: unreadable, another kind of checkpoint
+    (a predictor's), another version, or a config or weights that do not build the policy.
+    """
     path = Path(path)
-    payload = load_checkpoint(path, "policy checkpoint", map_location)
-    if not isinstance(payload, dict) or payload.get("version") != CHECKPOINT_VERSION or "config" not in payload:
-        found = payload.get("version") if isinstance(payload, dict) else None
+    try:
+        payload = load_checkpoint(path, "policy checkpoint", map_location)
+    except ValueError as e:
+        raise PolicyCheckpointError(str(e)) from e
+    if not isinstance(payload, dict) or "format" in payload or "config" not in payload or "actor" not in payload:
+        raise PolicyCheckpointError(f"{path}: not a policy checkpoint: it holds {_what_it_holds(payload)}")
+    found = payload.get("version")
+    if found != CHECKPOINT_VERSION:
         old = isinstance(found, int) and found < CHECKPOINT_VERSION
         hint = " (an older observation layout: retrain it)" if old else ""
-        raise ValueError(f"{path}: not a policy checkpoint of version {CHECKPOINT_VERSION}, found {found}{hint}")
-    actor, critic = actor_critic_from_config(PolicyConfig.from_dict(payload["config"]))
-    actor.load_state_dict(payload["actor"])
-    if payload.get("critic") is not None:
-        critic.load_state_dict(payload["critic"])
+        raise PolicyCheckpointError(
+            f"{path}: not a policy checkpoint of version {CHECKPOINT_VERSION}, found {found}{hint}"
+        )
+    try:
+        actor, critic = actor_critic_from_config(PolicyConfig.from_dict(payload["config"]))
+        actor.load_state_dict(payload["actor"])
+        if payload.get("critic") is not None:
+            critic.load_state_dict(payload["critic"])
+    except (TypeError, KeyError, ValueError, RuntimeError, AttributeError) as e:
+        reason = " ".join(f"{type(e).__name__}: {e}".split())
+        message = f"{path}: a policy checkpoint whose config or weights do not load ({reason})"
+        raise PolicyCheckpointError(message) from e
     return actor, critic, dict(payload.get("extra") or {})

@@ -263,9 +263,198 @@ def test_read_api_yields_scenarios(real_data: Path) -> None:
     assert sys.modules.get("mpp_env.data.formats.gpudrive") is not None
 
 
-def test_cli_refuses_an_output_that_is_not_a_store(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_cli_refuses_an_output_that_is_not_a_store(
+    real_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    _copy_gpudrive(real_data, tmp_path / "in")
     out = tmp_path / "busy"
     out.mkdir()
     (out / "notes.txt").write_text("mine")
-    assert _convert_cli("--format", "gpudrive", str(tmp_path), "--out", str(out)) == 2
+    assert _convert_cli("--format", "gpudrive", str(tmp_path / "in"), "--out", str(out)) == 2
     assert "not a ScenarioStore" in capsys.readouterr().err and (out / "notes.txt").read_text() == "mine"
+
+
+# ---- bad inputs: nothing to convert, FIFOs, empty files
+
+
+def test_nothing_to_convert_is_exit_2_naming_what_was_searched(
+    real_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """A wrong --format or a folder named like a file converts nothing: exit 2, one line, no store made."""
+    folder = tmp_path / "x.tfrecord"
+    folder.mkdir()
+    cases = [("womd", folder, "TFRecord"), ("av2", real_data / "gpudrive", "scenario_*.parquet")]
+    for fmt, given, expected in cases:
+        out = tmp_path / f"store_{fmt}"
+        assert _convert_cli("--format", fmt, str(given), "--out", str(out), "--workers", "0") == 2
+        err = capsys.readouterr().err.splitlines()
+        assert len(err) == 1 and err[0].startswith(f"mpp data convert: {given}: nothing to convert"), err
+        assert f"--format {fmt} reads" in err[0] and expected in err[0]
+        assert not out.exists()
+
+
+def test_input_without_units_beside_good_ones_is_a_failure(real_data: Path, tmp_path: Path) -> None:
+    good, _ = _copy_gpudrive(real_data, tmp_path / "in")
+    (tmp_path / "empty_folder").mkdir()
+    result = convert("gpudrive", [good, tmp_path / "empty_folder"], tmp_path / "store", workers=0, progress=False)
+    assert result.converted == 1 and result.exit_code == 1
+    assert [(e["path"], e["reason"][:28]) for e in result.errors] == [
+        (str(tmp_path / "empty_folder"), "no gpudrive input found here")
+    ]
+
+
+def test_fifo_and_empty_file_are_reported_never_opened(
+    real_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """A FIFO would block its reader forever and an empty file holds nothing: both are reported failures,
+    given by name or found in a folder, while the rest converts (workers too)."""
+    folder = tmp_path / "in"
+    _copy_gpudrive(real_data, folder)
+    os.mkfifo(folder / "pipe.json")
+    (folder / "empty.json").write_bytes(b"")
+    named_fifo = tmp_path / "named_pipe.json"
+    os.mkfifo(named_fifo)
+    for workers in (0, 2):
+        out = tmp_path / f"store{workers}"
+        args = ["--format", "gpudrive", str(folder), str(named_fifo), "--out", str(out), "--workers", str(workers)]
+        assert _convert_cli(*args) == 1
+        err = capsys.readouterr().err
+        assert f"{folder / 'pipe.json'}: a FIFO, not a regular file: not read" in err
+        assert f"{named_fifo}: a FIFO, not a regular file or folder: not read" in err
+        assert f"{folder / 'empty.json'}: empty file (0 bytes)" in err
+        assert len(ScenarioStore(out)) == 2 and len(_report(out)["errors"]) == 3
+    only_fifo = tmp_path / "store_fifo"
+    assert _convert_cli("--format", "gpudrive", str(named_fifo), "--out", str(only_fifo)) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert "a FIFO" in err[0] and "nothing to convert" in err[1] and len(err) == 2
+
+
+def test_folder_unit_holding_a_fifo_is_not_read(tmp_path: Path) -> None:
+    """Formats whose unit is a folder (av2, interaction): a FIFO inside fails that unit, the others convert."""
+    mod = _fake_format()
+    mod.discover = lambda path: sorted(p for p in path.iterdir() if p.is_dir())
+    mod.read_unit = lambda unit, **o: iter([random_scenario(seed=0, num_tracks=3).replace(scenario_id=unit.name)])
+    for name in ("a", "b"):
+        (tmp_path / "in" / name).mkdir(parents=True)
+    os.mkfifo(tmp_path / "in" / "b" / "tracks.csv")
+    result = convert(mod, [tmp_path / "in"], tmp_path / "store", workers=0, progress=False)
+    assert ScenarioStore(tmp_path / "store").ids == ["a"]
+    assert [(Path(e["path"]).name, e["reason"]) for e in result.errors] == [
+        ("b", f"holds {tmp_path / 'in' / 'b' / 'tracks.csv'}, a FIFO: not read")
+    ]
+
+
+# ---- workers end with the converter, however it dies
+
+_SLOW_FORMAT = '''
+"""A reader that announces its worker's pid and then reads for a long time."""
+import os
+import time
+from pathlib import Path
+
+NAME = "slow"
+
+
+def discover(path):
+    return sorted(Path(path).glob("*.unit"))
+
+
+def read_unit(unit, **options):
+    (Path(unit).parent / f"reading-{os.getpid()}").write_text(str(os.getppid()))
+    time.sleep(120)
+    yield from ()
+'''
+
+
+def _alive(pid: int) -> bool:
+    """A process that exists and is not a zombie (an orphan's zombie waits for init, which may not reap)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return False
+    return state not in ("Z", "X")
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for stat_file in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat_file.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(stat_file.parent.name))
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc to find the worker processes")
+def test_workers_and_resource_tracker_die_with_a_killed_converter(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import time
+
+    (tmp_path / "slow_format.py").write_text(_SLOW_FORMAT)
+    units = tmp_path / "in"
+    units.mkdir()
+    for k in range(4):
+        (units / f"u{k}.unit").write_text("slow")
+    code = (
+        f"import sys; sys.path.insert(0, {str(tmp_path)!r}); import slow_format; "
+        "from mpp_env.data.convert import convert; "
+        f"convert(slow_format, [{str(units)!r}], {str(tmp_path / 'store')!r}, workers=2, progress=False)"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", code])
+    spawned: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while len(list(units.glob("reading-*"))) < 2 and time.monotonic() < deadline and parent.poll() is None:
+            time.sleep(0.1)
+        workers = [int(p.name.split("-")[1]) for p in units.glob("reading-*")]
+        spawned = _children(parent.pid)  # the two workers and multiprocessing's resource tracker
+        assert len(workers) == 2 and set(workers) < set(spawned) and len(spawned) == 3, (workers, spawned)
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(timeout=10)
+        deadline = time.monotonic() + 5
+        while any(_alive(pid) for pid in spawned) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not [pid for pid in spawned if _alive(pid)], "workers or resource tracker outlived the converter"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        for pid in spawned:  # only the processes this test started
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+def test_parent_watch_alone_ends_an_orphaned_worker(tmp_path: Path) -> None:
+    """Where the kernel's parent-death signal is unavailable, the polling thread ends the worker."""
+    import signal
+    import subprocess
+    import time
+
+    marker = tmp_path / "child_pid"
+    child = (
+        "import os, time; from mpp_env.data import worker_exit as w; w._arm_parent_death_signal = lambda: False; "
+        f"w.exit_with_parent(os.getppid()); open({str(marker)!r}, 'w').write(str(os.getpid())); time.sleep(60)"
+    )
+    parent = subprocess.Popen(
+        [sys.executable, "-c", f"import subprocess, sys, time; subprocess.Popen([sys.executable, '-c', {child!r}]); "
+         "time.sleep(60)"]
+    )
+    pid = None
+    try:
+        deadline = time.monotonic() + 30
+        while not (marker.exists() and marker.read_text()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        pid = int(marker.read_text())
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(timeout=10)
+        deadline = time.monotonic() + 5
+        while _alive(pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _alive(pid), "the orphaned child is still running"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        if pid is not None and _alive(pid):
+            os.kill(pid, signal.SIGKILL)

@@ -59,7 +59,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Reads INPUT files, folders or globs in N worker processes, validates every scenario and "
         "writes a ScenarioStore. Resumes: a re-run converts only what is missing. Failures are printed on stderr "
         "and listed in DIR/conversion_report.json. Exit status: 0 all converted, 1 some inputs failed, "
-        "2 with --strict (which stops at the first failure).",
+        "2 with --strict (which stops at the first failure) or for bad input: no input of the format found, "
+        "an output that is not a store or is locked or not writable, a full disk (one line names the path).",
     )
     from mpp_env.data.formats import FORMATS
 
@@ -164,13 +165,16 @@ def run_generate(args: argparse.Namespace) -> int:
     except (StoreError, ValueError) as e:
         print(f"mpp data generate: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # a full disk names no file: name the store (the `mpp` handler prints one line)
+        if e.filename is None and e.strerror:
+            raise OSError(e.errno, e.strerror, args.out) from e
+        raise
     print(f"mpp data generate: {len(store)} scenarios in {store.path}")
     return 0
 
 
 def run_convert(args: argparse.Namespace) -> int:
     from mpp_env.data.convert import convert
-    from mpp_env.data.store import StoreError
 
     given = {
         "map": args.map_path,
@@ -179,20 +183,18 @@ def run_convert(args: argparse.Namespace) -> int:
         "stride": args.stride,
     }
     options = {k: v for k, v in given.items() if v is not None}
-    try:
-        result = convert(
-            args.format,
-            args.inputs,
-            args.out,
-            workers=args.workers,
-            strict=args.strict,
-            progress=not args.no_progress,
-            codec=args.codec,
-            **options,
-        )
-    except StoreError as e:  # the output folder is not a store (nothing was converted)
-        print(f"mpp data convert: {e}", file=sys.stderr)
-        return 2
+    # Bad input (no unit of the format, an output that is not a store, a full disk) raises: `mpp` prints one
+    # line naming the path and exits 2.
+    result = convert(
+        args.format,
+        args.inputs,
+        args.out,
+        workers=args.workers,
+        strict=args.strict,
+        progress=not args.no_progress,
+        codec=args.codec,
+        **options,
+    )
     status = "stopped at the first failure" if result.stopped_early else "done"
     print(
         f"mpp data convert: {status}: {result.converted} scenarios written, {result.skipped} already stored, "
