@@ -1,5 +1,6 @@
-"""`mpp predictor eval` and the evaluation harness: exact constant-velocity cases, the JSON contract,
-and the constant-velocity figures on the real INTERACTION sample (recomputed, not trusted)."""
+"""`mpp predictor eval` and the evaluation harness: exact constant-velocity cases, the JSON contract (one
+horizon for checkpoints and baselines, official WOMD and AV2 keys), and the constant-velocity figures on the
+real INTERACTION sample (recomputed, not trusted)."""
 
 from __future__ import annotations
 
@@ -11,12 +12,15 @@ from helpers import constant_motion_scenario
 
 from mpp_env.cli import main as mpp_main
 from mpp_env.data.store import write_store
+from mpp_env.metrics import waymo
 from mpp_env.predictor.baselines import ConstantVelocity
 from mpp_env.predictor.config import FeatureConfig
-from mpp_env.predictor.evaluate import evaluate, ground_truth, prediction_windows
+from mpp_env.predictor.evaluate import evaluate, ground_truth, prediction_windows, womd_config, womd_metrics
 
 JSON_KEYS = ("num_samples", "minADE6", "minFDE6", "miss_rate6", "brier_minFDE6", "minADE1", "minFDE1", "womd_minADE",
-             "womd_minFDE", "womd_miss_rate", "womd_mAP", "overlap_rate", "tri_c")
+             "womd_minFDE", "womd_miss_rate", "womd_overlap_rate", "womd_mAP", "womd_breakdowns", "av2_minADE6",
+             "av2_minFDE6", "av2_MR6", "av2_brier_minFDE6", "av2_minADE1", "av2_minFDE1", "av2_MR1",
+             "av2_brier_minFDE1", "tri_c", "horizon_steps", "horizon_s")
 
 
 def test_ground_truth_is_in_the_agent_frame():
@@ -26,7 +30,7 @@ def test_ground_truth_is_in_the_agent_frame():
     speeds = np.linalg.norm(sc.velocity[:, 0], axis=-1)
     np.testing.assert_allclose(gt["target"][:, -1, 0], speeds * 2.0, atol=1e-4)  # 2 s straight ahead
     np.testing.assert_allclose(gt["target"][:, :, 1], 0.0, atol=1e-4)
-    assert gt["others"]["valid"].shape == (3, 3, 20) and not gt["others"]["valid"][[0, 1, 2], [0, 1, 2]].any()
+    assert gt["valid"].shape == (3, 20) and gt["length"].tolist() == [4.5] * 3
 
 
 def test_constant_velocity_evaluation_is_exact_on_constant_motion():
@@ -35,6 +39,47 @@ def test_constant_velocity_evaluation_is_exact_on_constant_motion():
     assert m["num_samples"] == 3
     assert m["minFDE6"] == pytest.approx(0.0, abs=1e-3) and m["miss_rate6"] == 0.0
     assert m["womd_miss_rate"] == 0.0 and m["tri_hc"] == 0.0
+    assert m["womd_minFDE"] == pytest.approx(0.0, abs=1e-3) and m["av2_minFDE6"] == pytest.approx(0.0, abs=1e-3)
+    assert list(m["womd_breakdowns"]) == ["TYPE_VEHICLE_5"]  # 3 s: the 3 s step, vehicles only
+
+
+def test_womd_config_follows_the_challenge():
+    assert womd_config(0.1, 80) == waymo.MotionMetricsConfig(track_history_samples=0)  # the challenge's steps
+    assert [s.measurement_step for s in womd_config(0.1, 60).step_configurations] == [5, 9]
+    (short,) = womd_config(0.1, 20).step_configurations  # 2 s: one step, the 3 s thresholds x 2/3
+    assert short.measurement_step == 3 and short.lateral_miss_threshold == pytest.approx(2 / 3)
+    assert womd_config(0.1, 4) is None and womd_config(1 / 15, 30) is None
+
+
+def test_womd_metrics_read_forecasts_in_each_agents_frame_at_2hz():
+    """Forecasts equal to the logged future (in each agent's rotated frame) score 0 at 2 Hz; a 10 Hz-only
+    error (odd steps) is invisible, an error at a 2 Hz point is not."""
+    sc = constant_motion_scenario(num_steps=91)
+    windows = prediction_windows([sc], horizon=80)
+    gt = ground_truth([sc], windows, 80)
+    means = np.repeat(gt["target"][:, None], 6, 1)
+    means[:, 1:] += 5.0
+    log_probs = np.log(np.array([[0.5] + [0.1] * 5] * 3))
+    wobble = means.copy()
+    wobble[:, :, 0::5] += 3.0  # steps 1, 6, 11, ... : not 2 Hz points (those are 5, 10, ...)
+    m = womd_metrics([sc], windows, wobble, log_probs, 0.1, 80)
+    assert m["womd_minADE"] == pytest.approx(0.0, abs=1e-4) and m["womd_miss_rate"] == 0.0
+    assert list(m["womd_breakdowns"]) == ["TYPE_VEHICLE_5", "TYPE_VEHICLE_9", "TYPE_VEHICLE_15"]
+    shifted = means.copy()
+    shifted[:, 0, 4::5, 1] += 3.0  # 3 m sideways at every 2 Hz point
+    assert womd_metrics([sc], windows, shifted, log_probs, 0.1, 80)["womd_miss_rate"] == 1.0
+
+
+def test_checkpoint_and_baseline_score_the_same_horizon_by_default(tmp_path, capsys):
+    store = tmp_path / "long"
+    write_store(store, [constant_motion_scenario(num_steps=91)])  # 80 future steps in the log
+    results = []
+    for which in (["--checkpoint", "default"], ["--baseline", "constant_velocity"]):
+        assert mpp_main(["predictor", "eval", "--data", str(store), *which, "--json"]) == 0
+        results.append(json.loads(capsys.readouterr().out))
+    assert results[0]["horizon_steps"] == results[1]["horizon_steps"] == 30  # the default checkpoint's
+    assert results[0]["horizon_s"] == results[1]["horizon_s"] == pytest.approx(3.0)
+    assert results[1]["minFDE6"] == pytest.approx(0.0, abs=1e-3)
 
 
 def test_eval_cli_prints_one_json_object(tmp_path, capsys):
@@ -49,8 +94,10 @@ def test_eval_cli_prints_one_json_object(tmp_path, capsys):
     for key in JSON_KEYS:
         assert key in result
     assert result["horizon_steps"] == 20 and result["num_samples"] == 3
+    assert result["horizon_s"] == pytest.approx(2.0) and "TYPE_VEHICLE_3" in result["womd_breakdowns"]
     rc = mpp_main(["predictor", "eval", "--data", str(store), "--baseline", "constant_velocity"])
-    assert rc == 0 and "minFDE (K=6)" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert rc == 0 and "minFDE (K=6)" in text and "WOMD TYPE_VEHICLE_5" in text and "AV2 minADE" in text
 
 
 def test_eval_cli_reports_a_missing_store(tmp_path, capsys):

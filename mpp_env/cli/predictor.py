@@ -18,11 +18,17 @@ TABLE_ROWS = (
     ("minADE1", "minADE (K=1)"),
     ("minFDE1", "minFDE (K=1)"),
     ("miss_rate1", "miss rate (K=1)"),
-    ("womd_minADE", "WOMD minADE"),
+    ("womd_minADE", "WOMD minADE (2 Hz, mean of breakdowns)"),
     ("womd_minFDE", "WOMD minFDE"),
     ("womd_miss_rate", "WOMD miss rate"),
+    ("womd_overlap_rate", "WOMD overlap rate"),
     ("womd_mAP", "WOMD mAP"),
-    ("overlap_rate", "overlap rate"),
+    ("av2_minADE6", "AV2 minADE (K=6, minFDE mode)"),
+    ("av2_minFDE6", "AV2 minFDE (K=6)"),
+    ("av2_MR6", "AV2 miss rate (K=6)"),
+    ("av2_brier_minFDE6", "AV2 brier-minFDE (K=6)"),
+    ("av2_minADE1", "AV2 minADE (K=1)"),
+    ("av2_minFDE1", "AV2 minFDE (K=1)"),
     ("tri_h", "TRI-h (heading violations)"),
     ("tri_c", "TRI-c (curvature violations)"),
     ("tri_hc", "TRI-hc (either)"),
@@ -41,13 +47,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_arguments(tr)
     tr.set_defaults(func=run_train)
 
-    ev = pred_sub.add_parser("eval", help="forecasting metrics of a checkpoint or a baseline on a store")
+    ev = pred_sub.add_parser(
+        "eval", help="forecasting metrics of a checkpoint or a baseline on a store",
+        description="Scores every tracks_to_predict agent over one horizon (JSON: horizon_steps, horizon_s). "
+        "minADE{k}/minFDE{k}/miss_rate{k}/brier: every step, minADE = smallest ADE over the modes; womd_*: the "
+        "official Waymo motion metrics (forecasts subsampled to 2 Hz, 3/5/8 s steps that fit, mean over the "
+        "object type x step breakdowns in womd_breakdowns); av2_*: the Argoverse 2 leaderboard's (minADE = ADE "
+        "of the minimum-FDE mode).")
     ev.add_argument("--data", required=True, metavar="STORE", help="scenario store folder (or `default`)")
     which = ev.add_mutually_exclusive_group()
     which.add_argument("--checkpoint", default=None, metavar="CKPT", help="checkpoint path or name (default)")
     which.add_argument("--baseline", choices=BASELINES, default=None, help="evaluate a baseline instead")
     ev.add_argument("--horizon-steps", type=int, default=None,
-                    help="cut the future to this many steps (default: the model's horizon, or the log's)")
+                    help="score this many future steps (default: the checkpoint's horizon, for a baseline the "
+                    "default checkpoint's, so both score the same steps; at most the log's future)")
     ev.add_argument("--stride", type=int, default=None, help="also evaluate later steps every N steps")
     ev.add_argument("--config", default="small", help="feature config for a baseline (a preset name)")
     ev.add_argument("--device", default="cpu")
@@ -77,21 +90,25 @@ def evaluate_predictor(
     scenes = list(ScenarioStore(data))
     if not scenes:
         raise ValueError(f"{data}: empty store")
-    available = min(sc.num_steps - 1 - sc.current_index for sc in scenes)
+    available = max(min(sc.num_steps - 1 - sc.current_index for sc in scenes), 1)
+    if horizon_steps is not None and horizon_steps < 1:
+        raise ValueError(f"--horizon-steps must be >= 1, got {horizon_steps}")
     if baseline is not None:
         cfg = PredictorConfig.preset(config)
-        horizon = horizon_steps or max(available, 1)
+        # The default checkpoint's horizon: a baseline and `--checkpoint default` score the same steps.
+        horizon = horizon_steps or min(MultiPathPP.from_pretrained("default").cfg.horizon, available)
         forward: Any = ConstantVelocity(horizon, dt=scenes[0].dt).eval()
         name = baseline
     else:
         model = MultiPathPP.from_pretrained(checkpoint or "default").to(device).eval()
         cfg = model.cfg
-        horizon = horizon_steps or min(cfg.horizon, max(available, 1))
+        horizon = horizon_steps or min(cfg.horizon, available)
         forward = model
         name = str(checkpoint or "default")
     with torch.no_grad():
         metrics = evaluate(forward, scenes, cfg.features, horizon, stride=stride, device=device)
-    return {"predictor": name, "data": str(data), "horizon_steps": horizon, **metrics}
+    return {"predictor": name, "data": str(data), "horizon_steps": horizon,
+            "horizon_s": round(horizon * scenes[0].dt, 6), **metrics}
 
 
 def run_eval(args: argparse.Namespace) -> int:
@@ -106,9 +123,12 @@ def run_eval(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"{result['predictor']} on {result['data']}, horizon {result['horizon_steps']} steps")
+    print(f"{result['predictor']} on {result['data']}, horizon {result['horizon_steps']} steps "
+          f"({result['horizon_s']:g} s)")
     for key, label in TABLE_ROWS:
         v = result.get(key)
         text = f"{v:d}" if isinstance(v, int) else (f"{v:.4f}" if isinstance(v, float) else str(v))
-        print(f"  {label:<32} {text}")
+        print(f"  {label:<38} {text}")
+    for name, values in result.get("womd_breakdowns", {}).items():
+        print(f"  WOMD {name:<33} " + "  ".join(f"{k} {v:.4f}" for k, v in values.items()))
     return 0

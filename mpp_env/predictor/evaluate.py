@@ -3,6 +3,13 @@
 
 A window is (scene, prediction step, agents): by default every tracks_to_predict agent valid at
 the scene's current_index; with a stride, also later steps of long logs (sliding windows).
+
+Metrics (`evaluate`), all over the same horizon:
+- track-rate metrics of metrics/forecasting.py (minADE{k} = smallest ADE over the modes, every step);
+- `womd_*`: the official Waymo Open Motion metrics (metrics/waymo.py, the op's rules) on the forecasts
+  subsampled to 2 Hz (the points at 0.5 s, 1 s, ...), measured at 3/5/8 s where the horizon reaches,
+  as the mean over the object type x step breakdowns that have samples; `womd_breakdowns` lists them;
+- `av2_*`: the Argoverse 2 leaderboard definitions (metrics/argoverse.py) at every step, K = 6 and 1.
 """
 
 from __future__ import annotations
@@ -14,12 +21,19 @@ import numpy as np
 import torch
 
 from mpp_env.data.scenario import Scenario
-from mpp_env.metrics.forecasting import forecasting_metrics
+from mpp_env.metrics import waymo
+from mpp_env.metrics.argoverse import av2_metrics
+from mpp_env.metrics.forecasting import forecasting_metrics, probabilities, top_k_modes
 from mpp_env.predictor.config import FeatureConfig
 from mpp_env.predictor.features import RoadCache, build_features
 from mpp_env.predictor.output import PredictorOutput
 
-__all__ = ["Window", "evaluate", "ground_truth", "prediction_windows", "predict_windows"]
+__all__ = ["Window", "evaluate", "ground_truth", "prediction_windows", "predict_windows", "womd_config", "womd_inputs",
+           "womd_metrics"]
+
+# The challenge's measurement times (s) and miss thresholds (lateral, longitudinal m).
+WOMD_STEPS = ((3.0, 1.0, 2.0), (5.0, 1.8, 3.6), (8.0, 3.0, 6.0))
+WOMD_PREDICTION_HZ = 2
 
 # A forward pass over a build_features batch (a model in eval mode or a baseline module).
 Forward = Callable[[dict[str, torch.Tensor]], PredictorOutput]
@@ -63,53 +77,25 @@ def prediction_windows(
 
 
 def ground_truth(scenarios: Sequence[Scenario], windows: Sequence[Window], horizon: int) -> dict[str, np.ndarray]:
-    """Everything the metrics need per sample, in each agent's frame at its step.
-
-    target/valid/heading/speed [B,H], initial_speed/length/width [B], and `others`: every other
-    agent's true boxes (xy, heading, length, width, valid [B,N,H]) for the overlap rate.
-    """
-    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("target", "valid", "heading", "speed", "initial_speed",
-                                                         "length", "width")}
-    others: dict[str, list[np.ndarray]] = {k: [] for k in ("xy", "heading", "length", "width", "valid")}
-    n_max = max((scenarios[w.scene].num_tracks for w in windows), default=1)
+    """The track-rate metrics' ground truth per sample, in each agent's frame at its step:
+    target [B,H,2] (0 where invalid), valid [B,H], length [B]. (The Waymo metrics read whole scenes:
+    `womd_inputs`.)"""
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("target", "valid", "length")}
     for w in windows:
         sc, st, ag = scenarios[w.scene], w.step, w.agents
         fut = st + 1 + np.arange(horizon)
         inside = fut < sc.num_steps
         fut = np.minimum(fut, sc.num_steps - 1)
-        origin = sc.xy[ag, st].astype(np.float64)  # [A,2]
-        h0 = sc.heading[ag, st].astype(np.float64)
+        origin = sc.xy[ag, st].astype(np.float64)[:, None]  # [A,1,2]
+        h0 = sc.heading[ag, st].astype(np.float64)[:, None]
         c, s = np.cos(h0), np.sin(h0)
-
-        def to_frame(xy: np.ndarray, c=c, s=s, origin=origin) -> np.ndarray:
-            """xy [A, ..., 2] global-local -> each agent's frame (broadcast over the middle axes)."""
-            shape = (len(origin),) + (1,) * (xy.ndim - 2)
-            d = xy - origin.reshape(shape + (2,))
-            cc, ss = c.reshape(shape), s.reshape(shape)
-            return np.stack([cc * d[..., 0] + ss * d[..., 1], -ss * d[..., 0] + cc * d[..., 1]], -1)
-
+        d = sc.xy[ag][:, fut].astype(np.float64) - origin
+        local = np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
         valid = sc.valid[ag][:, fut] & inside
-        rows["target"].append(np.where(valid[..., None], to_frame(sc.xy[ag][:, fut].astype(np.float64)), 0.0))
+        rows["target"].append(np.where(valid[..., None], local, 0.0))
         rows["valid"].append(valid)
-        rows["heading"].append((sc.heading[ag][:, fut] - h0[:, None] + np.pi) % (2 * np.pi) - np.pi)
-        rows["speed"].append(np.linalg.norm(sc.velocity[ag][:, fut], axis=-1))
-        rows["initial_speed"].append(np.linalg.norm(sc.velocity[ag, st], axis=-1))
         rows["length"].append(sc.size[ag, st, 0])
-        rows["width"].append(sc.size[ag, st, 1])
-        # Other agents valid at the step (Waymo tests only those), padded to n_max columns.
-        n = sc.num_tracks
-        ov = np.broadcast_to(sc.valid[:, fut] & inside & sc.valid[:, st : st + 1], (len(ag), n, horizon)).copy()
-        ov[np.arange(len(ag)), ag] = False
-        oxy = to_frame(np.broadcast_to(sc.xy[:, fut].astype(np.float64), (len(ag), n, horizon, 2)))
-        pad = ((0, 0), (0, n_max - n), (0, 0))
-        others["xy"].append(np.pad(oxy, pad + ((0, 0),)))
-        others["heading"].append(np.pad(sc.heading[None, :, fut] - h0[:, None, None], pad))
-        others["length"].append(np.pad(np.broadcast_to(sc.size[None, :, fut, 0], (len(ag), n, horizon)), pad))
-        others["width"].append(np.pad(np.broadcast_to(sc.size[None, :, fut, 1], (len(ag), n, horizon)), pad))
-        others["valid"].append(np.pad(ov, pad))
-    out = {k: np.concatenate(v) for k, v in rows.items()}
-    out["others"] = {k: np.concatenate(v) for k, v in others.items()}
-    return out
+    return {k: np.concatenate(v) for k, v in rows.items()}
 
 
 @torch.no_grad()
@@ -147,6 +133,95 @@ def predict_windows(
     return result
 
 
+def womd_config(dt: float, horizon: int) -> waymo.MotionMetricsConfig | None:
+    """The Waymo config for logs at 1/dt Hz forecast `horizon` steps: 2 Hz predictions, the challenge's
+    3/5/8 s measurement steps that fit (the challenge config itself for 10 Hz and 80 steps, but without
+    history, which the op does not read). Below 3 s, one step at the horizon with the 3 s thresholds
+    scaled by horizon / 3 s (this project's extension). None when the log rate is not a whole multiple
+    of 2 Hz or the horizon is shorter than 0.5 s."""
+    rate = round(1.0 / dt)
+    if abs(rate * dt - 1.0) > 1e-6 or rate % WOMD_PREDICTION_HZ:
+        return None
+    ratio = rate // WOMD_PREDICTION_HZ
+    points = horizon // ratio
+    if points == 0:
+        return None
+    steps = [waymo.MeasurementStep(round(sec * WOMD_PREDICTION_HZ) - 1, lat, lon) for sec, lat, lon in WOMD_STEPS
+             if round(sec * WOMD_PREDICTION_HZ) <= points]
+    if not steps:
+        f = points / (WOMD_STEPS[0][0] * WOMD_PREDICTION_HZ)
+        steps = [waymo.MeasurementStep(points - 1, WOMD_STEPS[0][1] * f, WOMD_STEPS[0][2] * f)]
+    return waymo.MotionMetricsConfig(track_steps_per_second=rate, prediction_steps_per_second=WOMD_PREDICTION_HZ,
+                                     track_history_samples=0, track_future_samples=points * ratio,
+                                     step_configurations=tuple(steps))
+
+
+def womd_inputs(
+    scenarios: Sequence[Scenario], windows: Sequence[Window], means: np.ndarray, log_probs: np.ndarray,
+    config: waymo.MotionMetricsConfig,
+) -> tuple[np.ndarray, ...]:
+    """The op's arrays for the windows' forecasts (`predict_windows` order): one batch entry per window with
+    every track of its scene from the window's step on (scene frame), M = its agents, N = 1, K = the
+    `max_predictions` most probable modes subsampled to the prediction rate."""
+    ratio = config.track_steps_per_second // config.prediction_steps_per_second
+    future, k = config.track_future_samples, config.max_predictions
+    b, a = len(windows), max(scenarios[w.scene].num_tracks for w in windows)
+    m = max(len(w.agents) for w in windows)
+    probs = probabilities(log_probs)
+    top_pred, top_probs, _ = top_k_modes(means[:, :, ratio - 1 : future : ratio], probs, k)  # [S,K,T,2]
+    k = top_pred.shape[1]
+    gt = np.zeros((b, a, future + 1, 7), np.float32)
+    valid = np.zeros((b, a, future + 1), bool)
+    otype = np.zeros((b, a), np.int64)
+    pred = np.zeros((b, m, k, 1, top_pred.shape[2], 2), np.float32)
+    score = np.zeros((b, m, k), np.float32)
+    index = np.zeros((b, m, 1), np.int64)
+    mask = np.zeros((b, m, 1), bool)
+    start = 0
+    for i, w in enumerate(windows):  # one window = one scene step; the arrays inside are whole-scene
+        sc, st, ag = scenarios[w.scene], w.step, w.agents
+        n, steps = sc.num_tracks, st + np.arange(future + 1)
+        inside = steps < sc.num_steps
+        steps = np.minimum(steps, sc.num_steps - 1)
+        gt[i, :n, :, :2] = sc.xy[:, steps]
+        gt[i, :n, :, 2:4] = sc.size[:, steps, :2]
+        gt[i, :n, :, 4] = sc.heading[:, steps]
+        gt[i, :n, :, 5:7] = sc.velocity[:, steps]
+        valid[i, :n] = sc.valid[:, steps] & inside
+        otype[i, :n] = sc.object_type
+        # Forecasts from each agent's frame back to the scene frame.
+        rows = slice(start, start + len(ag))
+        h0 = sc.heading[ag, st].astype(np.float64)[:, None, None]
+        local = top_pred[rows]
+        c, s = np.cos(h0), np.sin(h0)
+        world = np.stack([c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1]], -1)
+        pred[i, : len(ag), :, 0] = world + sc.xy[ag, st].astype(np.float64)[:, None, None]
+        score[i, : len(ag)] = top_probs[rows]
+        index[i, : len(ag), 0] = ag
+        mask[i, : len(ag), 0] = True
+        start += len(ag)
+    return pred, score, gt, valid, index, mask, otype
+
+
+def womd_metrics(
+    scenarios: Sequence[Scenario], windows: Sequence[Window], means: np.ndarray, log_probs: np.ndarray,
+    dt: float, horizon: int,
+) -> dict[str, object]:
+    """`womd_minADE`, `womd_minFDE`, `womd_miss_rate`, `womd_overlap_rate`, `womd_mAP` (means over the
+    breakdowns with samples) and `womd_breakdowns` (name -> the five metrics); NaN when the log rate or
+    horizon admits no 2 Hz point."""
+    keys = {"min_ade": "womd_minADE", "min_fde": "womd_minFDE", "miss_rate": "womd_miss_rate",
+            "overlap_rate": "womd_overlap_rate", "mAP": "womd_mAP"}
+    config = womd_config(dt, horizon)
+    if config is None:
+        return {**{v: float("nan") for v in keys.values()}, "womd_breakdowns": {}}
+    result = waymo.motion_metrics(config, *womd_inputs(scenarios, windows, means, log_probs, config))
+    out: dict[str, object] = {keys[k]: v for k, v in waymo.mean_over_breakdowns(result).items()}
+    out["womd_breakdowns"] = {name: {k: float(result[k][i]) for k in keys}
+                              for i, name in enumerate(waymo.breakdown_names(config)) if result["min_ade"][i] != -1}
+    return out
+
+
 def evaluate(
     forward: Forward,
     scenarios: Sequence[Scenario],
@@ -157,8 +232,9 @@ def evaluate(
     batch_windows: int = 32,
     device: str | torch.device = "cpu",
     k: int = 6,
-) -> dict[str, float]:
-    """All forecasting metrics (see `forecasting_metrics`) of `forward` over the windows' agents."""
+) -> dict[str, object]:
+    """The metrics of `forward` over the windows' agents, all over `horizon` steps: `forecasting_metrics`'
+    track-rate keys, `womd_*` (`womd_metrics`) and `av2_*` (`argoverse.av2_metrics`)."""
     scenarios = list(scenarios)
     if windows is None:
         windows = prediction_windows(scenarios, horizon, stride=stride)
@@ -167,11 +243,13 @@ def evaluate(
     dts = {round(scenarios[w.scene].dt, 6) for w in windows}
     if len(dts) != 1:
         raise ValueError(f"evaluate: scenes with different dt {sorted(dts)}; evaluate them separately")
+    dt = dts.pop()
     pred = predict_windows(forward, scenarios, windows, features, horizon, batch_windows, device)
     gt = ground_truth(scenarios, windows, horizon)
-    return forecasting_metrics(
-        pred["means"], pred["log_probs"], gt["target"], gt["valid"], dt=dts.pop(),
-        target_heading=gt["heading"], target_speed=gt["speed"], initial_speed=gt["initial_speed"],
-        agent_length=gt["length"], agent_width=gt["width"], others=gt["others"],
+    out: dict[str, object] = forecasting_metrics(
+        pred["means"], pred["log_probs"], gt["target"], gt["valid"], dt=dt, agent_length=gt["length"],
         pred_headings=pred.get("headings"), k=k,
     )
+    out.update(womd_metrics(scenarios, windows, pred["means"], pred["log_probs"], dt, horizon))
+    out.update(av2_metrics(pred["means"], probabilities(pred["log_probs"]), gt["target"], gt["valid"]))
+    return out
