@@ -103,8 +103,9 @@ def main_table(args: argparse.Namespace, tmp: Path) -> None:
     minutes = None
     if ckpt is None:
         ckpt = str(tmp / "interaction.pt")
+        # The training defaults (schedule over the budget): only the split and the budget are given.
         extra = ["--split", "time", "--val-fraction", "0.2", "--max-minutes", str(args.interaction_minutes),
-                 "--lr", "1e-3", "--lr-halve-epochs", "100", "--eval-every", "0", "--checkpoint-every", "0"]
+                 "--eval-every", "0", "--checkpoint-every", "0"]
         if args.interaction_init:
             extra += ["--init", args.interaction_init]
         minutes = train_cli([str(store)], Path(ckpt), "small", extra)

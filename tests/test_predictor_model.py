@@ -90,7 +90,8 @@ def test_control_decoder_integrates_known_controls_exactly():
     t = torch.arange(1, h + 1, dtype=torch.float64) * dt
     torch.testing.assert_close(x[0], 4.0 * t + 0.75 * t**2)
     assert torch.all(y == 0) and torch.all(th == 0)
-    # general controls against a step-by-step loop of Algorithm 1 (rear axle, midpoint speed and heading, cap)
+    # general controls against a step-by-step loop of Algorithm 1 (rear axle, midpoint speed and heading, cap);
+    # the random accelerations brake the slow vehicles to a stop, which must hold them there (no reversing)
     g = torch.Generator().manual_seed(0)
     a = torch.randn(3, h, generator=g, dtype=torch.float64)
     w = torch.randn(3, h, generator=g, dtype=torch.float64)
@@ -103,7 +104,7 @@ def test_control_decoder_integrates_known_controls_exactly():
         v, theta = float(v0[i]), 0.0
         rx, ry = -wb / 2, 0.0
         for k in range(h):
-            v_next = v + float(a[i, k]) * dt
+            v_next = max(v + float(a[i, k]) * dt, 0.0)  # forward only
             v_mid = 0.5 * (v + v_next)
             omega = max(min(float(w[i, k]), kmax * abs(v_mid)), -kmax * abs(v_mid))
             theta_next = theta + omega * dt

@@ -16,7 +16,7 @@ from mpp_env.data.random_scenario import random_scenario
 from mpp_env.data.store import write_store
 from mpp_env.predictor import MultiPathPP
 from mpp_env.predictor.evaluate import prediction_windows
-from train.predictor import Args, lr_at, split_scenes, train
+from train.predictor import Args, budget_fraction, lr_at, split_scenes, train
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -54,7 +54,19 @@ def test_time_split_trains_on_earlier_scenes_without_overlap():
 
 def test_lr_halves_every_two_epochs():
     args = Args(lr=1e-3, lr_halve_epochs=2)
-    assert [lr_at(args, e) for e in (0, 1.9, 2.0, 4.5)] == [1e-3, 1e-3, 5e-4, 2.5e-4]
+    assert [lr_at(args, 0, e, 0.0) for e in (0, 1.9, 2.0, 4.5)] == [1e-3, 1e-3, 5e-4, 2.5e-4]
+
+
+def test_default_schedule_is_warm_up_then_cosine_over_the_budget_whatever_the_store_size():
+    args = Args(lr=1e-3, warmup_steps=10)
+    assert lr_at(args, 0, 0.0, 0.0) == pytest.approx(1e-4) and lr_at(args, 9, 0.0, 0.0) == pytest.approx(1e-3)
+    assert lr_at(args, 500, 50.0, 0.5) == pytest.approx(0.5 * (1e-3 + 1e-5))
+    assert lr_at(args, 1000, 100.0, 1.0) == pytest.approx(1e-5)
+    # The epoch count (store size) does not move it: 600 samples or 5 million, the same budget fraction.
+    assert lr_at(args, 300, 3000.0, 0.3) == lr_at(args, 300, 0.001, 0.3)
+    assert budget_fraction(50, 0.0, 100, None) == 0.5
+    assert budget_fraction(10, 240.0, 100, 8.0) == 0.5  # time runs out first
+    assert budget_fraction(10**6, 0.0, 100, None) == 1.0
 
 
 def test_single_process_training_writes_a_loadable_checkpoint_and_resumes(tiny_store, tmp_path):

@@ -1,7 +1,7 @@
 """Train the MultiPath++ predictor on scenario stores (`mpp predictor train` / `python -m train.predictor`).
 
 Reads top to bottom: arguments, data (stores -> split -> windows -> cached features), model,
-then the loop (Adam, lr halved every 2 epochs by default, gradient clipping, TensorBoard, periodic
+then the loop (Adam, warm-up then cosine decay over the budget by default, gradient clipping, TensorBoard, periodic
 validation and resumable checkpoints). Under `torchrun --nproc_per_node N` it runs
 DistributedDataParallel (gloo on CPU, nccl on GPU): each process caches its shard of the windows
 and the global batch is split across the processes.
@@ -47,8 +47,9 @@ class Args:
     max_minutes: float | None = None
     epochs: float | None = None  # when no step/time budget is given: 10 epochs
     batch_size: int = 64  # global batch (split across processes)
-    lr: float = 2e-4
-    lr_halve_epochs: float = 2.0
+    lr: float = 1e-3  # peak learning rate of the schedule
+    lr_halve_epochs: float | None = None  # the paper's schedule (halve every N epochs) instead of cosine
+    warmup_steps: int = 100
     grad_clip: float = 5.0
     seed: int = 0
     device: str = "cpu"
@@ -77,8 +78,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-minutes", type=float, default=None, help="stop after this much wall-clock time")
     p.add_argument("--epochs", type=float, default=None, help="stop after this many epochs (default 10 if no budget)")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="global batch size (paper: 64)")
-    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate (paper: 2e-4)")
-    p.add_argument("--lr-halve-epochs", type=float, default=d.lr_halve_epochs, help="halve the lr every N epochs")
+    p.add_argument("--lr", type=float, default=d.lr, help=f"peak Adam learning rate (default {d.lr:g}; paper: 2e-4)")
+    p.add_argument("--lr-halve-epochs", type=float, default=None,
+                   help="the paper's schedule, tied to WOMD's size: halve the lr every N epochs (default: cosine "
+                        "decay to 1%% over the budget, whatever the store's size)")
+    p.add_argument("--warmup-steps", type=int, default=d.warmup_steps,
+                   help=f"linear warm-up steps of the cosine schedule (default {d.warmup_steps})")
     p.add_argument("--grad-clip", type=float, default=d.grad_clip, help="gradient norm clip (0: off)")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--device", default=d.device, help="cpu | cuda | cuda:N")
@@ -185,12 +190,9 @@ def window_samples(windows: list[Window]) -> int:
 
 
 class FeatureCache:
-    """Features and targets of a set of windows, built once and indexed by row.
+    """Features and targets of a set of windows, built once and indexed by row, stored exactly as built
+    (float32: training sees the features inference computes; float16 lost 0.06-0.125 m at 64-128 m)."""
 
-    Neighbour and road tensors are stored in float16 (they dominate the memory), the rest as built.
-    """
-
-    HALF = ("neighbors", "road")
     KEEP = ("history", "history_diff", "history_valid", "neighbors", "neighbors_valid", "neighbors_mask", "av",
             "av_valid", "road", "road_mask", "agent_size", "current_speed", "agent_type")
 
@@ -208,7 +210,7 @@ class FeatureCache:
             targets, valid, headings = future_targets(sc, ag, st, cfg.horizon, return_headings=True)
             for key in self.KEEP:
                 v = batch[key]
-                parts.setdefault(key, []).append(v.half() if key in self.HALF else v)
+                parts.setdefault(key, []).append(v)
             parts.setdefault("targets", []).append(targets)
             parts.setdefault("target_valid", []).append(valid)
             parts.setdefault("target_headings", []).append(headings)
@@ -216,8 +218,7 @@ class FeatureCache:
         self.size = int(self.data["targets"].shape[0]) if parts else 0
 
     def batch(self, rows: torch.Tensor, device: torch.device) -> tuple[dict[str, torch.Tensor], ...]:
-        feats = {k: (self.data[k][rows].float() if k in self.HALF else self.data[k][rows]).to(device)
-                 for k in self.KEEP}
+        feats = {k: self.data[k][rows].to(device) for k in self.KEEP}
         return feats, self.data["targets"][rows].to(device), self.data["target_valid"][rows].to(device), \
             self.data["target_headings"][rows].to(device)
 
@@ -235,8 +236,34 @@ def subsample_windows(windows: list[Window], max_samples: int, rng: np.random.Ge
 # ---- training ------------------------------------------------------------------------------
 
 
-def lr_at(args: Args, epoch: float) -> float:
-    return args.lr * 0.5 ** math.floor(epoch / args.lr_halve_epochs) if args.lr_halve_epochs > 0 else args.lr
+MIN_LR_FRACTION = 0.01  # the cosine schedule ends at this fraction of the peak learning rate
+
+
+def budget_fraction(step: int, seconds: float, max_steps: int | None, max_minutes: float | None) -> float:
+    """How much of the training budget is spent, in [0, 1]: steps or time, whichever runs out first."""
+    parts = [step / max_steps if max_steps else 0.0, seconds / (60.0 * max_minutes) if max_minutes else 0.0]
+    return min(max(parts), 1.0)
+
+
+def lr_at(args: Args, step: int, epoch: float, fraction: float) -> float:
+    """The learning rate: the paper's halving every `lr_halve_epochs` epochs when asked for; otherwise a linear
+    warm-up then cosine decay over the budget `fraction` (so a small store and a huge one get the same shape)."""
+    if args.lr_halve_epochs:
+        return args.lr * 0.5 ** math.floor(epoch / args.lr_halve_epochs)
+    warm = min(1.0, (step + 1) / args.warmup_steps) if args.warmup_steps > 0 else 1.0
+    low = args.lr * MIN_LR_FRACTION
+    return warm * (low + (args.lr - low) * 0.5 * (1.0 + math.cos(math.pi * fraction)))
+
+
+def describe_schedule(args: Args, max_steps: int | None, steps_per_epoch: int) -> str:
+    """One line saying which schedule and budget the run uses."""
+    budget = " or ".join(b for b in (f"{max_steps} steps ({max_steps / steps_per_epoch:.1f} epochs)" if max_steps
+                                     else "", f"{args.max_minutes:g} minutes" if args.max_minutes else "") if b)
+    if args.lr_halve_epochs:
+        return (f"schedule: lr {args.lr:g} halved every {args.lr_halve_epochs:g} epochs ({steps_per_epoch} steps "
+                f"per epoch); budget {budget}")
+    return (f"schedule: lr {args.lr:g}, {args.warmup_steps} warm-up steps, cosine to {args.lr * MIN_LR_FRACTION:g} "
+            f"over {budget}, whichever ends first")
 
 
 def state_path(out: str | Path) -> Path:
@@ -360,6 +387,7 @@ def train(args: Args) -> dict[str, Any]:
     max_steps = args.max_steps
     if epochs is not None:
         max_steps = min(max_steps or 10**12, int(math.ceil(epochs * steps_per_epoch)))
+    log(describe_schedule(args, max_steps, steps_per_epoch))
     progress = None
     if d.main and not args.quiet:
         from tqdm import tqdm
@@ -396,7 +424,7 @@ def train(args: Args) -> dict[str, Any]:
         rows = perm[pos : pos + local_batch]
         pos += local_batch
         epoch = step * args.batch_size / max(total_samples, 1)
-        lr = lr_at(args, epoch)
+        lr = lr_at(args, step, epoch, budget_fraction(step, elapsed(), max_steps, args.max_minutes))
         for g in opt.param_groups:
             g["lr"] = lr
         model.train()

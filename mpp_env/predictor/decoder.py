@@ -10,6 +10,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from mpp_env.predictor.anchors import kmeans_anchors as _kmeans
 from mpp_env.predictor.config import PredictorConfig
 from mpp_env.predictor.layers import MCG, MLP, make_set_function
 
@@ -62,25 +63,13 @@ class AnchorDecoder(nn.Module):
 def kmeans_anchors(
     trajectories: torch.Tensor, valid: torch.Tensor | None, num_anchors: int, iters: int = 50, seed: int = 0
 ) -> torch.Tensor:
-    """k-means centres [L, H, 2] of fully valid future trajectories [N, H, 2] (MultiPath's static anchors)."""
+    """k-means centres [L, H, 2] of the fully valid future trajectories [N, H, 2] (`anchors.kmeans_anchors`);
+    with fewer valid trajectories than anchors, the centres found are repeated."""
     x = trajectories
     if valid is not None:
         x = x[valid.all(-1)]
     if x.shape[0] == 0:
         raise ValueError("kmeans_anchors: no fully valid trajectory")
-    flat = x.reshape(x.shape[0], -1).to(torch.float32)
-    g = torch.Generator().manual_seed(seed)
-    # k-means++ initialisation
-    centres = flat[torch.randint(flat.shape[0], (1,), generator=g)]
-    while centres.shape[0] < min(num_anchors, flat.shape[0]):
-        d = torch.cdist(flat, centres).min(1).values.square()
-        probs = d / d.sum() if d.sum() > 0 else torch.full_like(d, 1 / d.numel())
-        centres = torch.cat([centres, flat[torch.multinomial(probs, 1, generator=g)]])
-    for _ in range(iters):
-        assign = torch.cdist(flat, centres).argmin(1)
-        sums = torch.zeros_like(centres).index_add_(0, assign, flat)
-        counts = torch.bincount(assign, minlength=centres.shape[0]).clamp(min=1).unsqueeze(-1)
-        centres = torch.where(counts > 0, sums / counts, centres)
-    if centres.shape[0] < num_anchors:  # fewer distinct samples than anchors: repeat
-        centres = centres[torch.arange(num_anchors) % centres.shape[0]]
-    return centres.reshape(num_anchors, *x.shape[1:])
+    k = min(num_anchors, x.shape[0])
+    centres = torch.from_numpy(_kmeans(x.detach().cpu().numpy(), k, iters=iters, seed=seed))
+    return centres[torch.arange(num_anchors) % k]

@@ -52,8 +52,8 @@ def _mask_bias(mask: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
 
 def _masked_max(x: torch.Tensor, mask: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """Max over N of [B, N, D] skipping masked elements (bias from `_mask_bias`); all-masked rows give zeros."""
-    pooled = (x + bias).amax(1)
-    return pooled * mask.any(1, keepdim=True).to(x.dtype)
+    pooled = (x + bias).amax(1)  # an all-masked row may reach -inf in float16 (x + lowest overflows)
+    return torch.where(mask.any(1, keepdim=True), pooled, torch.zeros((), dtype=x.dtype, device=x.device))
 
 
 class CGBlock(nn.Module):
@@ -156,7 +156,9 @@ class MaxPoolSet(nn.Module):
 
 
 class DeepSet(nn.Module):
-    """Ablation: rho([sum_i phi(s_i), c]) (Zaheer et al.); elements pass through phi."""
+    """Ablation: pooled = rho([sum_i phi(s_i), c]) (Zaheer et al.); element i's output = psi([phi(s_i), pooled]),
+    so that, as in an MCG, every element output sees the context (the decoder's anchors read the scene
+    embedding through it; outputs of phi alone would ignore it)."""
 
     def __init__(self, dim: int, context_dim: int | None = None, num_blocks: int = 3, hidden: int = 1,
                  pool: str = "max", layer_norm: bool = True):
@@ -164,15 +166,21 @@ class DeepSet(nn.Module):
         self.context_dim = context_dim or dim
         self.phi = MLP(dim, dim, max(num_blocks - 1, 0) + hidden, width=dim, final_act=True, layer_norm=layer_norm)
         self.rho = MLP(dim + self.context_dim, dim, hidden, width=dim, layer_norm=layer_norm)
+        self.psi = MLP(2 * dim, dim, hidden, width=dim, layer_norm=layer_norm)
 
     def forward(self, s, mask, c):
         if c is None:
             c = s.new_ones(s.shape[0], self.context_dim)
+        if s.dim() == 2:  # elements shared by every row (the decoder's anchors)
+            s = s.unsqueeze(0).expand(c.shape[0], -1, -1)
         phi = self.phi(s)
         if mask is not None:
             phi = phi * mask.unsqueeze(-1)
         pooled = self.rho(torch.cat([phi.sum(1), c], -1))
-        return phi, pooled
+        out = self.psi(torch.cat([phi, pooled.unsqueeze(1).expand(-1, phi.shape[1], -1)], -1))
+        if mask is not None:
+            out = out * mask.unsqueeze(-1)
+        return out, pooled
 
 
 class TransformerSet(nn.Module):

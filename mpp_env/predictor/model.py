@@ -230,10 +230,11 @@ class MultiPathPP(nn.Module):
         cfg = self.cfg
         fused = self.fused()
         params, logits = fused.decode(embedding) if fused is not None and fused.decoder else self.decoder(embedding)
-        traj = self.trajectory(params, current_speed.to(params.dtype), agent_size[:, 0].to(params.dtype))
-        means = traj["means"]
+        speed = current_speed.to(params.dtype)
+        traj = self.trajectory(params, speed, agent_size[:, 0].to(params.dtype))
         if self.decoder.kmeans:
-            means = means + self.decoder.anchor_trajectories.unsqueeze(0).to(means.dtype)
+            traj = self.trajectory.around_anchors(traj, self.decoder.anchor_trajectories.unsqueeze(0), speed)
+        means = traj["means"]
         raw_log_probs = torch.log_softmax(logits, -1)
         out = PredictorOutput(
             embedding=embedding, means=means, sigma_x=traj["sigma_x"], sigma_y=traj["sigma_y"], rho=traj["rho"],

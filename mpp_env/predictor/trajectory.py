@@ -14,7 +14,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["TrajectoryDecoder", "integrate_controls", "wheelbase_from_length", "MAX_STEER"]
+__all__ = ["TrajectoryDecoder", "integrate_controls", "path_headings", "wheelbase_from_length", "MAX_STEER"]
 
 MAX_STEER = 0.6  # rad: the steering limit behind the curvature cap kappa_max = tan(MAX_STEER) / wheelbase
 ACCEL_SCALE = 4.0  # m/s^2 per unit of network output
@@ -36,13 +36,18 @@ def integrate_controls(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Centre positions x, y [..., H] and headings [..., H] from controls [..., H] (Algorithm 1, vectorised).
 
-    Starts at the agent frame's origin with heading 0 and speed `speed0` [...]. Per step:
-    v' = v + a dt; v_mid = (v + v')/2; omega capped to kappa_max |v_mid|; theta' = theta + omega dt;
-    theta_mid = (theta + theta')/2; the rear axle moves v_mid dt along theta_mid.
+    What it models: a kinematic bicycle whose wheelbase is assumed to be 0.6 x the box length, centred on the
+    box (so the rear axle sits 0.3 L behind the centre; no per-vehicle axle position is known), moving forward
+    only. Starts at the agent frame's origin with heading 0 and speed `speed0` [...]. Per step:
+    v' = max(v + a dt, 0) (braking stops the vehicle, it never reverses); v_mid = (v + v')/2; omega capped
+    to kappa_max v_mid; theta' = theta + omega dt; theta_mid = (theta + theta')/2; the rear axle moves
+    v_mid dt along theta_mid; the centre is half a wheelbase ahead of it along theta'.
     """
     wheelbase = wheelbase_from_length(length).unsqueeze(-1)
     kappa_max = math.tan(MAX_STEER) / wheelbase
-    v = speed0.unsqueeze(-1) + torch.cumsum(accel, -1) * dt
+    # v_t = max(v_{t-1} + a_t dt, 0) without a loop (Lindley's recursion): the free sum minus its lowest dip.
+    free = speed0.unsqueeze(-1) + torch.cumsum(accel, -1) * dt
+    v = free - free.cummin(-1).values.clamp(max=0)
     v_prev = torch.cat([speed0.unsqueeze(-1), v[..., :-1]], -1)
     v_mid = 0.5 * (v + v_prev)
     cap = kappa_max * v_mid.abs()
@@ -54,6 +59,16 @@ def integrate_controls(
     rear_x = -half + torch.cumsum(v_mid * torch.cos(theta_mid), -1) * dt
     rear_y = torch.cumsum(v_mid * torch.sin(theta_mid), -1) * dt
     return rear_x + half * torch.cos(theta), rear_y + half * torch.sin(theta), theta
+
+
+def path_headings(xy: torch.Tensor, min_step: float = 0.05) -> torch.Tensor:
+    """Headings [..., H] of a path [..., H, 2] that starts after the origin: the direction of each step, the last
+    moving step's direction while it stands still (0 before it first moves)."""
+    step = torch.diff(xy, dim=-2, prepend=torch.zeros_like(xy[..., :1, :]))
+    moving = step.norm(dim=-1) > min_step
+    raw = torch.atan2(step[..., 1], step[..., 0]) * moving
+    idx = torch.arange(xy.shape[-2], device=xy.device).expand(moving.shape) * moving
+    return torch.gather(raw, -1, idx.cummax(-1).values)
 
 
 class TrajectoryDecoder(nn.Module):
@@ -83,6 +98,23 @@ class TrajectoryDecoder(nn.Module):
         y = max(sigma - self.min_sigma, 1e-3)  # inverse of elu(x) + 1
         cov[:, :2] = y - 1 if y >= 1 else math.log(y)
         return bias
+
+    def around_anchors(self, traj: dict[str, torch.Tensor], anchors: torch.Tensor, speed0: torch.Tensor
+                       ) -> dict[str, torch.Tensor]:
+        """Modes as residuals to fixed anchor trajectories [E, L, H, 2] (k-means anchors, MultiPath): a mode with
+        zero shape output is its anchor. Controls start at the agent's speed, so their residual is the departure
+        from the constant-speed rollout (adding the rollout itself would move the agent twice); headings turn
+        with the anchor's path."""
+        means = traj["means"]
+        if self.kind == "control":
+            t = torch.arange(1, self.horizon + 1, dtype=means.dtype, device=means.device) * self.dt
+            along = speed0.to(means.dtype).reshape(-1, *([1] * (means.dim() - 2))) * t
+            means = means - torch.stack([along, torch.zeros_like(along)], -1)
+        anchors = anchors.to(means.dtype)
+        out = dict(traj, means=means + anchors)
+        if traj["headings"] is not None:
+            out["headings"] = traj["headings"] + path_headings(anchors)
+        return out
 
     @property
     def predicts_headings(self) -> bool:
