@@ -3,9 +3,11 @@ synthetic Waymo-style description (signals, connectivity), and hostile or corrup
 
 from __future__ import annotations
 
+import json
 import os
 import pickle
 import shutil
+from collections import OrderedDict, defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -52,7 +54,9 @@ def test_tracks_match_the_pickle(scenarios: dict, sn_dir: Path) -> None:
         assert np.array_equal(sc.valid[i], valid)
         assert np.allclose(sc.xy[i][valid] + sc.origin, state["position"][valid, :2], atol=1e-3)
         assert np.allclose(sc.heading[i][valid], state["heading"][valid], atol=1e-5)
-        assert np.allclose(sc.size[i][valid, 0], state["length"][valid, 0], atol=1e-5)
+        # the nuScenes ego is stored 1.73 m long, 4.08 m wide: formats.sizes swaps the two
+        length = state["width"] if i == sc.sdc_index else state["length"]
+        assert np.allclose(sc.size[i][valid, 0], length[valid, 0], atol=1e-5)
         assert not sc.xy[i][~valid].any()
     types = {t["type"] for t in data["tracks"].values()}
     assert {"TRAFFIC_CONE", "PEDESTRIAN", "VEHICLE", "CYCLIST"} <= types
@@ -253,3 +257,173 @@ def test_current_index_option_when_metadata_has_none(sn_dir: Path) -> None:
     sc = next(read(sn_dir / "sd_nuscenes_v1.0-mini_scene-0553.pkl", format="scenarionet", current_index=20))
     assert sc.current_index == 20
     assert sc.valid[sc.tracks_to_predict, 20:].all()
+
+
+# ---- what ScenarioNet's converters write: containers, summaries, mappings ------------------------
+def _converter_metadata() -> dict:
+    """Metadata as SD.update_summaries and the Waymo/nuPlan/PG converters leave it."""
+    return {
+        "number_summary": {
+            "num_objects": 3, "object_types": {"VEHICLE", "CYCLIST"}, "num_objects_each_type": {"VEHICLE": 2},
+            "num_moving_objects_each_type": defaultdict(int, {"VEHICLE": 2}),
+            "num_traffic_light_types": frozenset({"LANE_STATE_STOP"}), "map_height_diff": np.float32(0.25),
+        },
+        "object_summary": OrderedDict(a={"moving_distance": np.float64(3.5), "valid_length": np.int64(12)}),
+        "seed": np.int64(7), "flag": np.bool_(True), "window": (0, 12), "extent": [np.float16(1.5)],
+        "coordinate": "right-handed", "sdc_track_index": 0, "objects_of_interest": ["9"],
+        "lists": defaultdict(list, {"x": [1, 2]}), "floats": defaultdict(float), "names": np.array(["a", "b"]),
+        "objects": np.array([None, "x"], dtype=object), "blob": b"\x00\x01", "range": range(3), "cut": slice(1, 4),
+    }
+
+
+@pytest.mark.parametrize("protocol", [2, 3, 4, 5])
+def test_containers_scenarionet_writes_load(protocol: int, tmp_path: Path) -> None:
+    """A Waymo-converted scenario (defaultdict(int) metadata, sets, numpy scalars) under every pickle protocol."""
+    data = _waymo_style()
+    data["metadata"].update(_converter_metadata())
+    path = tmp_path / "sd_waymo_v1.2_synthetic.pkl"
+    path.write_bytes(pickle.dumps(data, protocol=protocol))
+    loaded = sn.load_pickle(path)
+    summary = loaded["metadata"]["number_summary"]
+    assert isinstance(summary["num_moving_objects_each_type"], defaultdict)
+    assert summary["num_moving_objects_each_type"]["PEDESTRIAN"] == 0  # its int factory came back
+    assert summary["object_types"] == {"VEHICLE", "CYCLIST"} and summary["map_height_diff"] == np.float32(0.25)
+    assert isinstance(loaded["metadata"]["object_summary"], OrderedDict)
+    assert loaded["metadata"]["blob"] == b"\x00\x01" and loaded["metadata"]["cut"] == slice(1, 4)
+    (sc,) = list(read(path, format="scenarionet"))
+    assert sc.scenario_id == "synthetic" and sc.num_tracks == 3
+
+
+def test_dataset_summary_and_mapping_as_scenarionet_writes_them(tmp_path: Path) -> None:
+    """save_summary_and_mapping: a summary of per-file metadata (arrays as lists, sets as tuples, the
+    defaultdicts kept) and a mapping of file -> folder relative to it ('' or a worker's subfolder)."""
+    root = tmp_path / "waymo"
+    (root / "waymo_0").mkdir(parents=True)
+    names = ["sd_waymo_v1.2_a.pkl", "sd_waymo_v1.2_b.pkl"]
+    for k, name in enumerate(names):
+        data = _waymo_style()
+        data["id"] = data["metadata"]["id"] = f"scene-{k}"
+        data["metadata"].update(_converter_metadata())
+        (root / "waymo_0" / name).write_bytes(pickle.dumps(data))
+    summary = {name: {"id": f"scene-{k}", "number_summary": {"object_types": ("VEHICLE",),
+               "num_moving_objects_each_type": defaultdict(int, {"VEHICLE": 2})}} for k, name in enumerate(names)}
+    (root / sn.SUMMARY_FILE).write_bytes(pickle.dumps(summary))
+    (root / sn.MAPPING_FILE).write_bytes(pickle.dumps({name: "waymo_0" for name in names}))
+    assert sn.discover(root) == [root / "waymo_0" / name for name in names]
+    assert sorted(s.scenario_id for s in read(root, format="scenarionet")) == ["scene-0", "scene-1"]
+    assert isinstance(sn.load_pickle(root / sn.SUMMARY_FILE)[names[0]]["number_summary"]
+                      ["num_moving_objects_each_type"], defaultdict)
+
+
+@pytest.mark.parametrize("qualname", ["builtins.eval", "builtins.exec", "builtins.getattr", "builtins.__import__",
+                                      "builtins.open", "os.system", "posix.system", "subprocess.Popen",
+                                      "collections.namedtuple", "numpy.load", "numpy.fromfile", "pickle.loads",
+                                      "copyreg._reconstructor", "functools.partial", "operator.attrgetter"])
+def test_code_running_globals_stay_refused(qualname: str) -> None:
+    module, name = qualname.rsplit(".", 1)
+    with pytest.raises(sn.RefusedGlobal, match=qualname):
+        sn.RestrictedUnpickler.find_class(sn.RestrictedUnpickler.__new__(sn.RestrictedUnpickler), module, name)
+
+
+class _DefaultdictPayload:
+    """A defaultdict whose factory would run a command: the factory global is refused while loading."""
+
+    def __init__(self, command: str):
+        self.command = command
+
+    def __reduce__(self):
+        return (defaultdict, (os.system,))
+
+
+class _CodecPayload:
+    """_codecs.encode with a codec other than latin-1 (protocols 0-2 use only latin-1)."""
+
+    def __reduce__(self):
+        import _codecs
+
+        return (_codecs.encode, (b"x" * 100, "zlib_codec"))
+
+
+@pytest.mark.parametrize("payload", ["command", "factory", "codec"])
+def test_payload_inside_a_converter_shaped_pickle_never_runs(payload: str, tmp_path: Path) -> None:
+    marker = tmp_path / "pwned"
+    data = _waymo_style()
+    data["metadata"].update(_converter_metadata())
+    data["metadata"]["extra"] = {"command": _RunsCommand(f"touch {marker}"), "factory": _DefaultdictPayload(
+        f"touch {marker}"), "codec": _CodecPayload()}[payload]
+    path = tmp_path / "sd_evil.pkl"
+    path.write_bytes(pickle.dumps(data))
+    with pytest.raises(RecordError, match="refused") as err:
+        list(read(path, format="scenarionet"))
+    assert not marker.exists() and err.value.path == str(path) and "\n" not in str(err.value)
+
+
+def _convert_report(inputs: list[Path], out: Path) -> dict:
+    from mpp_env.data.convert import REPORT_FILE, convert
+
+    convert("scenarionet", inputs, out, workers=0, progress=False)
+    return json.loads((out / REPORT_FILE).read_text())
+
+
+@pytest.mark.parametrize("listing", [sn.MAPPING_FILE, sn.SUMMARY_FILE])
+def test_listing_with_a_payload_is_a_reported_one_line_error(listing: str, sn_dir: Path, tmp_path: Path) -> None:
+    marker = tmp_path / "pwned"
+    evil = tmp_path / "evil"
+    evil.mkdir()
+    (evil / listing).write_bytes(pickle.dumps({"sd_a.pkl": _RunsCommand(f"touch {marker}")}))
+    with pytest.raises(RecordError, match="refused global") as err:
+        sn.discover(evil)
+    assert err.value.path == str(evil / listing) and "\n" not in str(err.value)
+    good = tmp_path / "good"
+    good.mkdir()
+    shutil.copy(sn_dir / "sd_nuscenes_v1.0-mini_scene-0103.pkl", good)
+    report = _convert_report([evil, good], tmp_path / "store")
+    assert not marker.exists()
+    assert report["converted"] == 1 and report["exit_code"] == 1
+    (error,) = report["errors"]
+    assert error["path"] == str(evil / listing) and "refused global" in error["reason"]
+
+
+@pytest.mark.parametrize("name, folder", [("../../../../etc/passwd", ""), ("passwd", "../../../../etc"),
+                                          ("shadow", "/etc"), ("sd_a.pkl", "part_0/../../outside"), ("..", "")])
+def test_mapping_entries_must_stay_inside_the_dataset(name: str, folder: str, sn_dir: Path, tmp_path: Path) -> None:
+    root = tmp_path / "dataset"
+    root.mkdir()
+    (root / sn.MAPPING_FILE).write_bytes(pickle.dumps({"sd_fine.pkl": "", name: folder}))
+    with pytest.raises(RecordError, match="outside the dataset folder") as err:
+        sn.discover(root)
+    assert err.value.path == str(root / sn.MAPPING_FILE) and name in str(err.value.record)
+    good = tmp_path / "good"
+    good.mkdir()
+    shutil.copy(sn_dir / "sd_nuscenes_v1.0-mini_scene-0103.pkl", good)
+    report = _convert_report([root, good], tmp_path / "store")
+    assert report["converted"] == 1 and report["exit_code"] == 1
+    (error,) = report["errors"]
+    assert error["path"] == str(root / sn.MAPPING_FILE) and "outside the dataset folder" in error["reason"]
+
+
+def test_mapping_folders_inside_the_dataset_are_kept(tmp_path: Path) -> None:
+    root = tmp_path / "dataset"
+    root.mkdir()
+    (root / sn.MAPPING_FILE).write_bytes(pickle.dumps({"a.pkl": "", "b.pkl": "./", "c.pkl": "part_0",
+                                                       "d.pkl": "part_0/../part_1"}))
+    assert sn.discover(root) == [root / "a.pkl", root / "b.pkl", root / "part_0" / "c.pkl", root / "part_1" / "d.pkl"]
+
+
+def test_missing_mapping_entry_is_a_reported_error(sn_dir: Path, tmp_path: Path) -> None:
+    root = tmp_path / "dataset"
+    root.mkdir()
+    shutil.copy(sn_dir / "sd_nuscenes_v1.0-mini_scene-0103.pkl", root)
+    (root / sn.MAPPING_FILE).write_bytes(pickle.dumps({"sd_nuscenes_v1.0-mini_scene-0103.pkl": "", "gone.pkl": ""}))
+    report = _convert_report([root], tmp_path / "store")
+    assert report["converted"] == 1 and report["exit_code"] == 1
+    (error,) = report["errors"]
+    assert error["path"] == str(root / "gone.pkl")
+
+
+def test_file_of_another_format_is_not_a_pickle(real_data: Path) -> None:
+    for path in (real_data / "gpudrive" / "tfrecord-00000-of-01000_4.json",
+                 real_data / "womd" / "motion_data_one_scenario.tfrecord"):
+        with pytest.raises(RecordError, match="not a pickle .expected a ScenarioNet") as err:
+            list(read(path, format="scenarionet"))
+        assert err.value.path == str(path)

@@ -20,9 +20,28 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from mpp_env.data.scenario import Scenario
+from mpp_env.data.formats.sizes import plausible_sizes
+from mpp_env.data.scenario import Scenario, ScenarioError
 
 FORMATS = ("womd", "av2", "scenarionet", "gpudrive", "nocturne", "interaction")
+
+
+class ReadWarning:
+    """A value a reader repaired instead of refusing: which file, record and field, and what was done."""
+
+    def __init__(self, path: str | Path, record: int | str | None, field: str, reason: str, **details: Any):
+        self.path = str(path)
+        self.record = record
+        self.field = field
+        self.reason = reason
+        self.details = details
+
+    def __repr__(self) -> str:
+        return f"ReadWarning({self.path!r}, {self.record!r}, {self.field!r}, {self.reason!r})"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"path": self.path, "record": self.record, "field": self.field, "reason": self.reason,
+                **self.details}
 
 
 class RecordError(ValueError):
@@ -79,14 +98,43 @@ def discover_units(fmt: str, inputs: Iterable[str | Path]) -> list[Path]:
     return list(seen.values())
 
 
-def read(path: str | Path, format: str, strict: bool = True, **options: Any) -> Iterator[Scenario]:
-    """Yield the Scenarios of a file, folder or glob in `format`.
+def read_items(module: ModuleType, unit: Path, **options: Any) -> Iterator[Scenario | RecordError | ReadWarning]:
+    """A unit's items from its reader, each scenario with the shared repairs applied, then their warnings.
 
-    With `strict` (default) a corrupt record raises its RecordError; otherwise it is skipped.
+    Records are numbered by the reader's items (scenarios and errors); a warning names its scenario's number.
+    """
+    for record, item in enumerate(module.read_unit(unit, **options)):
+        if not isinstance(item, Scenario):
+            yield item
+            continue
+        fixed, fixes = plausible_sizes(item)
+        yield fixed
+        for fix in fixes:
+            yield ReadWarning(unit, record, fix.field, fix.describe(), track=fix.track, track_id=fix.track_id,
+                              steps=fix.steps)
+
+
+def read(path: str | Path, format: str, strict: bool = True, warnings: list[ReadWarning] | None = None,
+         **options: Any) -> Iterator[Scenario]:
+    """Yield the validated Scenarios of a file, folder or glob in `format`.
+
+    With `strict` (default) a corrupt record raises its RecordError; otherwise it is skipped. Repairs
+    (see `read_items`) are appended to `warnings` when a list is given.
     """
     module = format_module(format)
     for unit in discover_units(format, [path]):
-        for item in module.read_unit(unit, **options):
+        record = 0
+        for item in read_items(module, unit, **options):
+            if isinstance(item, ReadWarning):
+                if warnings is not None:
+                    warnings.append(item)
+                continue
+            if isinstance(item, Scenario):
+                try:
+                    item.validate()
+                except ScenarioError as e:
+                    item = RecordError(unit, record, f"invalid scenario: {e}")
+            record += 1
             if isinstance(item, RecordError):
                 if strict:
                     raise item

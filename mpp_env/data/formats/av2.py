@@ -92,11 +92,15 @@ MARK_TYPES: dict[str, PolylineType] = {
 }
 
 
+PARQUET_MAGIC = b"PAR1"
+
+
 def discover(path: Path) -> list[Path]:
-    """Scenario folders (each holding a scenario_*.parquet) at or under `path`."""
+    """Scenario folders (each holding a scenario_*.parquet) at or under `path`; another file named alone is
+    its own unit (read_unit refuses it unless it is a parquet)."""
     path = Path(path)
     if path.is_file():
-        return [path.parent] if path.name.startswith("scenario_") and path.suffix == ".parquet" else []
+        return [path.parent] if path.name.startswith("scenario_") and path.suffix == ".parquet" else [path]
     return sorted({p.parent for p in path.rglob("scenario_*.parquet")})
 
 
@@ -107,6 +111,8 @@ def read_unit(unit: Path, **options: Any) -> Iterator[Scenario | RecordError]:
     parquets = [unit] if unit.is_file() else sorted(folder.glob("scenario_*.parquet"))
     if not parquets:
         raise RecordError(folder, None, "no scenario_*.parquet in this folder")
+    for parquet in parquets:
+        check_parquet(parquet)
     maps = sorted(folder.glob("log_map_archive_*.json"))
     if not maps:
         raise RecordError(folder, None, "no log_map_archive_*.json map in this folder")
@@ -118,6 +124,18 @@ def read_unit(unit: Path, **options: Any) -> Iterator[Scenario | RecordError]:
             yield e
 
 
+def check_parquet(path: Path) -> None:
+    """Refuse a file that is not a parquet file (RecordError saying what was expected)."""
+    try:
+        with open(path, "rb") as f:
+            magic = f.read(4)
+    except OSError as e:
+        raise RecordError(path, None, f"cannot read file ({e.strerror or e})") from e
+    if magic != PARQUET_MAGIC:
+        raise RecordError(path, None, "not a parquet file (expected an Argoverse 2 scenario_<id>.parquet with its "
+                          "log_map_archive_<id>.json beside it)")
+
+
 # ---- tracks --------------------------------------------------------------------------------
 def read_tracks_table(path: Path) -> pa.Table:
     """The parquet's needed columns; a missing column or unreadable file is a RecordError."""
@@ -127,7 +145,8 @@ def read_tracks_table(path: Path) -> pa.Table:
         raise RecordError(path, None, f"unreadable parquet file ({e})") from e
     missing = [c for c in COLUMNS if c not in names]
     if missing:
-        raise RecordError(path, None, f"missing parquet column {missing[0]!r} (needs {', '.join(COLUMNS)})")
+        raise RecordError(path, None, f"missing parquet column {missing[0]!r} (needs {', '.join(COLUMNS)}; "
+                          "expected an Argoverse 2 scenario parquet)")
     try:
         return pq.read_table(path, columns=list(COLUMNS))
     except (OSError, pa.ArrowException) as e:
@@ -252,7 +271,7 @@ def read_scenario(path: Path, map_arrays: dict[str, np.ndarray]) -> Scenario:
             "focal_track_id": str(table.column("focal_track_id")[0]),
             "default_sizes": True,
         },
-    ).validate()
+    )
 
 
 # ---- map -----------------------------------------------------------------------------------

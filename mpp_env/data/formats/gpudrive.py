@@ -19,6 +19,7 @@ import numpy as np
 
 from mpp_env.data.enums import ObjectType, PolylineType, SignalState
 from mpp_env.data.formats import RecordError
+from mpp_env.data.formats.sizes import DEFAULT_SIZES
 from mpp_env.data.scenario import Scenario, wrap_angle
 
 NAME = "gpudrive"
@@ -27,6 +28,9 @@ SENTINEL = -10000.0
 DT = 0.1
 CURRENT_INDEX = 10  # WOMD scenes: 10 past steps, then the current one
 NOT_SCENES = frozenset({"valid_files.json", "dataset_info.json"})
+# A radian heading never exceeds 2 pi in magnitude (WOMD's lie in [-pi, pi]); degrees soon do.
+MAX_RADIANS = 2 * np.pi + 1e-3
+GPUDRIVE_ONLY_KEYS = ("scenario_id", "metadata")  # Nocturne files have neither
 
 OBJECT_TYPES = {
     "unset": ObjectType.UNSET,
@@ -90,7 +94,15 @@ def read_json_unit(unit: Path, name: str, heading_in_degrees: bool, **options: A
     except OSError as e:
         raise RecordError(unit, None, f"cannot open the file ({e.strerror})") from e
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        yield RecordError(unit, 0, f"malformed JSON ({e})")
+        yield RecordError(unit, 0, f"malformed JSON ({e}; expected a {name} scene JSON)")
+        return
+    if not isinstance(scene, dict) or "objects" not in scene or "roads" not in scene:
+        yield RecordError(unit, 0, f"not a {name} scene (expected a JSON object with keys 'objects' and 'roads')")
+        return
+    if heading_in_degrees and any(k in scene for k in GPUDRIVE_ONLY_KEYS):
+        keys = " and ".join(repr(k) for k in GPUDRIVE_ONLY_KEYS if k in scene)
+        yield RecordError(unit, 0, f"has {keys}: a GPUDrive scene (headings in radians), but a Nocturne one is "
+                          "expected (no scenario_id or metadata, headings in degrees); use --format gpudrive")
         return
     try:
         yield scene_to_scenario(scene, Path(unit).stem, name, heading_in_degrees)
@@ -195,9 +207,11 @@ def _objects(objects: list[Any], heading_in_degrees: bool) -> dict[str, np.ndarr
         velocities.append(_need(obj, "velocity", where))
         headings.append(_need(obj, "heading", where))
         valids.append(_need(obj, "valid", where))
-        sizes.append((_need(obj, "length", where), _need(obj, "width", where), obj.get("height", 0.0)))
         kind = obj.get("type", "other")
         types.append(OBJECT_TYPES.get(str(kind).lower(), ObjectType.OTHER))
+        # Nocturne files carry no height: the type's default, as for any format without one
+        height = obj["height"] if "height" in obj else DEFAULT_SIZES[types[-1]][2]
+        sizes.append((_need(obj, "length", where), _need(obj, "width", where), height))
         ids.append(obj.get("id", i))
     position, position_counts = _coords(positions, "objects[{}].position", 3)
     velocity, velocity_counts = _coords(velocities, "objects[{}].velocity", 2)
@@ -221,12 +235,15 @@ def _objects(objects: list[Any], heading_in_degrees: bool) -> dict[str, np.ndarr
     valid &= ~sentinel & finite
     if heading_in_degrees:
         heading = np.deg2rad(heading)
+    elif valid.any() and np.abs(heading[valid]).max() > MAX_RADIANS:
+        raise SceneError(f"headings reach {np.abs(heading[valid]).max():.1f}, beyond 2 pi: degrees, but a GPUDrive "
+                         "scene is expected to hold radians (a Nocturne file? use --format nocturne)")
     return {
         "position": np.where(valid[..., None], position, 0.0),
         "velocity": np.where(valid[..., None], velocity, 0.0),
         "heading": np.where(valid, wrap_angle(np.where(valid, heading, 0.0)), 0.0),
         "valid": valid,
-        "size": np.where(np.isfinite(size) & (size > 0), size, 0.0),
+        "size": size,  # implausible sizes: repaired and reported by formats.sizes
         "object_type": np.array(types, np.int8),
         "id": np.array(ids, np.int64),
     }
@@ -301,7 +318,7 @@ def _signals(tl_states: Any, steps: int, origin: np.ndarray, road_ids: np.ndarra
         state[times[ok], s] = codes[ok]
         valid[times[ok], s] = True
         xs, ys, zs = (np.asarray(entry.get(k) or [0.0], np.float64) for k in ("x", "y", "z"))
-        stop[s] = (xs[-1] - origin[0], ys[-1] - origin[1], zs[-1])
+        stop[s] = (xs[0] - origin[0], ys[0] - origin[1], zs[0])  # the first observed: nothing from later steps
     try:
         lane_ids = np.array([int(lane) for lane in lanes], np.int64)
     except ValueError:

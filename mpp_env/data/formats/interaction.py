@@ -65,10 +65,10 @@ STOP_SIGN_SUBTYPES = {"usr1-1", "de206", "stop"}
 
 # ---- discovery -----------------------------------------------------------------------------
 def discover(path: Path) -> list[Path]:
-    """A track CSV given alone, or every folder at or under `path` that holds track CSVs."""
+    """A file given alone (read_unit checks it is a track CSV), or every folder under `path` holding track CSVs."""
     path = Path(path)
     if path.is_file():
-        return [path] if path.suffix == ".csv" else []
+        return [path]
     return sorted({p.parent for p in path.rglob("*_tracks_*.csv")})
 
 
@@ -93,10 +93,14 @@ def read_unit(
         raise ValueError("history_steps and future_steps must be >= 0 and stride >= 1")
     if projection not in PROJECTIONS:
         raise ValueError(f"projection must be one of {', '.join(PROJECTIONS)}, got {projection!r}")
+    found = recordings(unit)
+    for files in found.values():  # a file of another format is refused before any map is looked for
+        for kind, path in files.items():
+            check_header(path, VEHICLE_COLUMNS if kind == "vehicle" else PEDESTRIAN_COLUMNS)
     map_path = find_map(unit, map)
     lanelet_map = read_lanelet_map(map_path, projection)
     scene = unit.parent.name if unit.is_file() else unit.name
-    for recording, files in recordings(unit).items():
+    for recording, files in found.items():
         tracks = read_tracks(files)
         yield from windows(tracks, lanelet_map, f"{scene}-{recording}", history_steps, future_steps, stride,
                            min_tracks_to_predict)
@@ -148,6 +152,26 @@ class TrackGrid:
     track_id: np.ndarray  # [N]
 
 
+def check_header(path: Path, columns: tuple[str, ...]) -> None:
+    """Refuse a file whose first line is not a CSV header holding `columns` (RecordError naming what was expected)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4096)
+    except OSError as e:
+        raise RecordError(path, None, f"cannot read file ({e.strerror or e})") from e
+    try:
+        header = [c.strip().strip('"') for c in head.decode("utf-8").splitlines()[0].split(",")] if head else []
+    except UnicodeDecodeError:
+        header = []
+    if len(header) < 2:
+        raise RecordError(path, None, "not an INTERACTION track CSV (expected a header line with columns "
+                          f"{', '.join(columns)})")
+    missing = [c for c in columns if c not in header]
+    if missing:
+        raise RecordError(path, None, f"missing CSV column {missing[0]!r} (needs {', '.join(columns)}; "
+                          "expected an INTERACTION track CSV)")
+
+
 def read_csv(path: Path, columns: tuple[str, ...]) -> dict[str, np.ndarray]:
     """The named columns of a track CSV; a missing column or bad value is a RecordError with its row."""
     options = pacsv.ConvertOptions(column_types=COLUMN_TYPES)
@@ -192,7 +216,7 @@ def read_tracks(files: dict[str, Path]) -> TrackGrid:
     for kind, columns in (("vehicle", VEHICLE_COLUMNS), ("pedestrian", PEDESTRIAN_COLUMNS)):
         if kind in files:
             rows = read_csv(files[kind], columns)
-            for c in ("x", "y", "vx", "vy", "psi_rad", "length", "width"):
+            for c in ("x", "y", "vx", "vy", "psi_rad"):  # sizes: formats.sizes repairs them
                 if c in rows and not np.isfinite(rows[c].astype(np.float64)).all():
                     bad = int(np.flatnonzero(~np.isfinite(rows[c].astype(np.float64)))[0])
                     raise RecordError(files[kind], f"row {bad + 2}", f"column {c!r} is not finite")
@@ -251,16 +275,19 @@ def read_tracks(files: dict[str, Path]) -> TrackGrid:
 
 
 def heading_from_velocity(velocity: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Heading [N, F] from the velocity direction, held (forward, then backward) through slow steps."""
+    """Heading [N, F] from the velocity direction, held forward through slow steps (causal).
+
+    A slow step keeps the heading of the last step faster than HEADING_MIN_SPEED; before a track's
+    first such step it takes its own velocity's direction (0 when standing still). Nothing is taken
+    from a later step: a state never carries information from after its timestamp.
+    """
     n, f = valid.shape
     raw = np.arctan2(velocity[..., 1], velocity[..., 0])
     reliable = valid & (np.linalg.norm(velocity, axis=-1) > HEADING_MIN_SPEED)
     steps = np.broadcast_to(np.arange(f), (n, f))
     last = np.maximum.accumulate(np.where(reliable, steps, -1), axis=1)
-    first = np.where(reliable.any(1), reliable.argmax(1), 0)[:, None]
-    source = np.where(last >= 0, last, first)
-    heading = np.take_along_axis(raw, source, axis=1)
-    heading = np.where(reliable.any(1)[:, None], heading, 0.0)
+    held = np.take_along_axis(raw, np.maximum(last, 0), axis=1)
+    heading = np.where(last >= 0, held, raw)
     return np.where(valid, heading, 0.0)
 
 
@@ -299,7 +326,7 @@ def windows(tracks: TrackGrid, lanelet_map: dict[str, Any], scene: str, history_
             origin=origin,
             **map_arrays,
             metadata={"scene": scene, "first_frame": first_frame, "map": lanelet_map["name"]},
-        ).validate()
+        )
 
 
 # ---- Lanelet2 map --------------------------------------------------------------------------

@@ -1,15 +1,36 @@
-"""ScenarioNet scenario-description pickles (nuScenes, nuPlan, Waymo, Argoverse, Lyft converters).
+"""ScenarioNet scenario-description pickles (Waymo, nuScenes, nuPlan, Argoverse 2, PG converters).
 
-A pickle can run any callable it names, so these files are loaded only through
-`RestrictedUnpickler`, which resolves the few numpy and builtin globals that arrays and plain
-containers need and refuses every other global (RecordError, nothing executed).
+A pickle can run any callable it names, so scenario, `dataset_summary.pkl` and `dataset_mapping.pkl`
+files are loaded only through `RestrictedUnpickler`. It resolves exactly the globals that
+ScenarioNet's converters (scenarionet/converter/*, metadrive.scenario) write as data, from a fixed
+table, and refuses every other global (RecordError; nothing named is imported or called):
+
+  numpy arrays     numpy{,.core,._core}.multiarray._reconstruct, numpy.ndarray, numpy.dtype,
+                   numpy.dtypes.*DType, numpy{.core,._core}.multiarray.scalar (numpy scalars such as
+                   `map_height_diff`), numpy{.core,._core}.numeric._frombuffer (pickle protocol 5)
+  containers       collections.defaultdict (metadata `num_moving_objects_each_type` is a
+                   defaultdict(int)), collections.OrderedDict
+  builtins         int, float, bool, complex, str, bytes, list, tuple, dict, set, frozenset, slice,
+                   range: values and the default factories of those defaultdicts (Python 2 names
+                   such as __builtin__.set / long resolve as the standard unpickler maps them)
+  protocol 0-2     _codecs.encode, only with the latin-1 codec that those protocols use for bytes
+  metadrive        metadrive.scenario.scenario_description.ScenarioDescription, a dict subclass
+                   pickled by name before `to_dict()` was called: loaded as a plain dict
+
+Never eval/exec/getattr/os/subprocess/copyreg or any module object: nothing in the table runs code
+from the file beyond building these values. The mapping's entries must be bare file names in
+folders inside the dataset folder (see `discover`).
 """
 
 from __future__ import annotations
 
+import _compat_pickle
 import builtins
+import codecs
+import collections
 import hashlib
 import io
+import os
 import pickle
 from collections.abc import Iterator
 from pathlib import Path
@@ -25,26 +46,43 @@ NAME = "scenarionet"
 SUMMARY_FILE = "dataset_summary.pkl"
 MAPPING_FILE = "dataset_mapping.pkl"
 DEFAULT_CURRENT_INDEX = 10  # when metadata has no current_time_index: 1 s of history at 10 Hz
+PICKLE_MAGIC = 0x80  # PROTO opcode: every pickle of protocol 2 or later starts with it
 
 
-def _numpy_multiarray() -> Any:
+def _numpy_module(name: str) -> Any:
+    """numpy._core.<name> (numpy >= 2), else numpy.core.<name>."""
+    import importlib
+
     try:
-        from numpy._core import multiarray  # numpy >= 2
+        return importlib.import_module(f"numpy._core.{name}")
     except ImportError:  # pragma: no cover - numpy 1.x
-        from numpy.core import multiarray
-    return multiarray
+        return importlib.import_module(f"numpy.core.{name}")
 
 
-_MULTIARRAY = _numpy_multiarray()
-# (module, name) -> object: everything a ScenarioNet pickle legitimately names (arrays, dtypes,
-# numpy scalars, plain containers). Resolved from this table, never by importing the module text.
+def _latin1_encode(text: str, encoding: str = "utf-8") -> bytes:
+    """`_codecs.encode` as protocols 0-2 use it for bytes (latin-1 only; any other codec is refused)."""
+    if not isinstance(text, str) or codecs.lookup(encoding).name != "iso8859-1":
+        raise pickle.UnpicklingError(f"refused _codecs.encode with codec {encoding!r}: only latin-1 bytes load")
+    return text.encode("latin-1")
+
+
+_MULTIARRAY = _numpy_module("multiarray")
+_NUMERIC = _numpy_module("numeric")
+_NUMPY_PACKAGES = ("numpy.core", "numpy._core")
+# (module, name) -> object: everything a ScenarioNet pickle legitimately names. Resolved from this
+# table, never by importing the module text.
 ALLOWED_GLOBALS: dict[tuple[str, str], Any] = {
-    **{(m, "_reconstruct"): _MULTIARRAY._reconstruct for m in ("numpy.core.multiarray", "numpy._core.multiarray")},
-    **{(m, "scalar"): _MULTIARRAY.scalar for m in ("numpy.core.multiarray", "numpy._core.multiarray")},
+    **{(f"{m}.multiarray", "_reconstruct"): _MULTIARRAY._reconstruct for m in _NUMPY_PACKAGES},
+    **{(f"{m}.multiarray", "scalar"): _MULTIARRAY.scalar for m in _NUMPY_PACKAGES},
+    **{(f"{m}.numeric", "_frombuffer"): _NUMERIC._frombuffer for m in _NUMPY_PACKAGES},
     ("numpy", "ndarray"): np.ndarray,
     ("numpy", "dtype"): np.dtype,
-    **{("builtins", n): getattr(builtins, n) for n in ("set", "frozenset", "bytearray", "complex", "slice", "range")},
-    # ScenarioDescription is a plain dict subclass in metadrive; older exports pickled it by name.
+    ("collections", "defaultdict"): collections.defaultdict,
+    ("collections", "OrderedDict"): collections.OrderedDict,
+    **{("builtins", n): getattr(builtins, n) for n in (
+        "int", "float", "bool", "complex", "str", "bytes", "list", "tuple", "dict", "set", "frozenset", "slice",
+        "range")},
+    ("_codecs", "encode"): _latin1_encode,
     ("metadrive.scenario.scenario_description", "ScenarioDescription"): dict,
 }
 # numpy >= 1.25 pickles dtypes of the new DType classes as numpy.dtypes.<Name>DType.
@@ -65,18 +103,29 @@ class RestrictedUnpickler(pickle.Unpickler):
     """Unpickler that resolves only ALLOWED_GLOBALS; any other global raises RefusedGlobal."""
 
     def find_class(self, module: str, name: str) -> Any:
+        key = (module, name)
+        if key not in ALLOWED_GLOBALS:  # Python 2 names, mapped as pickle's own find_class maps them
+            if key in _compat_pickle.NAME_MAPPING:
+                key = _compat_pickle.NAME_MAPPING[key]
+            elif module in _compat_pickle.IMPORT_MAPPING:
+                key = (_compat_pickle.IMPORT_MAPPING[module], name)
         try:
-            return ALLOWED_GLOBALS[(module, name)]
+            return ALLOWED_GLOBALS[key]
         except KeyError:
             raise RefusedGlobal(module, name) from None
 
 
-def load_pickle(path: Path) -> Any:
-    """The object in a pickle file, via RestrictedUnpickler; any failure is a RecordError for the file."""
+def load_pickle(path: Path, what: str = "a ScenarioNet scenario description") -> Any:
+    """The object in a pickle file, via RestrictedUnpickler; any failure is a RecordError for the file.
+
+    `what` names the file kind the message says was expected.
+    """
     try:
         data = Path(path).read_bytes()
     except OSError as e:
-        raise RecordError(path, None, f"cannot read file ({e})") from e
+        raise RecordError(path, None, f"cannot read file ({e.strerror or e})") from e
+    if not data or data[0] != PICKLE_MAGIC:
+        raise RecordError(path, None, f"not a pickle (expected {what} .pkl written by ScenarioNet)")
     try:
         return RestrictedUnpickler(io.BytesIO(data)).load()
     except RefusedGlobal as e:
@@ -87,23 +136,47 @@ def load_pickle(path: Path) -> Any:
 
 # ---- discovery -----------------------------------------------------------------------------
 def discover(path: Path) -> list[Path]:
-    """Scenario pickles: those a dataset_mapping.pkl lists, else every loose .pkl under `path`."""
+    """Scenario pickles: those a dataset_mapping.pkl (else dataset_summary.pkl) lists, else every .pkl under `path`.
+
+    A file named on its own is a unit whatever its name (read_unit checks it is a pickle). Entries of a
+    mapping or summary must be bare file names in folders inside the dataset folder: any other entry
+    (`../../etc/passwd`, an absolute path) refuses the whole listing with a RecordError.
+    """
     path = Path(path)
     if path.is_file():
         if path.name in (SUMMARY_FILE, MAPPING_FILE):
             return discover(path.parent)
-        return [path] if path.suffix == ".pkl" else []
+        return [path]
     if (path / MAPPING_FILE).is_file():
-        mapping = load_pickle(path / MAPPING_FILE)
+        listing = path / MAPPING_FILE
+        mapping = load_pickle(listing, "a ScenarioNet dataset mapping (file name -> folder)")
         if not isinstance(mapping, dict):
-            raise RecordError(path / MAPPING_FILE, None, "dataset mapping is not a dict of file -> folder")
-        return [path / str(folder) / str(name) for name, folder in sorted(mapping.items())]
+            raise RecordError(listing, None, "dataset mapping is not a dict of file name -> folder")
+        return [path / _inside(listing, name, folder) for name, folder in sorted(mapping.items(), key=_by_name)]
     if (path / SUMMARY_FILE).is_file():
-        summary = load_pickle(path / SUMMARY_FILE)
+        listing = path / SUMMARY_FILE
+        summary = load_pickle(listing, "a ScenarioNet dataset summary (file name -> metadata)")
         if not isinstance(summary, dict):
-            raise RecordError(path / SUMMARY_FILE, None, "dataset summary is not a dict keyed by file name")
-        return [path / str(name) for name in sorted(summary)]
+            raise RecordError(listing, None, "dataset summary is not a dict keyed by file name")
+        return [path / _inside(listing, name, "") for name in sorted(summary, key=str)]
     return sorted(p for p in path.rglob("*.pkl") if p.name not in (SUMMARY_FILE, MAPPING_FILE))
+
+
+def _by_name(entry: tuple[Any, Any]) -> str:
+    return str(entry[0])
+
+
+def _inside(listing: Path, name: Any, folder: Any) -> str:
+    """`folder/name` relative to the listing's folder, refused unless it stays inside that folder."""
+    if not isinstance(name, str) or not isinstance(folder, str):
+        raise RecordError(listing, f"entry {name!r}", f"entry {name!r} -> {folder!r} is not a pair of strings")
+    bare = name not in ("", ".", "..") and "/" not in name and os.sep not in name and "\\" not in name
+    relative = os.path.normpath(os.path.join(folder, name))
+    if not bare or os.path.isabs(relative) or relative == ".." or relative.startswith(".." + os.sep):
+        raise RecordError(listing, f"entry {name!r}",
+                          f"entry {name!r} in folder {folder!r} points outside the dataset folder {listing.parent}; "
+                          "entries must be file names in folders inside it (convert the folders it names directly)")
+    return relative
 
 
 def read_unit(unit: Path, **options: Any) -> Iterator[Scenario | RecordError]:
@@ -197,6 +270,10 @@ def read_scenario(path: Path, current_index: int | None = None) -> Scenario:
     data = load_pickle(path)
     if not isinstance(data, dict):
         raise RecordError(path, 0, f"top level is {type(data).__name__}, expected a scenario dict")
+    missing = [k for k in ("metadata", "tracks", "length", "map_features") if k not in data]
+    if missing:
+        raise RecordError(path, 0, f"not a ScenarioNet scenario description: no {', '.join(map(repr, missing))} "
+                          "(expected a dict with id, version, length, metadata, tracks, map_features)")
     meta = _get(path, "", data, "metadata")
     tracks = _get(path, "", data, "tracks")
     if not isinstance(tracks, dict) or not tracks:
@@ -230,7 +307,7 @@ def read_scenario(path: Path, current_index: int | None = None) -> Scenario:
         for k, key in enumerate(("length", "width", "height")):
             if key in state:
                 size[i, :, k] = _array(path, f"{where}.state.{key}", state[key], length, None)
-    finite = np.isfinite(xyz).all(-1) & np.isfinite(heading) & np.isfinite(velocity).all(-1) & np.isfinite(size).all(-1)
+    finite = np.isfinite(xyz).all(-1) & np.isfinite(heading) & np.isfinite(velocity).all(-1)  # sizes: formats.sizes
     if (valid & ~finite).any():
         i, t = np.argwhere(valid & ~finite)[0]
         raise RecordError(path, 0, f"track {names[i]!r} has a non-finite state at valid step {t}")
@@ -280,7 +357,7 @@ def read_scenario(path: Path, current_index: int | None = None) -> Scenario:
             "sdc_id": str(sdc_name) if sdc_name is not None else "",
             "source_file": path.name,
         },
-    ).validate()
+    )
 
 
 def _timestep(path: Path, meta: dict, length: int) -> float:

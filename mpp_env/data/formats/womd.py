@@ -61,6 +61,9 @@ _POLYGON_TYPE = {
 }
 
 
+EXPECTED = "a WOMD TFRecord of Scenario protos, plain or GZIP"
+
+
 class WomdError(ValueError):
     """A decodable record whose content is inconsistent (the message names the field)."""
 
@@ -79,9 +82,13 @@ def read_unit(unit: Path, **options: Any) -> Iterator[Scenario | RecordError]:
         raise RecordError(unit, None, f"the womd reader takes no options, got {sorted(options)}")
     if not os.access(unit, os.R_OK):
         raise RecordError(unit, None, "cannot open the file")
+    if os.path.getsize(unit) == 0:
+        raise RecordError(unit, None, f"empty file (expected {EXPECTED})")
     for index, item in iter_records(unit):
         if isinstance(item, FramingError):
-            yield RecordError(unit, index, item.reason)
+            first = index == 0 and not item.resumable
+            yield RecordError(unit, index, f"{item.reason}; not a TFRecord file? (expected {EXPECTED})" if first
+                              else item.reason)
             continue
         try:
             yield scenario_from_bytes(item, fallback_id=f"{Path(unit).name}-{index}")
@@ -100,7 +107,7 @@ def scenario_from_bytes(data: bytes, fallback_id: str = "") -> Scenario:
     msg = scenario_class("bulk")()
     msg.ParseFromString(data)
     if not msg.tracks:
-        raise WomdError("field 'tracks' is empty")
+        raise WomdError(f"field 'tracks' is empty (expected {EXPECTED})")
     scenario_id = msg.scenario_id or fallback_id
 
     tracks = _tracks(msg)
@@ -391,11 +398,11 @@ def _signals(msg: Any, steps: int, origin: np.ndarray, feature_ids: np.ndarray) 
     stop = np.zeros((lanes.size, 3), np.float32)
     if has_stop.any():
         p = decode_messages(buf, stop_span[has_stop, 0], stop_span[has_stop, 1], _POINT_FIELDS)
-        last = np.full(lanes.size, -1, np.int64)
         rows = np.nonzero(has_stop)[0]
-        np.maximum.at(last, column[rows], np.arange(rows.size))  # the latest stop point of each lane
-        got = last >= 0
-        pick = last[got]
+        first = np.full(lanes.size, rows.size, np.int64)
+        np.minimum.at(first, column[rows], np.arange(rows.size))  # the first observed: nothing from later steps
+        got = first < rows.size
+        pick = first[got]
         stop[got] = np.stack([p[1][0][pick] - origin[0], p[2][0][pick] - origin[1], p[3][0][pick]], -1)
     return {
         "signal_lane": _index_of(feature_ids, lanes).astype(np.int32),
