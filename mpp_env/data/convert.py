@@ -6,6 +6,9 @@ Scenarios or RecordErrors back; the main process validates each scenario and wri
 size/mtime signature and scenario ids, and is replaced atomically after each shard, so a re-run reads
 only units that are missing or changed (and still skips any scenario id the store already holds).
 Every failure is printed on stderr (file, record, reason) and listed in `DIR/conversion_report.json`.
+Inputs holding no unit of the format raise NothingToConvertError (nothing is written); FIFOs and other
+special files are never opened and empty files never read (both reported failures); the workers end
+with the main process however it dies (`mpp_env.data.worker_exit`).
 """
 
 from __future__ import annotations
@@ -14,9 +17,11 @@ import json
 import multiprocessing as mp
 import os
 import queue
+import stat
 import sys
 import time
 from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
@@ -25,6 +30,7 @@ from typing import Any
 from mpp_env.data.formats import ReadWarning, RecordError, expand_inputs, format_module, read_items
 from mpp_env.data.scenario import Scenario, ScenarioError
 from mpp_env.data.store import ScenarioStoreWriter
+from mpp_env.data.worker_exit import exit_with_parent
 
 STATE_FILE = "conversion_state.json"
 REPORT_FILE = "conversion_report.json"
@@ -76,17 +82,25 @@ class ConversionResult:
 
 def _atomic_write_json(path: Path, obj: Any) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, separators=(",", ":"))
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as f:
+            json.dump(obj, f, separators=(",", ":"))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a full disk must not leave a half-written file behind
+        raise
+
+
+def error_text(err: dict[str, Any]) -> str:
+    """`path: reason` or `path record N: reason` for a failure of the report."""
+    where = err["path"] if err.get("record") is None else f"{err['path']} record {err['record']}"
+    return f"{where}: {err['reason']}"
 
 
 def unit_signature(unit: Path) -> list[Any]:
     """Size and mtime of a unit (a file, or every file of a folder): a changed input is converted again."""
-    if not unit.exists():
-        return []  # listed but missing: its read failed, and the failure is reported
     if unit.is_dir():
         files = sorted(p for p in unit.rglob("*") if p.is_file())
         return [[str(p.relative_to(unit)), p.stat().st_size, p.stat().st_mtime_ns] for p in files]
@@ -98,9 +112,81 @@ def _resolve_module(fmt: str | ModuleType) -> ModuleType:
     return fmt if isinstance(fmt, ModuleType) else format_module(fmt)
 
 
-def _discover(module: ModuleType, inputs: Iterable[str | Path], errors: list[dict[str, Any]]) -> list[Path]:
-    """Units under the inputs, deduplicated in order; an input that does not exist is an error."""
+class NothingToConvertError(ValueError):
+    """The inputs hold no unit of the format: a wrong --format or a wrong path, never a success."""
+
+
+# What each format's reader takes, for the message when the inputs hold none of it.
+EXPECTED_INPUTS = {
+    "womd": "TFRecord files of Scenario protos (names containing 'tfrecord')",
+    "av2": "scenario folders holding scenario_*.parquet and log_map_archive_*.json",
+    "scenarionet": "ScenarioNet .pkl files, or folders with dataset_mapping.pkl / dataset_summary.pkl",
+    "gpudrive": "GPUDrive scene .json files",
+    "nocturne": "Nocturne scene .json files",
+    "interaction": "INTERACTION track CSVs (*_tracks_*.csv), or folders holding them",
+}
+
+
+def _special_kind(mode: int) -> str:
+    """What a non-regular, non-folder file is, for an error message."""
+    for test, kind in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device")):
+        if test(mode):
+            return kind
+    return "not a regular file"
+
+
+def _not_regular(path: Path) -> str | None:
+    """None for a regular file or a folder; else what the path is (a FIFO, a broken link, ...)."""
+    try:
+        mode = path.stat().st_mode
+    except OSError:
+        return "a broken symbolic link" if path.is_symlink() else "unreadable"
+    return None if stat.S_ISREG(mode) or stat.S_ISDIR(mode) else _special_kind(mode)
+
+
+def _special_files(folder: Path) -> dict[Path, str]:
+    """Every FIFO, socket, device or broken link under a folder (not following folder links): reading one
+    could block forever, and skipping it silently would hide it."""
+    found: dict[Path, str] = {}
+    stack = [folder]
+    while stack:
+        try:
+            entries = list(os.scandir(stack.pop()))
+        except OSError:
+            continue
+        for entry in entries:
+            if entry.is_dir(follow_symlinks=False):
+                stack.append(Path(entry.path))
+            elif not entry.is_file() and not entry.is_dir():
+                found[Path(entry.path)] = _not_regular(Path(entry.path)) or "not a regular file"
+    return found
+
+
+def _unit_problem(unit: Path, searched: Path, specials: dict[Path, str], reported: set[Path]) -> str | None:
+    """Why a unit must not be read (a FIFO, an empty file, a folder holding a FIFO), or None.
+    `specials` are those found under the input `searched`; a folder unit outside it is scanned itself."""
+    kind = _not_regular(unit)
+    if kind is not None:
+        reported.add(unit)
+        return f"{kind}, not a regular file: not read"
+    if unit.is_file():
+        return "empty file (0 bytes): nothing to read" if unit.stat().st_size == 0 else None
+    scanned = searched.is_dir() and (unit == searched or searched in unit.parents)
+    inside = specials if scanned else _special_files(unit)
+    held = sorted(p for p in inside if unit in p.parents)
+    if held:
+        reported.update(held)
+        return f"holds {held[0]}, {inside[held[0]]}: not read"
+    return None
+
+
+def _discover(module: ModuleType, inputs: list[str | Path], errors: list[dict[str, Any]]) -> list[Path]:
+    """Units under the inputs, deduplicated in order. An input that does not exist, a FIFO or other special
+    file (never opened: a reader would block on it), an empty file and an input holding no unit of the
+    format (when others do) are errors."""
     units: dict[str, Path] = {}
+    fruitless: list[Path] = []
     for item in inputs:
         try:
             paths = expand_inputs([item])
@@ -108,14 +194,44 @@ def _discover(module: ModuleType, inputs: Iterable[str | Path], errors: list[dic
             errors.append(RecordError(item, None, f"input not found ({e})").to_dict())
             continue
         for path in paths:
+            kind = _not_regular(path)
+            if kind is not None:
+                errors.append(RecordError(path, None, f"{kind}, not a regular file or folder: not read").to_dict())
+                continue
+            specials = _special_files(path) if path.is_dir() else {}
+            reported: set[Path] = set()
             try:
-                found = module.discover(path)
-            except RecordError as e:  # a listing refused or unreadable (e.g. a ScenarioNet dataset mapping)
+                found = [Path(u) for u in module.discover(path)]
+            except RecordError as e:
                 errors.append(e.to_dict())
                 continue
             for unit in found:
-                units.setdefault(str(Path(unit).resolve()), Path(unit))
+                problem = _unit_problem(unit, path, specials, reported)
+                if problem is not None:
+                    errors.append(RecordError(unit, None, problem).to_dict())
+                else:
+                    units.setdefault(str(unit.resolve()), unit)
+            for special in sorted(set(specials) - reported):
+                reason = f"{specials[special]}, not a regular file: not read"
+                errors.append(RecordError(special, None, reason).to_dict())
+            if not found and not specials:
+                fruitless.append(path)
+    if units:  # with no unit at all the conversion stops (NothingToConvertError), naming every input
+        for path in fruitless:
+            reason = f"no {module.NAME} input found here (expected {_expected(module)})"
+            errors.append(RecordError(path, None, reason).to_dict())
     return list(units.values())
+
+
+def _expected(module: ModuleType) -> str:
+    return EXPECTED_INPUTS.get(module.NAME, f"{module.NAME} inputs")
+
+
+def _nothing_to_convert(module: ModuleType, inputs: list[str | Path]) -> NothingToConvertError:
+    shown = ", ".join(str(i) for i in inputs[:3]) + (f" and {len(inputs) - 3} more" if len(inputs) > 3 else "")
+    return NothingToConvertError(
+        f"{shown}: nothing to convert: no {module.NAME} input found (--format {module.NAME} reads {_expected(module)})"
+    )
 
 
 def _read_items(module: ModuleType, unit: Path, options: dict[str, Any]) -> Iterator[tuple[str, int, Any]]:
@@ -137,10 +253,12 @@ def _read_items(module: ModuleType, unit: Path, options: dict[str, Any]) -> Iter
         yield "error", ordinal, RecordError(unit, ordinal, f"reader failed: {type(e).__name__}: {e}").to_dict()
 
 
-def _worker(module_name: str, options: dict[str, Any], tasks: Any, results: Any) -> None:
-    """Worker process: read the units named on `tasks`, put their items on `results`."""
+def _worker(module_name: str, options: dict[str, Any], tasks: Any, results: Any, parent_pid: int) -> None:
+    """Worker process: read the units named on `tasks`, put their items on `results`; it ends when the
+    converter's process dies, however it dies (SIGKILL included)."""
     import importlib
 
+    exit_with_parent(parent_pid)
     module = importlib.import_module(module_name)
     while True:
         task = tasks.get()
@@ -221,8 +339,7 @@ class _Converter:
         """Report a failure on stderr and in the report; always False (nothing was converted)."""
         self.unit_errors.setdefault(index, []).append(err)
         self.result.errors.append(err)
-        where = err["path"] if err.get("record") is None else f"{err['path']} record {err['record']}"
-        self.bar.write(f"mpp data convert: {where}: {err['reason']}", file=sys.stderr)
+        self.bar.write(f"mpp data convert: {error_text(err)}", file=sys.stderr)
         return False
 
     def warning(self, index: int, warning: dict[str, Any]) -> bool:
@@ -276,9 +393,17 @@ class _Converter:
         _atomic_write_json(self.state_path, self.state)
         self.state_written = time.monotonic()
 
-    def close(self) -> None:
-        self.flush(force=True)
-        self.bar.close()
+    def close(self, start: float) -> None:
+        """Write the last shard, the resume state and the report, then release the store (its writer lock)."""
+        try:
+            self.flush(force=True)
+        finally:
+            try:
+                self.result.seconds = time.perf_counter() - start
+                _atomic_write_json(self.out / REPORT_FILE, self.result.to_dict())
+            finally:
+                self.bar.close()
+                self.writer.close()
 
 
 def convert(
@@ -295,34 +420,51 @@ def convert(
     """Convert every unit of `inputs` in format `fmt` (a name or a reader module) into the store `out`.
 
     `workers` processes read units (None: one per core; 0: read in this process). `strict` stops at the
-    first failure. `options` go to the reader's `read_unit`. The result carries `exit_code`.
+    first failure. `options` go to the reader's `read_unit`. The result carries `exit_code`. Raises
+    NothingToConvertError when the inputs hold no unit of the format, and an OSError naming `out` when the
+    store cannot be written (read-only, full disk: a re-run resumes).
     """
     start = time.perf_counter()
     module = _resolve_module(fmt)
     out = Path(out)
+    inputs = list(inputs)
     result = ConversionResult(out=out, format=module.NAME, strict=strict)
     discovery_errors: list[dict[str, Any]] = []
     units = _discover(module, inputs, discovery_errors)
+    if not units:  # nothing is created: a wrong --format or path is not a successful empty conversion
+        for err in discovery_errors:
+            print(f"mpp data convert: {error_text(err)}", file=sys.stderr)
+        raise _nothing_to_convert(module, inputs)
     result.units = len(units)
-    conv = _Converter(module, units, out, result, shard_size, codec, progress)
-    for err in discovery_errors:
-        conv.error(-1, err)
-    done = set(conv.already_done())
-    result.units_skipped = len(done)
-    todo = [i for i in range(len(units)) if i not in done]
-    try:
-        if not (strict and result.errors):
-            if workers is None:
-                workers = os.cpu_count() or 1
-            if workers <= 0 or not todo:
-                _run_inline(conv, module, todo, options, strict)
-            else:
-                _run_parallel(conv, module, todo, options, strict, min(workers, len(todo)))
-    finally:
-        conv.close()
-        result.seconds = time.perf_counter() - start
-        _atomic_write_json(out / REPORT_FILE, result.to_dict())
+    with _name_the_store(out):
+        conv = _Converter(module, units, out, result, shard_size, codec, progress)
+        for err in discovery_errors:
+            conv.error(-1, err)
+        done = set(conv.already_done())
+        result.units_skipped = len(done)
+        todo = [i for i in range(len(units)) if i not in done]
+        try:
+            if not (strict and result.errors):
+                if workers is None:
+                    workers = os.cpu_count() or 1
+                if workers <= 0 or not todo:
+                    _run_inline(conv, module, todo, options, strict)
+                else:
+                    _run_parallel(conv, module, todo, options, strict, min(workers, len(todo)))
+        finally:
+            conv.close(start)
     return result
+
+
+@contextmanager
+def _name_the_store(out: Path) -> Iterator[None]:
+    """An OSError of the writing side that names no file (a full disk: ENOSPC) is given the store's path."""
+    try:
+        yield
+    except OSError as e:
+        if e.filename is None and e.strerror:
+            raise OSError(e.errno, e.strerror, str(out)) from e
+        raise
 
 
 def _dispatch(conv: _Converter, kind: str, index: int, ordinal: int, payload: Any) -> bool:
@@ -355,7 +497,7 @@ def _run_parallel(
     for _ in range(workers):
         tasks.put(None)
     procs = [
-        ctx.Process(target=_worker, args=(module.__name__, options, tasks, results), daemon=True)
+        ctx.Process(target=_worker, args=(module.__name__, options, tasks, results, os.getpid()), daemon=True)
         for _ in range(workers)
     ]
     for p in procs:
