@@ -48,6 +48,7 @@ def test_womd_config_follows_the_challenge():
     assert [s.measurement_step for s in womd_config(0.1, 60).step_configurations] == [5, 9]
     (short,) = womd_config(0.1, 20).step_configurations  # 2 s: one step, the 3 s thresholds x 2/3
     assert short.measurement_step == 3 and short.lateral_miss_threshold == pytest.approx(2 / 3)
+    assert womd_config(0.09999, 80) == womd_config(0.1, 80)  # dt of WOMD's timestamps
     assert womd_config(0.1, 4) is None and womd_config(1 / 15, 30) is None
 
 
@@ -115,3 +116,13 @@ def test_constant_velocity_on_real_interaction(real_data):
     assert m["minADE6"] == pytest.approx(1.389, abs=1e-3)
     assert m["minFDE6"] == pytest.approx(3.722, abs=1e-3)
     assert m["miss_rate6"] == pytest.approx(0.709, abs=1e-3)
+
+
+def test_womd_metrics_on_the_real_womd_sample(real_data):
+    """WOMD's timestamps give dt = 0.09999 s: still 10 Hz for the official metrics (they were NaN)."""
+    from mpp_env.data.formats import read
+
+    scenes = list(read(real_data / "womd", format="womd"))
+    m = evaluate(ConstantVelocity(80, dt=scenes[0].dt).eval(), scenes, FeatureConfig(num_road_segments=8), 80)
+    assert np.isfinite(m["womd_minFDE"]) and np.isfinite(m["womd_mAP"])
+    assert {"TYPE_VEHICLE_5", "TYPE_VEHICLE_9", "TYPE_VEHICLE_15"} <= set(m["womd_breakdowns"])

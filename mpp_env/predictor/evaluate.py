@@ -136,11 +136,11 @@ def predict_windows(
 def womd_config(dt: float, horizon: int) -> waymo.MotionMetricsConfig | None:
     """The Waymo config for logs at 1/dt Hz forecast `horizon` steps: 2 Hz predictions, the challenge's
     3/5/8 s measurement steps that fit (the challenge config itself for 10 Hz and 80 steps, but without
-    history, which the op does not read). Below 3 s, one step at the horizon with the 3 s thresholds
-    scaled by horizon / 3 s (this project's extension). None when the log rate is not a whole multiple
-    of 2 Hz or the horizon is shorter than 0.5 s."""
+    history, which the op does not read); dt within 1% of a whole rate counts as that rate. Below 3 s,
+    one step at the horizon with the 3 s thresholds scaled by horizon / 3 s (this project's extension).
+    None when the log rate is not a whole multiple of 2 Hz or the horizon is shorter than 0.5 s."""
     rate = round(1.0 / dt)
-    if abs(rate * dt - 1.0) > 1e-6 or rate % WOMD_PREDICTION_HZ:
+    if abs(rate * dt - 1.0) > 0.01 or rate % WOMD_PREDICTION_HZ:  # WOMD's timestamps give dt = 0.09999
         return None
     ratio = rate // WOMD_PREDICTION_HZ
     points = horizon // ratio
