@@ -199,3 +199,20 @@ def test_python_m_mpp_env_prints_one_line_without_traceback(tmp_path: Path) -> N
     )
     assert proc.returncode == 2, proc.stderr
     _assert_one_line(proc.stderr.splitlines(), f"mpp data convert: {empty}: nothing to convert", "--format womd")
+
+
+def test_convert_into_a_store_another_writer_holds_is_one_line(
+    real_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    from mpp_env.data.store import ScenarioStoreWriter
+
+    inputs = _gpudrive_inputs(real_data, tmp_path / "in")
+    out = tmp_path / "store"
+    holder = ScenarioStoreWriter(out)
+    try:
+        code, err = _mpp(capsys, "data", "convert", "--format", "gpudrive", str(inputs), "--out", str(out),
+                         "--workers", "0", "--no-progress")
+    finally:
+        holder.close()
+    assert code == 2
+    _assert_one_line(err, f"mpp data convert: {out}", f"pid {os.getpid()}")
