@@ -465,7 +465,7 @@ def _mean(values: np.ndarray) -> float:
     return float(values.mean()) if values.size else 0.0
 
 
-def _overlap_up_to_each_step(cfg, pred, score, fut, mask, gt, gt_valid, safe, max_pairs: int = 400_000) -> np.ndarray:
+def _overlap_up_to_each_step(cfg, pred, score, fut, mask, gt, gt_valid, safe, max_pairs: int = 4_000_000) -> np.ndarray:
     """[B,M,T]: does the most confident joint prediction's box overlap another agent's ground-truth box at
     some prediction step <= t (ComputeOverlapRate)? Computed in chunks of scenarios to bound memory."""
     b, m, k, n, t, _ = pred.shape
@@ -484,19 +484,26 @@ def _overlap_up_to_each_step(cfg, pred, score, fut, mask, gt, gt_valid, safe, ma
     others = gt[:, :, steps].astype(np.float64)  # [B,A,T,7]
     a = gt.shape[1]
     others_valid = gt_valid[:, :, steps] & gt_valid[:, :, cur : cur + 1]  # [B,A,T]
+    others_t = others.transpose(0, 2, 1, 3)  # [B,T,A,7]
+    usable = others_valid.transpose(0, 2, 1)  # [B,T,A]
+    # Candidates: pairs whose circumscribed circles meet (a looser form of the op's bounding-box prefilter).
+    r_pred = 0.5 * np.hypot(fut[..., 2], fut[..., 3])  # [B,M,N,T]
+    r_other = 0.5 * np.hypot(others_t[..., 2], others_t[..., 3])  # [B,T,A]
     hit = np.zeros((b, m, n, t), bool)
     chunk = max(1, max_pairs // max(1, m * n * t * a))
-    for lo in range(0, b, chunk):  # chunks of scenarios, not a loop over agents
+    for lo in range(0, b, chunk):  # chunks of scenarios (bounded memory), not a loop over agents
         sl = slice(lo, lo + chunk)
-        pair = boxes_overlap(
-            xy[sl][..., None, :], heading[sl][..., None], fut[sl][..., 2][..., None], fut[sl][..., 3][..., None],
-            others[sl][:, None, None, :, :, :2].transpose(0, 1, 2, 4, 3, 5),
-            others[sl][:, None, None, :, :, 4].transpose(0, 1, 2, 4, 3),
-            others[sl][:, None, None, :, :, 2].transpose(0, 1, 2, 4, 3),
-            others[sl][:, None, None, :, :, 3].transpose(0, 1, 2, 4, 3),
-        )  # [b,M,N,T,A]
-        usable = others_valid[sl][:, None, None].transpose(0, 1, 2, 4, 3)  # [b,1,1,T,A]
-        itself = safe[sl][..., None, None] == np.arange(a)  # [b,M,N,1,A]: skip the predicted agent's own track
-        hit[sl] = (pair & usable & ~itself).any(-1)
+        dx = xy[sl][..., None, 0] - others_t[sl][:, None, None, :, :, 0]  # [b,M,N,T,A]
+        dy = xy[sl][..., None, 1] - others_t[sl][:, None, None, :, :, 1]
+        reach = r_pred[sl][..., None] + r_other[sl][:, None, None]
+        candidate = ((dx * dx + dy * dy <= reach * reach) & usable[sl][:, None, None]
+                     & (safe[sl][..., None, None] != np.arange(a))  # not the predicted agent's own track
+                     & mask[sl][..., None, None])
+        bb, mm, nn, tt, aa = np.nonzero(candidate)
+        bb = bb + lo
+        own, other = fut[bb, mm, nn, tt], others_t[bb, tt, aa]
+        ok = boxes_overlap(xy[bb, mm, nn, tt], heading[bb, mm, nn, tt], own[:, 2], own[:, 3],
+                           other[:, :2], other[:, 4], other[:, 2], other[:, 3])
+        hit[bb[ok], mm[ok], nn[ok], tt[ok]] = True
     hit &= mask[..., None]
     return np.logical_or.accumulate(hit.any(2), axis=-1)
