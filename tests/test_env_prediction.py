@@ -74,3 +74,17 @@ def test_windowed_simulated_view_gives_the_same_features(scenes, model):
             for key in a:
                 if key != "step":
                     assert torch.equal(a[key], c[key]), key
+
+
+def test_road_encodings_of_ended_episodes_are_dropped(scenes, model):
+    vec = mpp_env.make_vec(2, data=scenes, predictor=model)
+    _, info = vec.reset(seed=0)
+    rng = np.random.default_rng(0)
+    episodes = 0
+    for _ in range(150):
+        _, _, terminated, truncated, info = vec.step(rng.uniform(-1, 1, (2, vec.engine.action_dim)))
+        episodes += int(np.sum(terminated | truncated))
+    store = vec.forecaster._road_store
+    assert episodes >= 4
+    live = {(b, int(vec.forecaster.episode[b])) for b in range(2)}
+    assert store and all((k[0], k[1]) in live for k in store)  # only the running episodes' agents remain

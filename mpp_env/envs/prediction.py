@@ -161,6 +161,11 @@ class Forecaster:
         self.refresh_step[slots] = -1
         if new_episode:
             self.episode[slots] += 1
+            # The ended episodes' road encodings are never read again: drop them (the store then holds the live
+            # episodes' agents only, instead of growing until its 100,000-entry clear).
+            ended = {int(b) for b in slots}
+            for key in [k for k in self._road_store if k[0] in ended]:
+                del self._road_store[key]
         self.fresh[slots] = cacheable
         for b in slots:
             sc = engine.scenarios[b]
