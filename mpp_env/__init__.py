@@ -17,8 +17,8 @@ register_envs()
 
 
 def __getattr__(name: str) -> Any:
-    # The vector and PettingZoo envs load on first use, keeping `import mpp_env` cheap.
-    if name in ("parallel_env", "make_vec"):
+    # The vector, PettingZoo and multi-agent vector envs load on first use, keeping `import mpp_env` cheap.
+    if name in ("parallel_env", "make_vec", "make_multi_agent_vec"):
         import mpp_env.envs
 
         return getattr(mpp_env.envs, name)

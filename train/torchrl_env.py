@@ -1,5 +1,6 @@
-"""MPPReplay's batched engine as a native TorchRL env: batch [num_envs], the observation's nested keys intact,
-and per-scene partial resets (what TorchRL's collectors send).
+"""MPPReplay's batched engine as native TorchRL envs: batch [num_envs], the observation's nested keys intact,
+and per-scene partial resets (what TorchRL's collectors send). `MPPTorchEnv` drives one vehicle per scene;
+`MPPMultiAgentTorchEnv` every vehicle of each scene (the batched multi-agent env) as one masked group.
 
 Why not `GymWrapper(make_vec(...))`: TorchRL accepts only SAME_STEP or DISABLED autoreset from a gymnasium
 VectorEnv, and MPPVectorEnv autoresets on the next step. This env drives the vector env's SceneBatch
@@ -18,6 +19,7 @@ from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from mpp_env.envs.batch import choose_controlled
+from mpp_env.envs.batched_multi_agent import make_multi_agent_vec
 from mpp_env.envs.observation import build_observation
 from mpp_env.envs.vector import make_vec
 
@@ -115,3 +117,102 @@ class MPPTorchEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
+
+
+GROUP = "vehicle"  # the multi-agent env's one group
+# Per-vehicle episode metrics under (GROUP, "info", "metric_<name>") (read where a vehicle finishes).
+AGENT_METRICS = ("collision", "offroad", "goal_reached", "progress", "progress_ratio", "log_divergence",
+                 "max_log_divergence")
+
+
+def _as_tensors(tree: Any) -> Any:
+    """Nested dict of numpy arrays -> of tensors (shared memory; float64 -> float32)."""
+    if isinstance(tree, dict):
+        return {k: _as_tensors(v) for k, v in tree.items()}
+    t = torch.from_numpy(np.ascontiguousarray(tree))
+    return t.float() if t.dtype == torch.float64 else t
+
+
+class MPPMultiAgentTorchEnv(EnvBase):
+    """`num_scenes` scenes x `max_controlled` vehicle slots (`mpp_env.make_multi_agent_vec`, keyword arguments as
+    there) as one TorchRL env of batch [num_scenes] with one group `vehicle` of batch [num_scenes, max_controlled].
+
+    Keys (PettingZooWrapper's layout, so MAPPO code reads either): (vehicle, observation, ...), (vehicle, mask)
+    (live vehicles: True where the slot's vehicle acts at this step), (vehicle, action), (vehicle, reward),
+    (vehicle, done / terminated / truncated) (per slot; done stays True once its vehicle finished, and for empty
+    slots), (vehicle, info, metric_<name>) (the vehicle's episode so far) and the scene's done / terminated /
+    truncated at the root: True when every vehicle of the scene finished, and only then is a scene reset.
+    """
+
+    def __init__(self, num_scenes: int = 16, max_controlled: int = 32, device: Any = "cpu", seed: int | None = None,
+                 **env_kwargs: Any):
+        self.venv = make_multi_agent_vec(num_scenes, max_controlled, autoreset_mode="disabled", **env_kwargs)
+        super().__init__(batch_size=torch.Size([num_scenes]), device=device)
+        self.num_scenes, self.max_controlled = num_scenes, max_controlled
+        b, a = num_scenes, max_controlled
+        scene, slots = torch.Size([b]), torch.Size([b, a])
+        info = Composite({f"metric_{m}": Unbounded(shape=slots, dtype=torch.float32, device=device)
+                          for m in AGENT_METRICS}, shape=slots, device=device)
+        group_obs = Composite(observation=spec_from_space(self.venv.single_observation_space, (b, a), device),
+                              mask=Categorical(2, shape=slots, dtype=torch.bool, device=device), info=info,
+                              shape=slots, device=device)
+        self.observation_spec = Composite({GROUP: group_obs}, shape=scene, device=device)
+        adim = int(self.venv.single_action_space.shape[0])
+        self.action_spec = Composite({GROUP: Composite(
+            action=Bounded(-1.0, 1.0, shape=(b, a, adim), dtype=torch.float32, device=device), shape=slots,
+            device=device)}, shape=scene, device=device)
+        self.reward_spec = Composite({GROUP: Composite(
+            reward=Unbounded(shape=(b, a, 1), dtype=torch.float32, device=device), shape=slots, device=device)},
+            shape=scene, device=device)
+
+        def flags(shape: tuple[int, ...]) -> dict[str, Any]:
+            return {k: Categorical(2, shape=shape + (1,), dtype=torch.bool, device=device)
+                    for k in ("done", "terminated", "truncated")}
+
+        self.done_spec = Composite({**flags((b,)), GROUP: Composite(flags((b, a)), shape=slots, device=device)},
+                                   shape=scene, device=device)
+        self._seed = seed
+        self._loaded = False
+
+    def _group_td(self, obs: dict[str, Any], info: dict[str, Any]) -> dict[str, Any]:
+        return {"observation": _as_tensors(obs), "mask": torch.from_numpy(self.venv.mask.copy()),
+                "info": {f"metric_{m}": torch.from_numpy(np.asarray(info[f"metric_{m}"], np.float32))
+                         for m in AGENT_METRICS}}
+
+    # ---- EnvBase ------------------------------------------------------------------------
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        b, a = self.num_scenes, self.max_controlled
+        partial = tensordict is not None and "_reset" in tensordict.keys() and self._loaded
+        if partial:
+            mask = tensordict["_reset"].reshape(b).cpu().numpy()
+            obs, info = self.venv.reset(options={"reset_mask": mask})
+        else:
+            obs, info = self.venv.reset(seed=self._seed)
+            self._seed = None  # later full resets continue the same draw
+            self._loaded = True
+        group = self._group_td(obs, info)
+        false = torch.zeros(b, a, 1, dtype=torch.bool)
+        group.update(done=false, terminated=false.clone(), truncated=false.clone())
+        root = torch.zeros(b, 1, dtype=torch.bool)
+        return TensorDict({GROUP: TensorDict(group, batch_size=[b, a]), "done": root, "terminated": root.clone(),
+                           "truncated": root.clone()}, batch_size=self.batch_size, device=self.device)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        b, a = self.num_scenes, self.max_controlled
+        before = self.venv.mask.copy()
+        actions = tensordict[GROUP, "action"].detach().cpu().numpy().astype(np.float64)
+        obs, reward, terminated, truncated, info = self.venv.step(actions)
+        group = self._group_td(obs, info)
+        term = torch.from_numpy(terminated | ~before).unsqueeze(-1)
+        trunc = torch.from_numpy(truncated.copy()).unsqueeze(-1)
+        group.update(reward=torch.from_numpy(reward).unsqueeze(-1), done=~group["mask"].unsqueeze(-1),
+                     terminated=term, truncated=trunc)
+        scene_done = torch.from_numpy(info["scene_done"].copy()).unsqueeze(-1)
+        scene_trunc = scene_done & torch.from_numpy(truncated.any(1)).unsqueeze(-1)
+        return TensorDict({GROUP: TensorDict(group, batch_size=[b, a]), "done": scene_done,
+                           "terminated": scene_done & ~scene_trunc, "truncated": scene_trunc},
+                          batch_size=self.batch_size, device=self.device)
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._seed = seed
+        self._loaded = False

@@ -1,4 +1,5 @@
-"""Environments: MPPReplay (Gymnasium), its batched vector env and the PettingZoo parallel env.
+"""Environments: MPPReplay (Gymnasium), its batched vector env, the PettingZoo parallel env and the batched
+multi-agent (self-play) vector env.
 
 Submodules load lazily so that `import mpp_env.envs` stays cheap.
 """
@@ -7,7 +8,8 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["MPPReplay", "MPPParallelEnv", "MPPVectorEnv", "make_vec", "parallel_env"]
+__all__ = ["MPPReplay", "MPPParallelEnv", "MPPVectorEnv", "MPPMultiAgentVectorEnv", "make_vec", "parallel_env",
+           "make_multi_agent_vec"]
 
 
 def __getattr__(name: str) -> Any:
@@ -23,4 +25,8 @@ def __getattr__(name: str) -> Any:
         from mpp_env.envs import multi_agent
 
         return getattr(multi_agent, name)
+    if name in ("MPPMultiAgentVectorEnv", "make_multi_agent_vec"):
+        from mpp_env.envs import batched_multi_agent
+
+        return getattr(batched_multi_agent, name)
     raise AttributeError(f"module 'mpp_env.envs' has no attribute {name!r}")

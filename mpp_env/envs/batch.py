@@ -487,7 +487,8 @@ class SceneBatch:
         if force_rows is not None:
             force[force_rows] = True
         p = min(self.cfg.max_road_segments, self.map_seg.shape[2])
-        if kernels.refresh_candidates(xy, self.ctrl_mask, force, self.map_seg, self.seg_mask, self.seg_a, self.seg_b,
+        # Agents done in a multi-agent episode (not `active`) keep their candidates until their slot is reloaded.
+        if kernels.refresh_candidates(xy, self.active, force, self.map_seg, self.seg_mask, self.seg_a, self.seg_b,
                                       self.seg_type, IS_LANE, IS_ROAD_EDGE, p, self.cand, self.cand_mask,
                                       self.cand_center, self.cand_reach, self.cand_a, self.cand_b, self.cand_type,
                                       self.cand_lane, self.cand_edge, self._seg_fields, self.seg_box,
@@ -500,7 +501,7 @@ class SceneBatch:
         hit = self._now.get("candidates")
         if hit is None:
             hit = self._now["candidates"] = (self.cand_a, self.cand_b, self.cand_type,
-                                             self.cand_mask & self.ctrl_mask[..., None])
+                                             self.cand_mask & self.active[..., None])
         return hit
 
     # ---- stepping -----------------------------------------------------------------------
@@ -563,7 +564,7 @@ class SceneBatch:
         collided = kernels.collisions(xy, heading, c["size"], self.ctrl, self.now("xy"), self.now("heading"), st.size,
                                       self.now("valid"))
         d, _ = self.cand_distance()
-        off, lane_dist = kernels.offroad(xy, prev_xy, d, self.cand_a, self.cand_b, self.cand_mask, self.ctrl_mask,
+        off, lane_dist = kernels.offroad(xy, prev_xy, d, self.cand_a, self.cand_b, self.cand_mask, self.active,
                                          self.cand_lane, self.cand_edge, cfg.max_lane_distance, EDGE_LANE_DISTANCE)
         active = self.active & scenes[:, None]
         prog = self._progress_at(np.arange(self.B))

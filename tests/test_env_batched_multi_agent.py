@@ -1,0 +1,250 @@
+"""The batched multi-agent env (mpp_env.make_multi_agent_vec): per scene the parallel env's episodes, [B, A] arrays
+with an agent mask, per-scene autoreset, forecasts in one predictor call, determinism, a fuzz, the TorchRL face."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from test_env_fuzz import check_finite, degenerate_scenes
+
+import mpp_env
+from mpp_env.data.synthetic import KINDS, simulate_scene
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see tests/conftest.py
+BLIND = {"predictor": None}
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    """Recorded highway-env scenes (4 kinds): many vehicles, some collide or leave the road under random actions."""
+    return [simulate_scene(KINDS[i % len(KINDS)], i) for i in range(4)]
+
+
+@pytest.fixture(scope="module")
+def model():
+    from mpp_env.predictor import MultiPathPP, PredictorConfig
+
+    cfg = dataclasses.replace(PredictorConfig.preset("small"), num_heads=1, num_anchors=6, aggregation="topk",
+                              horizon=10)
+    torch.manual_seed(0)
+    return MultiPathPP(cfg)
+
+
+def action_sequence(steps: int, b: int, a: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-1, 1, (steps, b, a, 2)) * np.array([0.6, 0.3])
+
+
+def rollout(env, actions: np.ndarray, seed: int | None = 0, options=None) -> list:
+    """(obs, reward, terminated, truncated, info) of each step after a reset."""
+    out = [env.reset(seed=seed, options=options)]
+    for act in actions:
+        out.append(env.step(act))
+    return out
+
+
+def test_each_scene_replays_the_parallel_env_exactly(scenes):
+    """B scenes in one engine step give, per scene, the PettingZoo env's observations, rewards and dones."""
+    a = 6
+    ids = [sc.scenario_id for sc in scenes]
+    env = mpp_env.make_multi_agent_vec(len(scenes), a, data=scenes, autoreset_mode="disabled",
+                                       terminate_on=("collision", "offroad"), **BLIND)
+    steps = 50
+    actions = action_sequence(steps, len(scenes), a)
+    obs, info = env.reset(options={"scenarios": ids})
+    history = [(obs, None, None, None, info)]
+    for act in actions:
+        history.append(env.step(act))
+    finished = 0
+    for b, sid in enumerate(ids):
+        pz = mpp_env.parallel_env(data=scenes, max_controlled=a, terminate_on=("collision", "offroad"), **BLIND)
+        pz_obs, pz_info = pz.reset(options={"scenario": sid})
+        agents = list(pz.agents)
+        assert info["mask"][b].sum() == len(agents) and info["mask"][b, : len(agents)].all()
+        assert [pz_info[n]["agent_index"] for n in agents] == info["agent_index"][b, : len(agents)].tolist()
+        for t in range(steps):
+            if not pz.agents:
+                finished += 1
+                assert history[t][4]["scene_done"][b] and not history[t][4]["mask"][b].any()
+                break
+            live = [int(n.split("_")[1]) for n in pz.agents]
+            assert history[t][4]["mask"][b].nonzero()[0].tolist() == live
+            for n, i in zip(pz.agents, live):
+                for key in pz_obs[n]:
+                    np.testing.assert_array_equal(history[t][0][key][b, i], pz_obs[n][key], err_msg=f"{sid} {t} {key}")
+            pz_obs, rew, term, trunc, _ = pz.step({n: actions[t, b, i] for n, i in zip(pz.agents, live)})
+            _, reward, terminated, truncated, _ = history[t + 1]
+            stepped = [int(n.split("_")[1]) for n in rew]
+            for n, i in zip(rew, stepped):
+                assert reward[b, i] == np.float32(rew[n])
+                assert terminated[b, i] == term[n] and truncated[b, i] == trunc[n]
+            dead = np.setdiff1d(np.arange(a), stepped)
+            assert not reward[b, dead].any() and not terminated[b, dead].any() and not truncated[b, dead].any()
+    assert finished >= 1  # some scene ended inside the window (its vehicles all done)
+
+
+def test_autoreset_per_scene(scenes):
+    env = mpp_env.make_multi_agent_vec(3, 8, data=scenes, **BLIND)
+    obs, info = env.reset(seed=1)
+    ended = 0
+    for act in action_sequence(120, 3, 8, seed=1):
+        before = env.mask.copy()
+        obs, reward, terminated, truncated, info = env.step(act)
+        assert not (reward[~before]).any() and not (terminated | truncated)[~before].any()
+        final = info.get("_final", np.zeros(3, bool))
+        for b in np.nonzero(final)[0]:
+            ended += 1
+            # Its last vehicles finished in this step; the scene now holds the next scenario's first step.
+            assert (terminated | truncated)[b][before[b]].any() and info["final_info"]["scene_done"][b]
+            assert info["mask"][b].any() and not info["scene_done"][b]
+            assert info["step"][b] == env.engine.scenarios[b].current_index
+            assert info["metric_steps"][b].max() == 0
+            sc = env.engine.scenarios[b]
+            fresh = mpp_env.make_multi_agent_vec(1, 8, data=scenes, **BLIND)
+            first, _ = fresh.reset(options={"scenarios": [sc.scenario_id]})
+            check_rows_equal(obs, b, first)
+        assert (info["mask"] == env.mask).all()
+    assert ended >= 2 and env.reset_obs_hits >= 1  # autoresets served first observations from the cache
+
+
+def check_rows_equal(obs, b: int, single) -> None:
+    for key, value in single.items():
+        if isinstance(value, dict):
+            for k, v in value.items():
+                np.testing.assert_allclose(obs[key][k][b], v[0], atol=1e-6, err_msg=f"{key}/{k}")
+        else:
+            np.testing.assert_array_equal(obs[key][b], value[0], err_msg=key)
+
+
+def test_same_seed_same_rollout_and_the_reset_cache_changes_nothing(scenes):
+    actions = action_sequence(90, 4, 6, seed=2)
+
+    def run(seed: int, cache: int = 128):
+        env = mpp_env.make_multi_agent_vec(4, 6, data=scenes, **BLIND)
+        env.reset_obs_size = cache
+        return rollout(env, actions, seed=seed)
+
+    a, b, c, uncached = run(5), run(5), run(6), run(5, cache=0)
+    for x, y in zip(a, b):
+        for key in ("ego", "road", "agents"):
+            np.testing.assert_array_equal(x[0][key], y[0][key])
+        if len(x) == 5:
+            np.testing.assert_array_equal(x[1], y[1])
+    for x, y in zip(a, uncached):
+        np.testing.assert_array_equal(x[0]["ego"], y[0]["ego"])
+        np.testing.assert_array_equal(x[0]["road"], y[0]["road"])
+    assert not all(np.array_equal(x[-1]["scenario_index"], y[-1]["scenario_index"]) for x, y in zip(a, c))
+
+
+def test_arrays_mask_and_bad_input(scenes):
+    env = mpp_env.make_multi_agent_vec(2, 40, data=scenes, expert_actions=True, **BLIND)
+    obs, info = env.reset(seed=0)
+    assert obs["ego"].shape == (2, 40, 10) and obs["road"].shape[:2] == (2, 40)
+    assert env.observation_space.contains(obs)
+    mask = info["mask"]
+    assert mask.any(1).all() and not mask.all()  # fewer vehicles than 40 slots: the rest are empty
+    assert (info["agent_index"][~mask] == -1).all()
+    assert (obs["ego"][~mask] == 0).all() and (obs["road"][~mask] == 0).all()
+    assert info["expert_action"].shape == (2, 40, 2)
+    with pytest.raises(ValueError, match="actions must have shape"):
+        env.step(np.zeros((2, 3, 2)))
+    with pytest.raises(ValueError, match="num_scenes"):
+        mpp_env.make_multi_agent_vec(0, 4, data=scenes, **BLIND)
+    with pytest.raises(ValueError, match="max_controlled"):
+        mpp_env.make_multi_agent_vec(2, 0, data=scenes, **BLIND)
+    with pytest.raises(ValueError, match="agent must be 'all'"):
+        mpp_env.make_multi_agent_vec(2, 4, data=scenes, agent="sdc", **BLIND)
+    with pytest.raises(ValueError, match="autoreset_mode"):
+        mpp_env.make_multi_agent_vec(2, 4, data=scenes, autoreset_mode="next_step", **BLIND)
+    with pytest.raises(RuntimeError, match="reset"):
+        mpp_env.make_multi_agent_vec(2, 4, data=scenes, **BLIND).step(np.zeros((2, 4, 2)))
+
+
+def test_forecasts_one_predictor_call_per_refresh_in_each_vehicles_frame(scenes, model):
+    a = 4
+    env = mpp_env.make_multi_agent_vec(3, a, data=scenes, predictor=model, forecast_horizon=10,
+                                       autoreset_mode="disabled", terminate_on=())
+    ids = [sc.scenario_id for sc in scenes[:3]]
+    obs, info = env.reset(options={"scenarios": ids})
+    assert env.observation_space.contains(obs)
+    calls = env.forecaster.calls
+    actions = action_sequence(3, 3, a, seed=3)
+    for act in actions:
+        obs, *_ = env.step(act)
+    assert env.forecaster.calls == calls + 3  # every scene's observed agents in one call per step
+    assert obs["prediction"]["mask"][env.mask].any()
+    # Each vehicle reads the shared forecasts in its own frame: those of the PettingZoo env of its scene alone.
+    pz = mpp_env.parallel_env(data=scenes, predictor=model, max_controlled=a, forecast_horizon=10, terminate_on=())
+    pz_obs, _ = pz.reset(options={"scenario": ids[1]})
+    for act in actions:
+        pz_obs, *_ = pz.step({n: act[1, int(n.split("_")[1])] for n in pz.agents})
+    for n in pz.agents:
+        i = int(n.split("_")[1])
+        for k, v in pz_obs[n]["prediction"].items():
+            np.testing.assert_allclose(obs["prediction"][k][1, i], v, rtol=1e-4, atol=1e-4, err_msg=k)
+
+    every = mpp_env.make_multi_agent_vec(3, a, data=scenes, predictor=model, forecast_horizon=10, forecast_every=5,
+                                         terminate_on=())
+    every.reset(seed=0)
+    calls = every.forecaster.calls
+    for act in action_sequence(10, 3, a, seed=4):
+        every.step(act)
+    assert every.forecaster.calls - calls <= 3  # refreshes every 5 steps (and for reloaded scenes only)
+    blind = mpp_env.make_multi_agent_vec(2, a, data=scenes, predictor=model, observation={"prediction": False})
+    obs, _ = blind.reset(seed=0)
+    assert blind.forecaster is None and "prediction" not in obs
+
+
+@pytest.mark.parametrize("dynamics,sim_agents", [("bicycle", "log"), ("delta", "idm")])
+def test_fuzz_no_nan(real_data, dynamics, sim_agents):
+    from mpp_env.data.formats import read
+
+    scenes = [*read(real_data / "gpudrive", format="gpudrive"), *degenerate_scenes(),
+              simulate_scene("roundabout", 3)]
+    env = mpp_env.make_multi_agent_vec(4, 24, data=scenes, predictor=None, dynamics=dynamics, sim_agents=sim_agents,
+                                       max_agents=6, max_road_segments=24, expert_actions=True)
+    rng = np.random.default_rng(0)
+    obs, info = env.reset(seed=0)
+    agent_steps = 0
+    for _ in range(150):
+        actions = rng.uniform(-1, 1, env.action_space.shape) * rng.choice([1.0, 1.0, 5.0, 1e6])
+        if rng.random() < 0.05:
+            actions[0, 0] = np.nan
+        agent_steps += int(env.mask.sum())
+        obs, reward, term, trunc, info = env.step(actions)
+        check_finite(obs, "obs")
+        check_finite({k: v for k, v in info.items() if isinstance(v, np.ndarray)}, "info")
+        assert np.isfinite(reward).all()
+        assert env.observation_space.contains(obs)
+    assert agent_steps >= 2000  # (vehicles leave fast under saturated actions)
+
+
+def test_torchrl_face_passes_check_env_specs_and_resets_per_scene(scenes):
+    from torchrl.envs.utils import check_env_specs
+
+    from train.torchrl_env import GROUP, MPPMultiAgentTorchEnv
+
+    env = MPPMultiAgentTorchEnv(3, 6, data=scenes, seed=0, **BLIND)
+    check_env_specs(env, seed=0)
+
+    def seeded_rollout(env):
+        env.set_seed(0)
+        torch.manual_seed(0)  # the random actions
+        return env.rollout(120, break_when_any_done=False)
+
+    td = seeded_rollout(env)
+    live = td[GROUP, "mask"]
+    done = td["next", GROUP, "done"].squeeze(-1)
+    scene_done = td["next", "done"].squeeze(-1)
+    assert live.shape == (3, 120, 6) and td[GROUP, "observation", "ego"].shape == (3, 120, 6, 10)
+    assert scene_done.any() and (scene_done == done.all(-1)).all()  # a scene ends when every vehicle did
+    # Live now and done after the step exactly where the vehicle finished; the next step it is masked.
+    nxt = td["next", GROUP, "mask"]
+    assert (nxt == (live & ~done)).all()
+    b, t = scene_done[:, :-1].nonzero()[0].tolist()
+    assert live[b, t + 1].any() and td[GROUP, "info", "metric_progress"][b, t + 1].abs().max() == 0
+    assert (td["next", GROUP, "reward"].squeeze(-1)[~live] == 0).all()
+    same = seeded_rollout(MPPMultiAgentTorchEnv(3, 6, data=scenes, **BLIND))
+    torch.testing.assert_close(same["next", GROUP, "reward"], td["next", GROUP, "reward"])  # seeded: same rollout
