@@ -121,12 +121,13 @@ def check_rows_equal(obs, b: int, single) -> None:
 def test_same_seed_same_rollout_and_the_reset_cache_changes_nothing(scenes):
     actions = action_sequence(90, 4, 6, seed=2)
 
-    def run(seed: int, cache: int = 128):
+    def run(seed: int, cache: int = 2**26):
         env = mpp_env.make_multi_agent_vec(4, 6, data=scenes, **BLIND)
-        env.reset_obs_size = cache
+        env.reset_obs_bytes = cache
         return rollout(env, actions, seed=seed)
 
     a, b, c, uncached = run(5), run(5), run(6), run(5, cache=0)
+    assert len(a[0][0]["ego"]) == 4
     for x, y in zip(a, b):
         for key in ("ego", "road", "agents"):
             np.testing.assert_array_equal(x[0][key], y[0][key])

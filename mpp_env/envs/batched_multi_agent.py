@@ -25,7 +25,9 @@ from mpp_env.envs.observation import build_observation, observation_space
 from mpp_env.envs.prediction import make_forecaster
 from mpp_env.envs.rendering import render_scene
 
-RESET_OBS_CACHE_SIZE = 128  # first observations kept per scenario (A x ~10 KB each without prediction)
+# First observations kept (per scenario: its vehicles x ~9 KB without prediction, ~40 KB with): the default data's
+# 240 scenes fit.
+RESET_OBS_CACHE_BYTES = 128 * 2**20
 AUTORESET_MODES = ("same_step", "disabled")
 
 
@@ -36,13 +38,17 @@ def tree_map(fn: Any, *trees: Any) -> Any:
     return fn(*trees)
 
 
-def put_rows(tree: Any, rows: np.ndarray, values: Any) -> None:
-    """tree[...][rows] = values[...] for every leaf (in place)."""
+def put_rows(tree: Any, rows: Any, values: Any) -> None:
+    """tree[...][rows] = values[...] for every leaf (in place; a scalar `values` goes to every leaf)."""
     if isinstance(tree, dict):
         for k in tree:
-            put_rows(tree[k], rows, values[k])
+            put_rows(tree[k], rows, values[k] if isinstance(values, dict) else values)
     else:
         tree[rows] = values
+
+
+def _leaves(tree: Any) -> list[np.ndarray]:
+    return [x for v in tree.values() for x in _leaves(v)] if isinstance(tree, dict) else [tree]
 
 
 class MPPMultiAgentVectorEnv:
@@ -98,8 +104,9 @@ class MPPMultiAgentVectorEnv:
         self._obs: dict[str, Any] | None = None
         # A scene's first observation depends only on its scenario, its vehicles, the options and the predictor's
         # weights: autoresets splice it in from here instead of building every scene's observation again.
-        self._reset_obs: OrderedDict[tuple, Any] = OrderedDict()
-        self.reset_obs_size = RESET_OBS_CACHE_SIZE
+        self._reset_obs: OrderedDict[tuple, tuple[int, Any, int]] = OrderedDict()  # key -> (vehicles, rows, bytes)
+        self.reset_obs_bytes = RESET_OBS_CACHE_BYTES
+        self._cached_bytes = 0
         self.reset_obs_hits = 0
 
     @property
@@ -131,18 +138,25 @@ class MPPMultiAgentVectorEnv:
         hits = [self._reset_obs.get(k) for k in keys]
         if obs is not None and all(h is not None for h in hits) and (
                 not self.with_prediction or self.forecaster.serve_reset(self.engine, slots)):
-            for k in keys:
-                self._reset_obs.move_to_end(k)
             out = tree_map(np.copy, obs)
-            put_rows(out, slots, tree_map(lambda *rows: np.stack(rows), *hits))
+            put_rows(out, slots, 0)  # slots past a scene's vehicles are zero
+            for b, k, (n, rows, _) in zip(slots, keys, hits):
+                self._reset_obs.move_to_end(k)
+                put_rows(out, (b, slice(0, n)), rows)
             self.reset_obs_hits += len(slots)
             return out
         built = build_observation(self.engine, self.with_prediction)
-        if self.reset_obs_size > 0:
-            for b, k in zip(slots, keys):
-                self._reset_obs[k] = tree_map(lambda x, b=b: x[b].copy(), built)
-                if len(self._reset_obs) > self.reset_obs_size:
-                    self._reset_obs.popitem(last=False)
+        for b, k in zip(slots, keys):
+            n = int(self.engine.ctrl_mask[b].sum())
+            rows = tree_map(lambda x, b=b, n=n: x[b, :n].copy(), built)
+            size = sum(x.nbytes for x in _leaves(rows))
+            old = self._reset_obs.pop(k, None)
+            self._cached_bytes -= old[2] if old else 0
+            while self._reset_obs and self._cached_bytes + size > self.reset_obs_bytes:
+                self._cached_bytes -= self._reset_obs.popitem(last=False)[1][2]
+            if size <= self.reset_obs_bytes:
+                self._reset_obs[k] = (n, rows, size)
+                self._cached_bytes += size
         if obs is None:
             return built
         # The other scenes keep `obs`: their vehicles that finished in this step show their last observation.

@@ -368,29 +368,40 @@ class Forecaster:
         age = np.clip(st.step - self.refresh_step, 0, None)
         h = self.horizon
         bidx = np.arange(engine.B)[:, None, None]
+        pmask = mask & self.has_forecast[bidx, idx]
+        # Only the rows with a forecast to show are served (in a multi-agent batch most slots may be empty or done):
+        # the others stay zero, as masked entries are.
+        bi, ai = np.nonzero(pmask.any(-1))
+        row_mask = pmask[bi, ai]  # [n,K]
         # Forecasts made `age` steps ago: drop the steps already past, hold the last one. One gather of the
-        # [B,A,K,M,H] entries straight from the tables (not the K agents' whole tables, then their steps).
+        # [n,K,M,H] entries straight from the tables (not the K agents' whole tables, then their steps).
         t_idx = np.minimum(age[:, None] + np.arange(h)[None], self.stored - 1)  # [B,H]
-        sel = (bidx[..., None, None], idx[..., None, None], np.arange(self.num_modes)[:, None],
-               t_idx[:, None, None, None, :])
-        means = self.means[sel]  # [B,A,K,M,H,2]
-        covs = self.covs[sel]  # [B,A,K,M,H,3]
+        sel = (bi[:, None, None, None], idx[bi, ai][..., None, None], np.arange(self.num_modes)[:, None],
+               t_idx[bi][:, None, None, :])
+        means = self.means[sel]  # [n,K,M,H,2]
+        covs = self.covs[sel]  # [n,K,M,H,3]
         xy, heading, _ = engine.ctrl_pose()
-        means = to_frame(means, xy, heading)
-        c = np.cos(-heading)[:, :, None, None, None]
-        s = np.sin(-heading)[:, :, None, None, None]
+        hd = heading[bi, ai]
+        means = to_frame(means[:, None], xy[bi, ai][:, None], hd[:, None])[:, 0]
+        c = np.cos(-hd)[:, None, None, None]
+        s = np.sin(-hd)[:, None, None, None]
         var = rotate_covariance(covs[..., 0], covs[..., 1], covs[..., 2], c, s)
         vxx, vxy, vyy = var[..., 0], var[..., 1], var[..., 2]
         sx = np.sqrt(np.maximum(vxx, 1e-12))
         sy = np.sqrt(np.maximum(vyy, 1e-12))
         rho = np.clip(vxy / (sx * sy), -0.999, 0.999)
-        pmask = mask & self.has_forecast[bidx, idx]
+
+        def served(rows: np.ndarray) -> np.ndarray:
+            full = np.zeros(pmask.shape + rows.shape[2:], np.float32)
+            full[bi, ai] = _finite(rows, row_mask)
+            return full
+
         emb = take(self.embedding, engine.ctrl)
         emb_ok = take(self.has[..., None], engine.ctrl)[..., 0] & engine.active
         return {
             "embedding": _finite(emb, emb_ok),
-            "means": _finite(means, pmask),
-            "covariances": _finite(np.stack([sx, sy, rho], -1), pmask),
+            "means": served(means),
+            "covariances": served(np.stack([sx, sy, rho], -1)),
             "probs": _finite(self.probs[bidx, idx], pmask),
             "mask": pmask.astype(np.int8),
         }
