@@ -124,7 +124,8 @@ def ablation_table(args: argparse.Namespace, tmp: Path) -> None:
         raise SystemExit("--ablations needs --ablation-data STORE (synthetic training scenes)")
     store = ScenarioStore(args.synthetic_eval)
     evals = [store[i] for i in range(min(len(store), args.ablation_eval_scenes))]
-    print(f"\nAblations: each row trained {args.budget_steps} steps (batch {args.batch_size}, lr {args.ablation_lr}) "
+    print(f"\nAblations: each row trained {args.budget_steps} steps (batch {args.batch_size}, lr {args.ablation_lr}, "
+          f"seed {args.ablation_seed}) "
           f"on {' '.join(args.ablation_data)}, evaluated on the first {len(evals)} scenes of {args.synthetic_eval}")
     print("| group        | config               | minADE6 | minFDE6 |  MR6  | brier | TRI-h | TRI-c | TRI-hc | min |")
     print("|--------------|----------------------|---------|---------|-------|-------|-------|-------|--------|-----|")
@@ -137,7 +138,8 @@ def ablation_table(args: argparse.Namespace, tmp: Path) -> None:
                             ["--max-steps", str(args.budget_steps), "--batch-size", str(args.batch_size),
                              "--eval-every", "0", "--checkpoint-every", "0", "--val-fraction", "0.05",
                              "--max-val-windows", "50", "--threads", "1",
-                             "--lr", str(args.ablation_lr), "--max-cache-samples", str(args.ablation_cache)])
+                             "--lr", str(args.ablation_lr), "--max-cache-samples", str(args.ablation_cache),
+                             "--seed", str(args.ablation_seed)])
         model = MultiPathPP.from_pretrained(out)
         m = evaluate(model, evals, model.cfg.features, model.cfg.horizon)
         print(f"| {group:<12} | {config:<20} | {m['minADE6']:7.3f} | {m['minFDE6']:7.3f} | {m['miss_rate6']:5.3f} | "
@@ -145,7 +147,8 @@ def ablation_table(args: argparse.Namespace, tmp: Path) -> None:
               f"{minutes:3.0f} |", flush=True)
         if args.ablation_json:
             with open(args.ablation_json, "a") as f:
-                f.write(json.dumps({"config": config, "steps": args.budget_steps, **m}) + "\n")
+                f.write(json.dumps({"config": config, "steps": args.budget_steps, "seed": args.ablation_seed,
+                                    "minutes": minutes, **m}) + "\n")
 
 
 def throughput() -> None:
@@ -174,6 +177,7 @@ def main() -> int:
     p.add_argument("--ablation-cache", type=int, default=20000, help="cached training samples per ablation row")
     p.add_argument("--ablation-eval-scenes", type=int, default=60, help="held-out scenes evaluated per row")
     p.add_argument("--only", default=None, help="comma-separated ablation configs to run")
+    p.add_argument("--ablation-seed", type=int, default=0, help="training seed of every ablation row")
     p.add_argument("--ablation-json", default=None, help="append each ablation row as JSON to this file")
     p.add_argument("--throughput", action="store_true", help="also run the throughput benchmark")
     args = p.parse_args()

@@ -121,3 +121,13 @@ def test_no_module_loads_files_outside_the_reviewed_loaders():
 def test_the_audit_sees_an_unsafe_load():
     src = "import torch, pickle, numpy as np\ntorch.load(p)\npickle.loads(b)\nnp.load(f, allow_pickle=True)\n"
     assert _file_loads(ast.parse(src)) == [2, 3, 4]
+
+
+def test_a_predictor_checkpoint_with_a_broken_config_names_the_file(tmp_path):
+    from mpp_env.predictor import MultiPathPP
+    from mpp_env.predictor.model import CHECKPOINT_FORMAT
+
+    path = tmp_path / "broken.pt"
+    torch.save({"format": CHECKPOINT_FORMAT, "config": {"width": "wide"}, "state_dict": {}}, path)
+    with pytest.raises(ValueError, match=re.escape(str(path)) + ".*do not build a model"):
+        MultiPathPP.from_pretrained(path)

@@ -356,8 +356,12 @@ class MultiPathPP(nn.Module):
         if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
             found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
             raise ValueError(f"{source}: not a MultiPathPP checkpoint (format {found!r}, want {CHECKPOINT_FORMAT!r})")
-        model = cls(PredictorConfig.from_dict(ckpt["config"]))
-        missing, unexpected = model.load_state_dict(ckpt["state_dict"], strict=False)
+        try:
+            model = cls(PredictorConfig.from_dict(ckpt["config"]))
+            missing, unexpected = model.load_state_dict(ckpt["state_dict"], strict=False)
+        except (KeyError, TypeError, ValueError, RuntimeError) as e:
+            raise ValueError(f"{source}: a MultiPathPP checkpoint whose config or weights do not build a model "
+                             f"({type(e).__name__}: {e})") from e
         if unexpected or [k for k in missing if not k.startswith("norm")]:
             raise ValueError(f"{source}: state_dict mismatch: missing {missing}, unexpected {unexpected}")
         if ckpt.get("normalization"):
