@@ -1,5 +1,6 @@
-"""MAPPO (train/mappo.py): the masked multi-agent TorchRL env, the shared-parameter group actor, GAE and the
-PPO loss over live agent-steps only, the held-out evaluation, and the trainer end to end."""
+"""MAPPO (train/mappo.py): the batched, masked multi-agent TorchRL env, the shared-parameter group actor, GAE and
+the PPO loss over live agent-steps only, the batched held-out evaluation, and the trainer end to end (one and two
+collector processes)."""
 
 from __future__ import annotations
 
@@ -22,7 +23,8 @@ from train.mappo import (
     SharedGroupActor,
     agent_samples,
     constant_velocity,
-    evaluate_agents,
+    evaluate_batched,
+    evaluation_env,
     fill_values,
     main,
     make_env,
@@ -32,7 +34,7 @@ from train.mappo import (
 
 BLIND = {"predictor": None, "observation": {"prediction": False}}
 TINY = dict(data="default", predictor="none", use_prediction=False, width=16, num_blocks=1, max_controlled=3,
-            max_train_scenarios=3, max_eval_scenarios=2, eval_steps=6, rollout_steps=8, epochs=1,
+            num_scenes=2, max_train_scenarios=3, max_eval_scenarios=2, eval_steps=6, rollout_steps=4, epochs=1,
             minibatch_size=8)
 
 
@@ -50,8 +52,8 @@ def staggered_scene():
 
 def test_env_masks_padding_and_finished_vehicles():
     env = make_env([staggered_scene()], seed=0, max_controlled=4, terminate_on=("collision",), **BLIND)
-    rollout = env.rollout(40, policy=lambda td: td.set((GROUP, "action"), torch.zeros(4, 2)),
-                          break_when_any_done=True)
+    rollout = env.rollout(40, policy=lambda td: td.set((GROUP, "action"), torch.zeros(1, 4, 2)),
+                          break_when_any_done=True)[0]  # the one scene of the batch
     live = rollout[GROUP, "mask"]
     done = rollout["next", GROUP, "done"].squeeze(-1)
     terminated = rollout["next", GROUP, "terminated"].squeeze(-1)
@@ -65,6 +67,7 @@ def test_env_masks_padding_and_finished_vehicles():
     # The scene ends (root done) only when every slot is done: vehicle 0 at the end of its log (truncated).
     assert rollout["next", "done"].squeeze(-1).nonzero().flatten().tolist() == [len(rollout) - 1]
     assert done[-1].all() and rollout["next", GROUP, "truncated"][-1, 0]
+    assert rollout["next", "truncated"][-1] and not rollout["next", "terminated"][-1]
 
 
 def tiny_actor_critic(seed: int = 0):
@@ -177,15 +180,19 @@ def test_masked_agents_contribute_nothing_to_the_loss():
         torch.testing.assert_close(a, b)
 
 
-def test_evaluate_agents_averages_over_vehicles():
-    env = mpp_env.parallel_env(data=[staggered_scene()], max_controlled=4, **BLIND)
-    metrics = evaluate_agents(env, constant_velocity, ["constant"])
-    assert metrics["vehicles"] == 2 and metrics["scenes"] == 1
-    assert metrics["collision"] == 0.5  # vehicle 1 runs into the pedestrian
+def test_evaluate_batched_averages_over_vehicles():
+    plain = dataclasses.replace(constant_motion_scenario(41), scenario_id="plain")  # 3 vehicles, no collision
+    env = evaluation_env([staggered_scene(), plain], max_controlled=4, **BLIND)
+    metrics = evaluate_batched(env, constant_velocity, ["constant", "plain"])
+    assert metrics["vehicles"] == 5 and metrics["scenes"] == 2
+    assert metrics["collision"] == 0.2  # vehicle 1 of the first scene runs into the pedestrian
     assert metrics["log_divergence"] < 0.05  # constant velocity replays these logs
     assert {"return", "progress_ratio", "offroad", "max_log_divergence"} <= set(metrics)
-    short = evaluate_agents(env, constant_velocity, ["constant"], max_steps=3)
+    short = evaluate_batched(env, constant_velocity, ["constant", "plain"], max_steps=3)
     assert short["progress_ratio"] < metrics["progress_ratio"]
+    one = evaluate_batched(evaluation_env([staggered_scene()], max_controlled=4, **BLIND), constant_velocity,
+                           ["constant"])
+    assert one["collision"] == 0.5 and one["vehicles"] == 2
 
 
 def test_mappo_two_iterations_end_to_end(tmp_path, one_torch_thread):
@@ -193,6 +200,7 @@ def test_mappo_two_iterations_end_to_end(tmp_path, one_torch_thread):
     argv = [f"--{k.replace('_', '-')}={v}" for k, v in TINY.items()]
     assert main([*argv, "--out", str(out), "--max-iters", "2", "--eval-every", "1"]) == 0
     result = json.loads((out / "metrics.json").read_text())
+    # 2 iterations x 2 scenes x 4 steps; up to 3 vehicles each
     assert result["iters"] == 2 and result["frames"] == 16 and 16 <= result["agent_frames"] <= 48
     for key in ("before", "after", "constant_velocity"):
         assert {"return", "progress_ratio", "collision", "log_divergence", "vehicles"} <= set(result[key])
@@ -245,3 +253,10 @@ def test_mappo_starts_from_a_single_agent_checkpoint(tmp_path, kind, one_torch_t
             assert (b == -2.0).all()  # narrowed exploration noise
         else:
             torch.testing.assert_close(a, b, msg=n)  # one critic-only iteration: the actor is the checkpoint's
+
+
+def test_mappo_collects_in_two_processes(tmp_path, one_torch_thread):
+    cfg = Config(**TINY, out=str(tmp_path / "multi"), collector_workers=2, max_iters=1, eval_every=100)
+    result = run(cfg)
+    assert result["collector"] == "multi" and result["collector_workers"] == 2
+    assert result["frames"] == 2 * 2 * 4 and result["agent_frames"] >= 16

@@ -1,27 +1,34 @@
-"""Multi-agent PPO (MAPPO) on the PettingZoo env (`mpp_env.parallel_env`) through TorchRL's PettingZooWrapper.
+"""Multi-agent PPO (MAPPO) self-play on the batched multi-agent env (`mpp_env.make_multi_agent_vec`): many scenes per
+batch, every eligible vehicle of each driven by one shared policy.
 
+    python -m train.mappo --minutes 15 --num-scenes 16 --max-controlled 32 --out runs/mappo
     python -m train.mappo --minutes 10 --init policies/checkpoints/set_aware.pt --out runs/mappo
 
-Agents: every eligible vehicle of a scene, up to `max_controlled` slots (8; the sdc first, further vehicles
-replay their logs), form one TorchRL group `vehicle` whose tensors carry the slot as a dim ([..., 8, ...]).
-The cap keeps every tensor one fixed shape. Slots without a vehicle and vehicles that
-collided or reached the end of their log are masked: the wrapper (`use_mask=True`) writes
-`("vehicle", "mask")` = False for them, zero observations and done = True. A scene resets when every slot
-is done (`done_on_any=False`), not when the first vehicle is.
+Agents: every eligible vehicle of a scene, up to `max_controlled` slots (the sdc first), form one TorchRL group
+`vehicle` whose tensors carry the scene and the slot as dims ([num_scenes, max_controlled, ...]); `num_scenes` scenes
+step together in one engine call (train.torchrl_env.MPPMultiAgentTorchEnv). Slots without a vehicle and vehicles
+that collided or reached the end of their log are masked (`("vehicle", "mask")` False, done True); a scene resets
+when every one of its vehicles is done. `collector_workers` > 1 collects in that many processes
+(MultiSyncCollector), `num_scenes` scenes each.
+(This replaces the earlier path through PettingZooWrapper over one `parallel_env` scene per step: the same
+per-vehicle episodes, checked step by step in tests/test_env_batched_multi_agent.py, at several times the
+agent-steps per second.)
 
-Policy: the single-agent `policies/` actor and critic, their parameters shared by every vehicle, the slot
-dim a batch dim (`SharedGroupActor` runs them on the live rows only). The critic is decentralised: V(o_i)
-from each vehicle's own observation. GAE runs on the group's per-agent reward/done/terminated keys with the
-mask as its `valid` key; ClipPPOLoss sees only the live agent-steps (`agent_samples`), so masked slots
-contribute nothing to the loss, its gradients or its advantage normalisation.
+Policy: the single-agent `policies/` actor and critic, their parameters shared by every vehicle, the scene and slot
+dims batch dims (`SharedGroupActor` runs them on the live rows only). The critic is decentralised: V(o_i) from
+each vehicle's own observation. GAE runs on the group's per-agent reward/done/terminated keys with the mask as its
+`valid` key; ClipPPOLoss sees only the live agent-steps (`agent_samples`), so masked slots contribute nothing to
+the loss, its gradients or its advantage normalisation.
 
-Evaluation: the parallel env driven directly on held-out scenes (deterministic actions), metrics averaged
+Evaluation: every held-out scene in one batched env (deterministic actions, `evaluate_batched`), metrics averaged
 over vehicles; before training, every `eval_every` iterations and at the end; curves in TensorBoard and PNG.
 """
 
 from __future__ import annotations
 
+import functools
 import json
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -34,13 +41,12 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from train.common import PPOSettings, actor_critic_groups, format_metrics, ppo_loss
-
-GROUP = "vehicle"  # agents are named vehicle_0 ... by the parallel env
+from train.torchrl_env import GROUP  # "vehicle"
 
 
 @dataclass
 class Config(PPOSettings):
-    """MAPPO (PettingZooWrapper + Collector + GAE + ClipPPOLoss, shared parameters) on the parallel env."""
+    """MAPPO (batched multi-agent TorchRL env + Collector + GAE + ClipPPOLoss, shared parameters), self-play."""
 
     out: str = "runs/mappo"
     init: str = ""  # a single-agent policy checkpoint (train.bc / train.ppo) to start from
@@ -49,14 +55,17 @@ class Config(PPOSettings):
     predictor: str = "default"
     forecast_every: int = 1
     terminate_on: str = "collision"  # comma-separated per-vehicle ends: collision, offroad, goal ("" = none)
-    max_controlled: int = 8  # vehicle slots per scene (the group's size); more vehicles are not controlled
+    num_scenes: int = 16  # scenes stepped together per collector process
+    max_controlled: int = 32  # vehicle slots per scene (the group's size); more vehicles are not controlled
+    collector_kind: str = "auto"  # single | multi (auto: single for 1 worker, else multi)
+    collector_workers: int = 1  # collection processes, num_scenes scenes each
     holdout_fraction: float = 0.2
     holdout_seeds_from: int = -1  # >= 0: hold out instead the scenes whose metadata seed is >= this
     max_train_scenarios: int = 0
     max_eval_scenarios: int = 12
     eval_steps: int = 0  # steps per evaluation episode (0 = to the end of the log)
-    rollout_steps: int = 160  # env steps per iteration (each step holds up to max_controlled agent-steps)
-    minibatch_size: int = 256  # live agent-steps per gradient step
+    rollout_steps: int = 32  # steps per scene per iteration: frames_per_batch = workers x num_scenes x this
+    minibatch_size: int = 1024  # live agent-steps per gradient step
     lr: float = 1e-4
     critic_warmup_iters: int = 2  # with --init: iterations fitting only the critic
     init_log_std: float = 0.0  # with --init, if < 0: the actor's log-std set to this (BC's own spread is wide)
@@ -66,42 +75,30 @@ class Config(PPOSettings):
 
 
 def env_kwargs(cfg: Config, use_prediction: bool) -> dict[str, Any]:
-    """Keyword arguments of `mpp_env.parallel_env` for the config (forecasts on or off)."""
+    """Keyword arguments of `mpp_env.make_multi_agent_vec` for the config (forecasts on or off)."""
     predictor = None if cfg.predictor.lower() == "none" or not use_prediction else cfg.predictor
     return {"predictor": predictor, "observation": {"prediction": bool(use_prediction)},
             "forecast_every": cfg.forecast_every, "max_controlled": cfg.max_controlled,
             "terminate_on": tuple(t for t in cfg.terminate_on.split(",") if t)}
 
 
-def zeros_like_tree(value: Any) -> Any:
-    """A (nested) dict of arrays/numbers with every leaf zeroed."""
-    if isinstance(value, dict):
-        return {k: zeros_like_tree(v) for k, v in value.items()}
-    return np.zeros_like(np.asarray(value))
+def make_env(scenes: Sequence[Any], seed: int, device: str = "cpu", num_scenes: int = 1, **kwargs: Any) -> Any:
+    """The batched multi-agent env over `scenes` as a TorchRL env: `num_scenes` scenes, one group of all their
+    vehicle slots, masked; a scene resets when all its vehicles are done."""
+    from train.torchrl_env import MPPMultiAgentTorchEnv
+
+    return MPPMultiAgentTorchEnv(num_scenes, device=device, seed=seed, data=list(scenes), **kwargs)
 
 
-def make_env(scenes: Sequence[Any], seed: int, device: str = "cpu", **kwargs: Any) -> Any:
-    """The parallel env over `scenes` as a TorchRL env: one group of all vehicle slots, masked, reset when all done."""
-    from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+def make_train_env(store_path: str, scenario_ids: Sequence[str], num_scenes: int, seed: int, device: str,
+                   env_options: dict[str, Any]) -> Any:
+    """`make_env` over the named scenarios of a store: module level, so that a `functools.partial` of it pickles
+    into collector worker processes (which open the store themselves)."""
+    from mpp_env.data.store import ScenarioStore
 
-    import mpp_env
-
-    class PaddedPettingZooWrapper(PettingZooWrapper):
-        """TorchRL's wrapper reads an observation and an info for every possible agent at reset; a scene with
-        fewer vehicles than slots gives zeros for the empty slots (masked, as they are not in `env.agents`)."""
-
-        def _reset_parallel(self, **reset_kwargs: Any) -> tuple[dict, dict]:
-            observations, infos = self._env.reset(**reset_kwargs)
-            first = next(iter(observations))
-            for agent in self.possible_agents:
-                if agent not in observations:
-                    observations[agent] = zeros_like_tree(observations[first])
-                    infos[agent] = zeros_like_tree(infos[first])
-            return observations, infos
-
-    pz = mpp_env.parallel_env(data=list(scenes), **kwargs)
-    return PaddedPettingZooWrapper(pz, group_map={GROUP: list(pz.possible_agents)}, use_mask=True,
-                                   done_on_any=False, seed=seed, device=device)
+    torch.set_num_threads(1)
+    store = ScenarioStore(store_path)
+    return make_env([store.get(i) for i in scenario_ids], seed, device, num_scenes, **env_options)
 
 
 def scatter_rows(rows: TensorDictBase, live: torch.Tensor) -> TensorDict:
@@ -190,7 +187,7 @@ def episode_stats(data: TensorDictBase, group: str = GROUP) -> dict[str, float]:
     return stats
 
 
-# ---- evaluation: the parallel env driven directly ------------------------------------------------------------
+# ---- evaluation: every held-out scene at once in the batched env -------------------------------------------
 Controller = Callable[[TensorDict], np.ndarray]  # stacked observations [n_live] -> actions [n_live, A]
 EVAL_METRICS = ("collision", "offroad", "goal_reached", "progress_ratio", "log_divergence", "max_log_divergence")
 
@@ -200,7 +197,7 @@ def actor_controller(actor: TensorDictModuleBase, device: str = "cpu") -> Contro
     from policies import deterministic
 
     def act(obs: TensorDict) -> np.ndarray:
-        with deterministic():
+        with deterministic(), torch.no_grad():
             return actor(obs.to(device))["action"].cpu().numpy()
 
     return act
@@ -211,49 +208,55 @@ def constant_velocity(obs: TensorDict) -> np.ndarray:
     return np.zeros((obs.batch_size[0], 2), np.float32)
 
 
-def stack_observations(observations: dict[str, Any], agents: Sequence[str]) -> TensorDict:
-    """{agent: observation dict} -> one TensorDict [len(agents)] (nested keys kept, float64 -> float32)."""
+def evaluation_env(scenes: Sequence[Any], **kwargs: Any) -> Any:
+    """A batched multi-agent env with one scene slot per held-out scene (no autoreset)."""
+    import mpp_env
+
+    return mpp_env.make_multi_agent_vec(len(scenes), data=list(scenes), autoreset_mode="disabled", **kwargs)
+
+
+def evaluate_batched(env: Any, controller: Controller, scenario_ids: Sequence[str], max_steps: int = 0
+                     ) -> dict[str, float]:
+    """Drive every scene once (all in one batch, `env.num_scenes` = len(scenario_ids)) with every vehicle under
+    `controller`; metrics at each vehicle's last step and its return, averaged over vehicles (per-vehicle collision
+    rate, offroad rate, progress ratio, mean log divergence in m)."""
     from train.common import observation_to_td
 
-    return torch.stack([observation_to_td(observations[a]) for a in agents])
-
-
-def evaluate_agents(env: Any, controller: Controller, scenario_ids: Sequence[str], max_steps: int = 0
-                    ) -> dict[str, float]:
-    """Drive each scene once with every vehicle under `controller`; metrics and return averaged over vehicles
-    (per-vehicle collision rate, offroad rate, progress ratio, mean log divergence in m)."""
-    rows: list[dict[str, float]] = []
-    for sid in scenario_ids:
-        observations, infos = env.reset(options={"scenario": sid})
-        returns = dict.fromkeys(env.agents, 0.0)
-        final: dict[str, dict[str, Any]] = {}
-        steps = 0
-        while env.agents and (max_steps <= 0 or steps < max_steps):
-            agents = list(env.agents)
-            actions = controller(stack_observations(observations, agents))
-            observations, rewards, _, _, infos = env.step(dict(zip(agents, actions)))
-            steps += 1
-            for a in agents:
-                returns[a] += rewards[a]
-                final[a] = infos[a]
-        rows += [{**{k: float(final[a][f"metric_{k}"]) for k in EVAL_METRICS}, "return": returns[a]} for a in final]
-    if not rows:
+    obs, info = env.reset(options={"scenarios": list(scenario_ids)})
+    vehicles = info["mask"].copy()
+    returns = np.zeros(vehicles.shape)
+    final = {k: np.zeros(vehicles.shape) for k in EVAL_METRICS}
+    steps = 0
+    while env.mask.any() and (max_steps <= 0 or steps < max_steps):
+        live = env.mask.copy()
+        rows = observation_to_td(obs, live.shape)[torch.from_numpy(live)]
+        actions = np.zeros(env.action_space.shape, np.float32)
+        actions[live] = controller(rows)
+        obs, reward, _, _, info = env.step(actions)
+        steps += 1
+        returns += reward
+        for k in EVAL_METRICS:  # the episode so far of every vehicle that stepped (kept once it finished)
+            final[k][live] = info[f"metric_{k}"][live]
+    if not vehicles.any():
         raise ValueError(f"evaluation on {len(scenario_ids)} scenes drove no vehicle")
-    out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
-    out.update({"vehicles": float(len(rows)), "scenes": float(len(scenario_ids))})
+    out = {k: float(v[vehicles].mean()) for k, v in final.items()}
+    out.update({"return": float(returns[vehicles].mean()), "vehicles": float(vehicles.sum()),
+                "scenes": float(len(scenario_ids))})
     return out
 
 
 # ---- training ----------------------------------------------------------------------------------------------
 def run(cfg: Config) -> dict[str, Any]:
     """Train for `cfg.minutes` (or `cfg.max_iters`); returns before/after held-out metrics (also out/metrics.json)."""
-    from torchrl.collectors import Collector
-
-    import mpp_env
     from policies import load_policy, make_actor_critic, save_policy
     from train.common import open_run
+    from train.ppo import collector_kind, make_collector
 
     out, logger, store, train_ids, eval_ids = open_run(cfg)
+    kind = collector_kind(cfg)
+    if kind == "distributed":
+        raise ValueError("collector_kind must be auto, single or multi for mappo")
+    workers = 1 if kind == "single" else cfg.collector_workers
 
     if cfg.init:
         actor, critic, _ = load_policy(cfg.init)
@@ -268,42 +271,49 @@ def run(cfg: Config) -> dict[str, Any]:
         actor = critic = None
         use_prediction = cfg.use_prediction
     kwargs = env_kwargs(cfg, use_prediction)
-    env = make_env([store.get(i) for i in train_ids], cfg.seed, cfg.device, **kwargs)
-    if actor is None:  # the single-agent specs: one slot of the group
-        actor, critic = make_actor_critic(env.observation_spec[GROUP, "observation"][0],
-                                          env.action_spec[GROUP, "action"][0], kind=cfg.kind,
-                                          use_prediction=use_prediction, width=cfg.width, num_blocks=cfg.num_blocks)
+    eval_scenes = [store.get(i) for i in eval_ids]
+    eval_env = evaluation_env(eval_scenes, **kwargs)
+    if actor is None:  # the single-agent layout: one vehicle slot of the group
+        actor, critic = make_actor_critic(eval_env.single_observation_space, eval_env.single_action_space,
+                                          kind=cfg.kind, use_prediction=use_prediction, width=cfg.width,
+                                          num_blocks=cfg.num_blocks)
     actor.to(cfg.device)
     critic.to(cfg.device)
-    eval_scenes = [store.get(i) for i in eval_ids]
-    eval_env = mpp_env.parallel_env(data=eval_scenes, **kwargs)
-    blind_env = mpp_env.parallel_env(data=eval_scenes, **{**kwargs, "predictor": None,
-                                                          "observation": {"prediction": False}})
+    blind_env = evaluation_env(eval_scenes, **{**kwargs, "predictor": None, "observation": {"prediction": False}})
+    num_scenes = min(cfg.num_scenes, len(train_ids))
+
+    def env_fn(worker: int) -> Callable[[], Any]:
+        return functools.partial(make_train_env, str(store.path), tuple(train_ids), num_scenes,
+                                 cfg.seed + 1000 * worker, cfg.device, kwargs)
 
     def run_eval(it: int, tag: str = "eval") -> dict[str, float]:
-        metrics = evaluate_agents(eval_env, actor_controller(actor, cfg.device), eval_ids, cfg.eval_steps)
+        metrics = evaluate_batched(eval_env, actor_controller(actor, cfg.device), eval_ids, cfg.eval_steps)
         logger.log(it, {f"{tag}/{k}": v for k, v in metrics.items()})
         print(f"mappo: iter {it} {tag} ({metrics['vehicles']:.0f} vehicles): {format_metrics(metrics)}", flush=True)
         return metrics
 
-    baseline = evaluate_agents(blind_env, constant_velocity, eval_ids, cfg.eval_steps)
+    baseline = evaluate_batched(blind_env, constant_velocity, eval_ids, cfg.eval_steps)
     logger.log(0, {f"baseline_constant_velocity/{k}": v for k, v in baseline.items()})
+    print(f"mappo: {len(train_ids)} train scenes, {len(eval_ids)} held out; collector {kind} x{workers}, "
+          f"{num_scenes} scenes x {cfg.max_controlled} slots each", flush=True)
     print(f"mappo: constant velocity: {format_metrics(baseline)}", flush=True)
     before = run_eval(0)
 
     policy = SharedGroupActor(actor)
-    collector = Collector(env, policy, frames_per_batch=cfg.rollout_steps, total_frames=-1, device=cfg.device,
-                          auto_register_policy_transforms=False)
+    frames_per_batch = workers * num_scenes * cfg.rollout_steps
+    collector = make_collector(cfg, env_fn, policy, frames_per_batch)
     advantage = make_gae(cfg.gamma, cfg.gae_lambda)
     loss_module = ppo_loss(cfg, actor, critic)
     optim = torch.optim.Adam(actor_critic_groups(cfg, actor, critic))
     warmup = cfg.critic_warmup_iters if cfg.init else 0
     start, frames, agent_frames, it = time.time(), 0, 0, 0
+    collect_total = 0.0
     history = []
     collected = time.time()
     for data in collector:
         it += 1
         update_start = time.time()
+        collect_total += update_start - collected
         frames += data.numel()
         with torch.no_grad():
             fill_values(critic, data)
@@ -318,11 +328,13 @@ def run(cfg: Config) -> dict[str, Any]:
                         "train/update_seconds": time.time() - update_start})
         scalars.update(episode_stats(data))
         scalars.update({"train/fps": frames / elapsed, "train/agent_fps": agent_frames / elapsed,
+                        "train/collect_agent_fps": agent_frames / collect_total,
                         "train/frames": frames, "train/agent_frames": agent_frames,
                         "train/critic_only": float(it <= warmup)})
         logger.log(it, scalars)
         print(f"mappo: iter {it} frames {frames} (agent-steps {agent_frames}) fps {frames / elapsed:.1f} "
-              f"agent-fps {agent_frames / elapsed:.1f} reward {scalars['train/reward']:.3f} "
+              f"agent-fps {agent_frames / elapsed:.1f} (collecting {agent_frames / collect_total:.0f}) reward "
+              f"{scalars['train/reward']:.3f} collision {scalars.get('train/episode_collision', float('nan')):.3f} "
               f"(collect {scalars['train/collect_seconds']:.1f} s, update {scalars['train/update_seconds']:.1f} s)"
               f"{' (critic warm-up)' if it <= warmup else ''}", flush=True)
         out_of_time = elapsed >= cfg.minutes * 60 or (cfg.max_iters and it >= cfg.max_iters)
@@ -338,18 +350,48 @@ def run(cfg: Config) -> dict[str, Any]:
     save_policy(out / "policy.pt", actor, critic, extra={"iter": it, "frames": frames, "eval": after,
                                                           "trainer": "mappo"})
     result = {"iters": it, "frames": frames, "agent_frames": agent_frames, "seconds": seconds,
-              "fps": frames / seconds, "agent_fps": agent_frames / seconds, "before": before, "after": after,
+              "fps": frames / seconds, "agent_fps": agent_frames / seconds, "collect_seconds": collect_total,
+              "collect_agent_fps": agent_frames / max(collect_total, 1e-9), "collector": kind,
+              "collector_workers": workers, "load_average": list(os.getloadavg()), "before": before, "after": after,
               "constant_velocity": baseline, "history": history, "init": cfg.init, "config": asdict(cfg)}
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
-    from train.ppo import plot_curves  # same scalar names: train/reward, train/episode_*, eval/*
-
     plot_curves(out)
     logger.close()
-    print(f"mappo: {it} iterations, {frames} env steps, {agent_frames} agent-steps in {seconds:.0f} s "
-          f"({frames / seconds:.1f} env steps/s, {agent_frames / seconds:.1f} agent-steps/s)\n"
+    print(f"mappo: {it} iterations, {frames} scene-steps, {agent_frames} agent-steps in {seconds:.0f} s "
+          f"({frames / seconds:.1f} scene-steps/s, {agent_frames / seconds:.1f} agent-steps/s; collection alone "
+          f"{agent_frames / max(collect_total, 1e-9):.0f} agent-steps/s)\n"
           f"mappo: constant velocity: {format_metrics(baseline)}\n"
           f"mappo: before: {format_metrics(before)}\nmappo: after:  {format_metrics(after)}", flush=True)
     return result
+
+
+def plot_curves(out: Any) -> Any:
+    """Self-play curves from out/scalars.jsonl -> out/curves.png: the collision rate of every controlled vehicle
+    (finished in training batches, and held out), reward, progress ratio."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in (out / "scalars.jsonl").read_text().splitlines() if line.strip()]
+    panels = [("train/episode_collision", "eval/collision", "collision rate per vehicle"),
+              ("train/reward", None, "train reward / live vehicle-step"),
+              ("train/episode_progress_ratio", "eval/progress_ratio", "progress ratio"),
+              (None, "eval/return", "held-out return per vehicle")]
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.4))
+    for ax, (train_key, eval_key, title) in zip(axes, panels):
+        for key, label, style in ((train_key, "training (vehicles finished)", "-"), (eval_key, "held out", "o-")):
+            pts = [(r["time"] / 60, r[key]) for r in rows if key and key in r]
+            if pts:
+                ax.plot(*zip(*pts), style, label=label, markersize=4)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("minutes")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = out / "curves.png"
+    fig.savefig(path, dpi=70)
+    plt.close(fig)
+    return path
 
 
 def ppo_update(loss_module: Any, optim: torch.optim.Optimizer, samples: TensorDict, cfg: Config,

@@ -15,7 +15,7 @@ TRAINERS = {
     "bc": ("train.bc", "behaviour cloning from the logs (inverse-dynamics expert actions), closed-loop eval"),
     "ppo": ("train.ppo", "PPO (TorchRL Collector, GAE, ClipPPOLoss) on the batched env, optionally from BC"),
     "sac": ("train.sac", "SAC with a replay buffer"),
-    "mappo": ("train.mappo", "multi-agent PPO on the PettingZoo env"),
+    "mappo": ("train.mappo", "multi-agent PPO self-play on the batched multi-agent env (many scenes per batch)"),
     "joint": ("train.joint", "policy and predictor trained jointly"),
 }
 
