@@ -6,8 +6,9 @@ expert and hostile actions (NaN, inf, 1e30 every so often), watching for NaN, ex
     python benchmarks/soak.py --json runs/soak.json --plot runs/soak.png
 
 Prints one line per interval: elapsed, scene-steps, scene-steps/s, episodes ended, NaN/inf values seen in
-observations and rewards, exceptions, RSS (MB). RSS growth is reported after a warm-up (the first 10% of
-the run or 60 s), where caches and numba specialisations have settled.
+observations and rewards, exceptions, RSS (MB). RSS growth is reported over the second half of the run: the
+first half is warm-up (numba specialisations, the bounded road and first-step forecast caches filling),
+which on a loaded machine takes minutes.
 """
 
 from __future__ import annotations
@@ -101,11 +102,11 @@ def main() -> None:
                   f"{len(errors):7d} {row['rss_mb']:8.1f}", flush=True)
             last = now
     elapsed = time.perf_counter() - start
-    warm = [r for r in rows if r["s"] >= max(60.0, 0.1 * elapsed)]
+    warm = [r for r in rows if r["s"] >= 0.5 * elapsed]
     growth = (warm[-1]["rss_mb"] - warm[0]["rss_mb"]) if len(warm) >= 2 else float("nan")
     summary = {"seconds": elapsed, "scene_steps": steps, "scene_steps_per_s": steps / elapsed, "episodes": episodes,
                "non_finite": bad_values, "errors": len(errors), "rss_mb_end": rss_mb(),
-               "rss_growth_after_warmup_mb": growth, "num_envs": args.num_envs, "data": args.data,
+               "rss_growth_second_half_mb": growth, "num_envs": args.num_envs, "data": args.data,
                "predictor": args.predictor}
     print("soak summary: " + ", ".join(f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}"
                                        for k, v in summary.items()), flush=True)
