@@ -39,7 +39,7 @@ from train.predictor import split_scenes  # noqa: E402
 ABLATIONS = (
     ("MCG blocks", "small-mcg1"), ("MCG blocks", "small-mcg5"),
     ("set function", "small-maxpool"), ("set function", "small-deepset"), ("set function", "small-transformer"),
-    ("anchors", "small"), ("anchors", "small-kmeans-anchors"),
+    ("anchors", "small"), ("anchors", "small-kmeans-anchors"), ("anchors", "small-kmeans-anchors-raw"),
     ("ensemble", "small-e1-l6"), ("ensemble", "small-e5-l6"), ("ensemble", "small-e1-l64"),
     ("ensemble", "small-e5-l64"),
     ("trajectory", "small-traj-raw"), ("trajectory", "small-traj-heading"), ("trajectory", "small-traj-control"),
@@ -139,7 +139,7 @@ def ablation_table(args: argparse.Namespace, tmp: Path) -> None:
                              "--eval-every", "0", "--checkpoint-every", "0", "--val-fraction", "0.05",
                              "--max-val-windows", "50", "--threads", "1",
                              "--lr", str(args.ablation_lr), "--max-cache-samples", str(args.ablation_cache),
-                             "--seed", str(args.ablation_seed)])
+                             "--seed", str(args.ablation_seed), *args.ablation_extra.split()])
         model = MultiPathPP.from_pretrained(out)
         m = evaluate(model, evals, model.cfg.features, model.cfg.horizon)
         print(f"| {group:<12} | {config:<20} | {m['minADE6']:7.3f} | {m['minFDE6']:7.3f} | {m['miss_rate6']:5.3f} | "
@@ -178,6 +178,8 @@ def main() -> int:
     p.add_argument("--ablation-eval-scenes", type=int, default=60, help="held-out scenes evaluated per row")
     p.add_argument("--only", default=None, help="comma-separated ablation configs to run")
     p.add_argument("--ablation-seed", type=int, default=0, help="training seed of every ablation row")
+    p.add_argument("--ablation-extra", default="", help="more `mpp predictor train` flags for every row, one string "
+                   "(e.g. '--lr-halve-epochs 2' for the paper's schedule)")
     p.add_argument("--ablation-json", default=None, help="append each ablation row as JSON to this file")
     p.add_argument("--throughput", action="store_true", help="also run the throughput benchmark")
     args = p.parse_args()

@@ -191,6 +191,9 @@ PRESETS = {
     "small-deepset": _ablation(set_function="deepset"),
     "small-transformer": _ablation(set_function="transformer"),
     "small-kmeans-anchors": _ablation(anchor_kind="kmeans"),
+    # k-means anchors with per-step offsets, as MultiPath regresses them: compare with small-traj-raw (learned
+    # anchors, the same offsets) to read the anchors alone, without the control decoder's residual.
+    "small-kmeans-anchors-raw": _ablation(anchor_kind="kmeans", trajectory="raw"),
     "small-e1-l6": _ablation(num_heads=1, num_anchors=6, aggregation="none"),
     "small-e5-l6": _ablation(num_heads=5, num_anchors=6),
     "small-e1-l64": _ablation(num_heads=1, num_anchors=64),
