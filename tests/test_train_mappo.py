@@ -19,6 +19,7 @@ import mpp_env
 from policies import load_policy, make_actor_critic, save_policy
 from train.mappo import (
     GROUP,
+    CollisionRate,
     Config,
     SharedGroupActor,
     agent_samples,
@@ -29,6 +30,7 @@ from train.mappo import (
     main,
     make_env,
     make_gae,
+    reward_weights,
     run,
 )
 
@@ -260,3 +262,23 @@ def test_mappo_collects_in_two_processes(tmp_path, one_torch_thread):
     result = run(cfg)
     assert result["collector"] == "multi" and result["collector_workers"] == 2
     assert result["frames"] == 2 * 2 * 4 and result["agent_frames"] >= 16
+
+
+def test_collision_rate_pools_the_vehicles_finished_over_its_window():
+    rate = CollisionRate(2)
+    assert np.isnan(rate.update({"train/vehicles_collided": 3.0, "train/vehicles_finished": 3.0}))  # not full yet
+    assert np.isnan(CollisionRate(1).update({"train/vehicles_collided": 0.0, "train/vehicles_finished": 0.0}))
+    rate = CollisionRate(2)
+    rate.update({"train/vehicles_collided": 0.0, "train/vehicles_finished": 0.0})
+    assert rate.update({"train/vehicles_collided": 3.0, "train/vehicles_finished": 3.0}) == 1.0
+    assert rate.update({"train/vehicles_collided": 1.0, "train/vehicles_finished": 9.0}) == 4 / 12
+    assert rate.update({"train/vehicles_collided": 0.0, "train/vehicles_finished": 4.0}) == 1 / 13  # first one left
+
+
+def test_reward_overrides_reach_the_env():
+    assert reward_weights(" collision=-25, offroad=-4 ") == {"collision": -25.0, "offroad": -4.0}
+    assert reward_weights("") == {}
+    with pytest.raises(ValueError, match="term=weight"):
+        reward_weights("collision")
+    env = make_env([staggered_scene()], seed=0, max_controlled=4, reward=reward_weights("collision=-25"), **BLIND)
+    assert env.venv.cfg.reward_weights["collision"] == -25.0

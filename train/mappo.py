@@ -26,6 +26,7 @@ over vehicles; before training, every `eval_every` iterations and at the end; cu
 
 from __future__ import annotations
 
+import collections
 import functools
 import json
 import os
@@ -55,6 +56,7 @@ class Config(PPOSettings):
     predictor: str = "default"
     forecast_every: int = 1
     terminate_on: str = "collision"  # comma-separated per-vehicle ends: collision, offroad, goal ("" = none)
+    reward: str = ""  # comma-separated reward weight overrides, e.g. "collision=-25" (mpp_env's DEFAULT_REWARD)
     num_scenes: int = 16  # scenes stepped together per collector process
     max_controlled: int = 32  # vehicle slots per scene (the group's size); more vehicles are not controlled
     collector_kind: str = "auto"  # single | multi (auto: single for 1 worker, else multi)
@@ -79,7 +81,21 @@ def env_kwargs(cfg: Config, use_prediction: bool) -> dict[str, Any]:
     predictor = None if cfg.predictor.lower() == "none" or not use_prediction else cfg.predictor
     return {"predictor": predictor, "observation": {"prediction": bool(use_prediction)},
             "forecast_every": cfg.forecast_every, "max_controlled": cfg.max_controlled,
-            "terminate_on": tuple(t for t in cfg.terminate_on.split(",") if t)}
+            "terminate_on": tuple(t for t in cfg.terminate_on.split(",") if t), "reward": reward_weights(cfg.reward)}
+
+
+def reward_weights(text: str) -> dict[str, float]:
+    """"collision=-25,offroad=-4" -> {"collision": -25.0, "offroad": -4.0} (the env checks the names)."""
+    weights = {}
+    for item in (t.strip() for t in text.split(",") if t.strip()):
+        name, sep, value = item.partition("=")
+        try:
+            weights[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise ValueError(f"reward: expected term=weight items separated by commas, got {item!r}")
+    return weights
 
 
 def make_env(scenes: Sequence[Any], seed: int, device: str = "cpu", num_scenes: int = 1, **kwargs: Any) -> Any:
@@ -180,11 +196,28 @@ def episode_stats(data: TensorDictBase, group: str = GROUP) -> dict[str, float]:
     stats = {"train/reward": float(reward[live].mean()) if live.any() else 0.0,
              "train/live_agents": float(live.float().sum(-1).mean())}
     ended = live & data.get(("next", group, "done")).squeeze(-1)
+    stats["train/vehicles_finished"] = float(ended.sum())
+    stats["train/vehicles_collided"] = float(data.get(("next", group, "info", "metric_collision"))[ended].sum())
     if ended.any():
         for name in ("progress_ratio", "collision", "log_divergence"):
             stats[f"train/episode_{name}"] = float(data.get(("next", group, "info", f"metric_{name}"))[ended].mean())
-        stats["train/vehicles_finished"] = float(ended.sum())
     return stats
+
+
+class CollisionRate:
+    """The collision rate of the vehicles that finished over the last `window` iterations: a batch shorter than an
+    episode ends mostly collided vehicles (the others finish with their log), so one batch alone is biased."""
+
+    def __init__(self, window: int):
+        self.rows: collections.deque[tuple[float, float]] = collections.deque(maxlen=max(window, 1))
+
+    def update(self, stats: dict[str, float]) -> float:
+        """Add one iteration's counts; the rate over the window (NaN until it is full or when nothing finished)."""
+        self.rows.append((stats["train/vehicles_collided"], stats["train/vehicles_finished"]))
+        finished = sum(r[1] for r in self.rows)
+        if len(self.rows) < self.rows.maxlen or not finished:
+            return float("nan")
+        return sum(r[0] for r in self.rows) / finished
 
 
 # ---- evaluation: every held-out scene at once in the batched env -------------------------------------------
@@ -301,13 +334,21 @@ def run(cfg: Config) -> dict[str, Any]:
 
     policy = SharedGroupActor(actor)
     frames_per_batch = workers * num_scenes * cfg.rollout_steps
-    collector = make_collector(cfg, env_fn, policy, frames_per_batch)
+    if kind == "single":  # each batch is consumed before the next is collected: no copy of it (~0.3 GB at 16 x 32)
+        from torchrl.collectors import Collector
+
+        collector = Collector(env_fn(0)(), policy, frames_per_batch=frames_per_batch, total_frames=-1,
+                              device=cfg.device, auto_register_policy_transforms=False, return_same_td=True)
+    else:
+        collector = make_collector(cfg, env_fn, policy, frames_per_batch)
     advantage = make_gae(cfg.gamma, cfg.gae_lambda)
     loss_module = ppo_loss(cfg, actor, critic)
     optim = torch.optim.Adam(actor_critic_groups(cfg, actor, critic))
     warmup = cfg.critic_warmup_iters if cfg.init else 0
     start, frames, agent_frames, it = time.time(), 0, 0, 0
     collect_total = 0.0
+    # The training collision rate over about two episodes' worth of iterations (episodes are ~80 steps long).
+    collision_rate = CollisionRate(-(-160 // cfg.rollout_steps))
     history = []
     collected = time.time()
     for data in collector:
@@ -327,6 +368,7 @@ def run(cfg: Config) -> dict[str, Any]:
         scalars.update({"train/collect_seconds": update_start - collected,
                         "train/update_seconds": time.time() - update_start})
         scalars.update(episode_stats(data))
+        scalars["train/collision_rate"] = collision_rate.update(scalars)
         scalars.update({"train/fps": frames / elapsed, "train/agent_fps": agent_frames / elapsed,
                         "train/collect_agent_fps": agent_frames / collect_total,
                         "train/frames": frames, "train/agent_frames": agent_frames,
@@ -334,7 +376,7 @@ def run(cfg: Config) -> dict[str, Any]:
         logger.log(it, scalars)
         print(f"mappo: iter {it} frames {frames} (agent-steps {agent_frames}) fps {frames / elapsed:.1f} "
               f"agent-fps {agent_frames / elapsed:.1f} (collecting {agent_frames / collect_total:.0f}) reward "
-              f"{scalars['train/reward']:.3f} collision {scalars.get('train/episode_collision', float('nan')):.3f} "
+              f"{scalars['train/reward']:.3f} collision rate {scalars['train/collision_rate']:.3f} "
               f"(collect {scalars['train/collect_seconds']:.1f} s, update {scalars['train/update_seconds']:.1f} s)"
               f"{' (critic warm-up)' if it <= warmup else ''}", flush=True)
         out_of_time = elapsed >= cfg.minutes * 60 or (cfg.max_iters and it >= cfg.max_iters)
@@ -367,21 +409,21 @@ def run(cfg: Config) -> dict[str, Any]:
 
 def plot_curves(out: Any) -> Any:
     """Self-play curves from out/scalars.jsonl -> out/curves.png: the collision rate of every controlled vehicle
-    (finished in training batches, and held out), reward, progress ratio."""
+    (finished in training batches, and held out), reward, progress ratio, offroad rate."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     rows = [json.loads(line) for line in (out / "scalars.jsonl").read_text().splitlines() if line.strip()]
-    panels = [("train/episode_collision", "eval/collision", "collision rate per vehicle"),
+    panels = [("train/collision_rate", "eval/collision", "collision rate per vehicle"),
               ("train/reward", None, "train reward / live vehicle-step"),
-              ("train/episode_progress_ratio", "eval/progress_ratio", "progress ratio"),
-              (None, "eval/return", "held-out return per vehicle")]
+              (None, "eval/progress_ratio", "progress ratio"),
+              (None, "eval/offroad", "offroad rate per vehicle")]
     fig, axes = plt.subplots(1, 4, figsize=(15, 3.4))
     for ax, (train_key, eval_key, title) in zip(axes, panels):
-        for key, label, style in ((train_key, "training (vehicles finished)", "-"), (eval_key, "held out", "o-")):
-            pts = [(r["time"] / 60, r[key]) for r in rows if key and key in r]
+        for key, label, style in ((train_key, "self-play (finished vehicles)", "-"), (eval_key, "held out", "o-")):
+            pts = [(r["time"] / 60, r[key]) for r in rows if key and key in r and np.isfinite(r[key])]
             if pts:
                 ax.plot(*zip(*pts), style, label=label, markersize=4)
         ax.set_title(title, fontsize=10)
