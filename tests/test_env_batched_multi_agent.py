@@ -93,6 +93,8 @@ def test_autoreset_per_scene(scenes):
         before = env.mask.copy()
         obs, reward, terminated, truncated, info = env.step(act)
         assert not (reward[~before]).any() and not (terminated | truncated)[~before].any()
+        gone = ~before & ~info["mask"]  # done before this step (or empty): zero rows, nothing computed for them
+        assert not obs["road"][gone].any() and not obs["ego"][gone].any() and not obs["agents"][gone].any()
         final = info.get("_final", np.zeros(3, bool))
         for b in np.nonzero(final)[0]:
             ended += 1
