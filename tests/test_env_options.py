@@ -89,9 +89,11 @@ def test_step_after_the_episode_ended_raises_until_reset(scenes):
     env.step(np.zeros(2))
 
 
-def test_parallel_env_refuses_steps_for_finished_agents(scenes):
+def test_parallel_env_refuses_a_step_once_every_agent_is_done(scenes):
     env = MPPParallelEnv(data=scenes, predictor=None, max_controlled=4)
     env.reset(seed=0)
+    with pytest.raises(ValueError, match="unknown agents"):
+        env.step({"vehicle_99": np.zeros(2)})
     first = list(env.agents)
     for _ in range(100):
         env.step({a: np.zeros(2) for a in env.agents})
@@ -99,10 +101,7 @@ def test_parallel_env_refuses_steps_for_finished_agents(scenes):
             break
     gone = sorted(set(first) - set(env.agents))
     assert gone
-    if env.agents:
-        with pytest.raises(ValueError, match="not live"):
-            env.step({a: np.zeros(2) for a in first})
-    while env.agents:
-        env.step({a: np.zeros(2) for a in env.agents})
+    while env.agents:  # finished agents' actions are ignored, as TorchRL's PettingZoo wrapper sends them all
+        env.step({a: np.zeros(2) for a in first})
     with pytest.raises(RuntimeError, match="call reset"):
         env.step({})

@@ -92,12 +92,13 @@ class MPPParallelEnv(ParallelEnv):
         if not self.agents:
             raise RuntimeError("step() with no live agents (the episode ended, or reset() was never called): "
                                "call reset() first")
-        done_agents = sorted(set(actions) - set(self.agents))
-        if done_agents:
-            raise ValueError(f"actions for agents that are not live: {done_agents}; live: {self.agents}")
+        unknown = sorted(set(actions) - set(self.possible_agents))
+        if unknown:
+            raise ValueError(f"actions for unknown agents {unknown}; possible: {self.possible_agents}")
         batch = np.zeros((1, e.A, e.action_dim))
         for a, act in actions.items():
-            batch[0, self._slot(a)] = act
+            if a in self.agents:  # finished agents' actions are ignored (TorchRL's wrapper sends every agent's)
+                batch[0, self._slot(a)] = act
         out = e.step(batch)
         slots = [self._slot(a) for a in self.agents]
         rewards = {a: float(out["reward"][0, i]) for a, i in zip(self.agents, slots)}
