@@ -105,6 +105,7 @@ def test_full_disk_is_one_line_and_the_rerun_recovers(
     code, err = _mpp(capsys, *args)
     assert code == 2
     _assert_one_line(err, f"mpp data convert: {out}: No space left on device")
+    assert not list(out.glob("*.tmp"))  # the failed run itself leaves no half-written shard
     monkeypatch.setattr(os, "fsync", real_fsync)
     assert main(list(args)) == 0
     assert len(ScenarioStore(out)) == 2 and not list(out.glob("*.tmp"))
