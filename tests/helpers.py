@@ -304,3 +304,18 @@ def write_format(fmt: str, folder, tracks: dict):
     if fmt == "interaction":
         return write_interaction(folder / "scene", tracks)
     raise ValueError(f"no synthetic writer for {fmt!r}")
+
+
+def tiny_predictor(horizon: int = 20, seed: int = 0):
+    """The `small` predictor cut down (one head, 6 anchors, top-k modes), untrained, in eval mode: env tests
+    step quickly with it."""
+    import dataclasses
+
+    import torch
+
+    from mpp_env.predictor import MultiPathPP, PredictorConfig
+
+    torch.manual_seed(seed)
+    cfg = dataclasses.replace(PredictorConfig.preset("small"), num_heads=1, num_anchors=6, aggregation="topk",
+                              horizon=horizon)
+    return MultiPathPP(cfg).eval()

@@ -3,11 +3,10 @@ with an agent mask, per-scene autoreset, forecasts in one predictor call, determ
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 import torch
+from helpers import tiny_predictor
 from test_env_fuzz import check_finite, degenerate_scenes
 
 import mpp_env
@@ -25,12 +24,7 @@ def scenes():
 
 @pytest.fixture(scope="module")
 def model():
-    from mpp_env.predictor import MultiPathPP, PredictorConfig
-
-    cfg = dataclasses.replace(PredictorConfig.preset("small"), num_heads=1, num_anchors=6, aggregation="topk",
-                              horizon=10)
-    torch.manual_seed(0)
-    return MultiPathPP(cfg)
+    return tiny_predictor(horizon=10)
 
 
 def action_sequence(steps: int, b: int, a: int, seed: int = 0) -> np.ndarray:

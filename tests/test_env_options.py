@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
 import pytest
+from helpers import tiny_predictor
 
 from mpp_env.data.random_scenario import random_scenario
 from mpp_env.envs.config import EnvConfig
@@ -22,14 +22,7 @@ def scenes():
 
 @pytest.fixture(scope="module")
 def model():
-    import torch
-
-    from mpp_env.predictor import MultiPathPP, PredictorConfig
-
-    torch.manual_seed(0)
-    cfg = dataclasses.replace(PredictorConfig.preset("small"), num_heads=1, num_anchors=6, aggregation="topk",
-                              horizon=20)
-    return MultiPathPP(cfg).eval()
+    return tiny_predictor(horizon=20)
 
 
 @pytest.mark.parametrize(("options", "name"), [

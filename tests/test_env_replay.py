@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import dataclasses
 import warnings
 
 import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from helpers import tiny_predictor
 
 import mpp_env  # noqa: F401  (registers MPPReplay-v0)
 from mpp_env.data.random_scenario import random_scenario
@@ -24,15 +24,7 @@ def scenes():
 
 @pytest.fixture(scope="module")
 def model():
-    import torch
-
-    from mpp_env.predictor import MultiPathPP, PredictorConfig
-
-    torch.manual_seed(0)
-    # The small preset cut down (one head, few anchors, top-k modes) so that tests step quickly.
-    cfg = dataclasses.replace(PredictorConfig.preset("small"), num_heads=1, num_anchors=6, aggregation="topk",
-                              horizon=20)
-    return MultiPathPP(cfg).eval()
+    return tiny_predictor(horizon=20)
 
 
 def assert_finite(tree, path=""):

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
+from helpers import tiny_predictor
 
 from mpp_env.data.enums import ObjectType
 from mpp_env.data.random_scenario import random_scenario
@@ -24,11 +23,7 @@ def scenes():
 
 @pytest.fixture(scope="module")
 def model():
-    from mpp_env.predictor import MultiPathPP, PredictorConfig
-
-    cfg = dataclasses.replace(PredictorConfig.preset("small"), num_heads=1, num_anchors=6, aggregation="topk",
-                              horizon=10)
-    return MultiPathPP(cfg)
+    return tiny_predictor(horizon=10)
 
 
 def test_gym_wrapper_specs(scenes, model):

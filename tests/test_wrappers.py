@@ -10,6 +10,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+from helpers import tiny_predictor
 
 import mpp_env  # noqa: F401  (registers MPPHighway-v0)
 
@@ -21,16 +22,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see tests/conftest.p
 
 @pytest.fixture(scope="module")
 def model():
-    import dataclasses
-
-    import torch
-
-    from mpp_env.predictor import MultiPathPP, PredictorConfig
-
-    torch.manual_seed(0)
-    cfg = dataclasses.replace(PredictorConfig.preset("small"), num_heads=1, num_anchors=6, aggregation="topk",
-                              horizon=10)
-    return MultiPathPP(cfg).eval()
+    return tiny_predictor(horizon=10)
 
 
 def finite(tree) -> bool:
