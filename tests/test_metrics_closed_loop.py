@@ -188,3 +188,13 @@ def test_prepared_segments_and_routes_match_the_direct_functions():
     count = rng.integers(1, t + 1, (b, a))
     want = cl.route_progress(p, route_xy, route_s, count)
     assert (cl.progress_on_route(p, cl.Route.of(route_xy, route_s, count)) == want).all()
+
+
+def test_touching_boxes_overlap_unless_positive_area_is_asked_for():
+    from mpp_env.metrics.closed_loop import boxes_overlap
+
+    a, b = np.array([0.0, 0.0]), np.array([4.0, 0.0])  # 4 m boxes sharing an edge at x = 2
+    size, heading = np.array([4.0, 2.0]), np.array(0.0)
+    assert boxes_overlap(a, heading, size, b, heading, size)
+    assert not boxes_overlap(a, heading, size, b, heading, size, positive_area=True)
+    assert boxes_overlap(a, heading, size, b - [0.5, 0.0], heading, size, positive_area=True)

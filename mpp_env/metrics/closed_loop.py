@@ -27,9 +27,10 @@ def box_corners(xy: np.ndarray, heading: np.ndarray, size: np.ndarray) -> np.nda
 
 def boxes_overlap(
     xy_a: np.ndarray, heading_a: np.ndarray, size_a: np.ndarray,
-    xy_b: np.ndarray, heading_b: np.ndarray, size_b: np.ndarray,
+    xy_b: np.ndarray, heading_b: np.ndarray, size_b: np.ndarray, positive_area: bool = False,
 ) -> np.ndarray:
-    """Separating-axis test of two sets of oriented boxes (broadcast against each other) -> bool [...]."""
+    """Separating-axis test of two sets of oriented boxes (broadcast against each other) -> bool [...].
+    Boxes that only touch overlap, unless `positive_area` (the WOMD op: intersection area > 0)."""
     ca, cb = box_corners(xy_a, heading_a, size_a), box_corners(xy_b, heading_b, size_b)
     ha, hb = np.broadcast_arrays(heading_a, heading_b)
     # The four candidate axes: each box's heading and its normal.
@@ -37,6 +38,9 @@ def boxes_overlap(
     ax, ay = np.cos(angles)[..., :, None], np.sin(angles)[..., :, None]  # [..., 4, 1]
     proj_a = ax * ca[..., None, :, 0] + ay * ca[..., None, :, 1]  # [..., 4 axes, 4 corners]
     proj_b = ax * cb[..., None, :, 0] + ay * cb[..., None, :, 1]
+    if positive_area:
+        overlap = np.minimum(proj_a.max(-1), proj_b.max(-1)) - np.maximum(proj_a.min(-1), proj_b.min(-1))
+        return (overlap > 1e-9).all(-1)
     separated = (proj_a.max(-1) < proj_b.min(-1)) | (proj_b.max(-1) < proj_a.min(-1))
     return ~separated.any(-1)
 

@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from mpp_env.metrics import closed_loop
+
 __all__ = [
     "MeasurementStep", "MotionMetricsConfig", "TrajectoryType", "average_precision", "box_headings",
     "boxes_overlap", "breakdown_names", "challenge_config", "classify_tracks", "classify_trajectory",
@@ -267,34 +269,16 @@ def box_headings(xy: np.ndarray) -> np.ndarray:
     return np.concatenate([angle[..., :1], middle, angle[..., -1:]], axis=-1)
 
 
-def _box_corners(center: np.ndarray, heading: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
-    """Corners [..., 4, 2] of oriented boxes."""
-    c, s = np.cos(heading), np.sin(heading)
-    hl, hw = length / 2.0, width / 2.0
-    local = np.stack([np.stack([hl, hw], -1), np.stack([-hl, hw], -1), np.stack([-hl, -hw], -1),
-                      np.stack([hl, -hw], -1)], -2)  # [...,4,2]
-    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # [...,2,2]
-    return center[..., None, :] + np.einsum("...ij,...kj->...ki", rot, local)
-
-
 def boxes_overlap(
     center_a: Any, heading_a: Any, length_a: Any, width_a: Any,
     center_b: Any, heading_b: Any, length_b: Any, width_b: Any,
 ) -> np.ndarray:
-    """Whether oriented boxes a and b (broadcast) intersect with positive area (separating axes; the op
-    computes the intersection area and tests > 0)."""
+    """Whether oriented boxes a and b (broadcast) intersect with positive area, as the op decides it (it
+    computes the intersection area and tests > 0): closed_loop's separating-axis test, strict."""
     ca, ha, la, wa, cb, hb, lb, wb = (np.asarray(v, np.float64) for v in (
         center_a, heading_a, length_a, width_a, center_b, heading_b, length_b, width_b))
-    corners_a = _box_corners(ca, ha, la, wa)
-    corners_b = _box_corners(cb, hb, lb, wb)
-    corners_a, corners_b = np.broadcast_arrays(corners_a, corners_b)
-    ha, hb = np.broadcast_arrays(ha, hb)
-    axes = np.stack([np.cos(ha), np.sin(ha), -np.sin(ha), np.cos(ha),
-                     np.cos(hb), np.sin(hb), -np.sin(hb), np.cos(hb)], -1).reshape(ha.shape + (4, 2))
-    proj_a = np.einsum("...pk,...ak->...ap", corners_a, axes)  # [..., 4 axes, 4 corners]
-    proj_b = np.einsum("...pk,...ak->...ap", corners_b, axes)
-    overlap = np.minimum(proj_a.max(-1), proj_b.max(-1)) - np.maximum(proj_a.min(-1), proj_b.min(-1))
-    return (overlap > 1e-9).all(-1)
+    return closed_loop.boxes_overlap(ca, ha, np.stack([la, wa], -1), cb, hb, np.stack([lb, wb], -1),
+                                     positive_area=True)
 
 
 def average_precision(confidence: Any, true_positive: Any, num_trajectories: int) -> float:
