@@ -101,6 +101,28 @@ def test_eval_cli_prints_one_json_object(tmp_path, capsys):
     assert rc == 0 and "minFDE (K=6)" in text and "WOMD TYPE_VEHICLE_5" in text and "AV2 minADE" in text
 
 
+def test_fit_ranges_cli_adds_ranges_and_keeps_the_weights(tmp_path, capsys):
+    import torch
+    from helpers import tiny_predictor
+
+    from mpp_env.predictor import MultiPathPP
+
+    store = tmp_path / "cv"
+    write_store(store, [constant_motion_scenario()])
+    model = tiny_predictor()
+    ckpt = model.save(tmp_path / "in.pt", normalization=model.normalization)
+    rc = mpp_main(["predictor", "fit-ranges", "--checkpoint", str(ckpt), "--data", str(store), "--out",
+                   str(tmp_path / "out.pt")])
+    assert rc == 0 and "input ranges from 1 scenes" in capsys.readouterr().out
+    out = MultiPathPP.from_pretrained(tmp_path / "out.pt")
+    assert torch.isfinite(out.norm_history_low[:2]).all() and (out.norm_history_low <= out.norm_history_high).all()
+    assert out.norm_history_high[6] == pytest.approx(4.5)  # the scene's vehicle length
+    for name, value in model.state_dict().items():
+        if not name.endswith(("_low", "_high")):
+            assert torch.equal(out.state_dict()[name], value), name
+    assert out.metadata["input_ranges_from"] == [str(store)]
+
+
 def test_eval_cli_reports_a_missing_store(tmp_path, capsys):
     rc = mpp_main(["predictor", "eval", "--data", str(tmp_path / "nope"), "--baseline", "constant_velocity"])
     assert rc == 2 and "nope" in capsys.readouterr().err
@@ -126,3 +148,19 @@ def test_womd_metrics_on_the_real_womd_sample(real_data):
     m = evaluate(ConstantVelocity(80, dt=scenes[0].dt).eval(), scenes, FeatureConfig(num_road_segments=8), 80)
     assert np.isfinite(m["womd_minFDE"]) and np.isfinite(m["womd_mAP"])
     assert {"TYPE_VEHICLE_5", "TYPE_VEHICLE_9", "TYPE_VEHICLE_15"} <= set(m["womd_breakdowns"])
+
+
+@pytest.mark.parametrize("fmt", ["womd", "gpudrive", "av2", "scenarionet", "interaction"])
+def test_shipped_checkpoint_stays_within_metres_of_constant_velocity_on_real_logs(real_data, fmt):
+    """The synthetic-trained checkpoint on every real format: its inputs leave the synthetic range (sizes,
+    segment lengths), which it must clip rather than extrapolate; before the clipping it scored 1-950 km."""
+    from mpp_env.data.formats import read
+    from mpp_env.predictor import MultiPathPP
+
+    model = MultiPathPP.from_pretrained("default")
+    scenes = list(read(real_data / fmt, format=fmt))
+    horizon = min(model.cfg.horizon, min(sc.num_steps - 1 - sc.current_index for sc in scenes))
+    got = evaluate(model, scenes, model.cfg.features, horizon)
+    cv = evaluate(ConstantVelocity(horizon, dt=scenes[0].dt).eval(), scenes, model.cfg.features, horizon)
+    assert got["num_samples"] == cv["num_samples"] > 0
+    assert np.isfinite(got["minFDE6"]) and got["minFDE6"] <= 2.0 * cv["minFDE6"] + 1.0, (got["minFDE6"], cv["minFDE6"])

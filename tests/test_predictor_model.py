@@ -219,6 +219,52 @@ def test_fit_normalization_standardises_inputs():
     assert (nb["road"][~batch["road_mask"]] == 0).all()
 
 
+def test_inputs_are_clipped_to_their_training_range_in_both_paths():
+    """A column that never varied in training (every vehicle 5 x 2 m in highway-env logs) cannot move the forecast;
+    values beyond a column's training range act like its edge. The plain and the fused path agree."""
+    torch.manual_seed(0)
+    cfg = PredictorConfig.preset("small", **TINY)
+    model = MultiPathPP(cfg).eval()
+    batch, *_ = _batch(cfg)
+    batch["history"][..., 6:8] = torch.tensor([5.0, 2.0])  # a constant size in training
+    stats = model.fit_normalization([batch])
+    assert torch.equal(stats["history_low"][6:8], torch.tensor([5.0, 2.0]))
+    assert torch.equal(stats["history_high"][6:8], torch.tensor([5.0, 2.0]))
+    assert torch.all(stats["road_low"] <= stats["road_high"])
+    bigger = {k: v.clone() for k, v in batch.items()}
+    bigger["history"][..., 6:8] = torch.tensor([12.0, 2.6])  # a bus: outside the training range
+    beyond = {k: v.clone() for k, v in batch.items()}
+    beyond["road"][..., 5] = stats["road_high"][5] + 40.0  # a 40 m longer road segment than any in training
+    edge = {k: v.clone() for k, v in batch.items()}
+    edge["road"][..., 5] = stats["road_high"][5]
+    for grad in (True, False):  # with gradients: the modules; without: the fused path (where it applies)
+        with torch.set_grad_enabled(grad):
+            ref, bus = model(batch).means, model(bigger).means
+            far, at_edge = model(beyond).means, model(edge).means
+        torch.testing.assert_close(bus, ref, rtol=0, atol=0)
+        torch.testing.assert_close(far, at_edge, rtol=0, atol=0)
+    with torch.no_grad():
+        assert model.fused() is not None
+
+
+def test_checkpoints_without_input_ranges_load_unbounded(tmp_path):
+    cfg = PredictorConfig.preset("small", **TINY)
+    model = MultiPathPP(cfg)
+    batch, *_ = _batch(cfg)
+    stats = model.fit_normalization([batch])
+    old = {k: v for k, v in stats.items() if k.endswith(("_mean", "_std"))}  # as written before the ranges
+    path = model.save(tmp_path / "old.pt", normalization=old)
+    state = torch.load(path, weights_only=True)
+    state["state_dict"] = {k: v for k, v in state["state_dict"].items() if not k.endswith(("_low", "_high"))}
+    torch.save(state, path)
+    loaded = MultiPathPP.from_pretrained(path)
+    assert torch.isinf(loaded.norm_history_low).all() and torch.isinf(loaded.norm_road_high).all()
+    torch.testing.assert_close(loaded.norm_history_std, stats["history_std"])
+    refit = loaded.fit_input_ranges([batch])
+    torch.testing.assert_close(refit["history_low"], stats["history_low"])
+    torch.testing.assert_close(refit["history_mean"], stats["history_mean"])
+
+
 def test_save_load_round_trip_weights_only(tmp_path):
     torch.manual_seed(0)
     cfg = PredictorConfig.preset("small-kmeans-anchors", **TINY)

@@ -40,8 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     pred_sub = pred.add_subparsers(dest="predictor_command", metavar="PREDICTOR_COMMAND", required=True)
 
     tr = pred_sub.add_parser("train", help="train a predictor on scenario stores (torchrun-able)",
-                             description="Adam, lr 2e-4, batch 64, lr halved every 2 epochs by default; "
-                             "TensorBoard logs in CKPT.tb, resumable state in CKPT.state.pt.")
+                             description="Adam, batch 64, lr 1e-3 with a 100-step warm-up and a cosine decay to 1%% "
+                             "over the budget (--max-steps / --max-minutes; printed at the start); TensorBoard logs "
+                             "in CKPT.tb, resumable state in CKPT.state.pt.")
     from train.predictor import add_arguments
 
     add_arguments(tr)
@@ -66,6 +67,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--device", default="cpu")
     ev.add_argument("--json", action="store_true", help="print exactly one JSON object")
     ev.set_defaults(func=run_eval)
+
+    fr = pred_sub.add_parser(
+        "fit-ranges", help="record a checkpoint's input ranges from (a sample of) its training data",
+        description="Inputs are clipped to the range each feature column took in training (a network cannot "
+        "extrapolate along a feature it never saw vary). `mpp predictor train` records the ranges; this adds them to "
+        "a checkpoint trained before, keeping its weights, means and stds.")
+    fr.add_argument("--checkpoint", required=True, metavar="CKPT", help="checkpoint path or name")
+    fr.add_argument("--data", required=True, nargs="+", metavar="STORE", help="store folder(s) (or `default`)")
+    fr.add_argument("--out", required=True, metavar="OUT", help="where to write the checkpoint")
+    fr.add_argument("--stride", type=int, default=1, help="prediction steps every N steps of each log (default 1)")
+    fr.set_defaults(func=run_fit_ranges)
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -109,6 +121,23 @@ def evaluate_predictor(
         metrics = evaluate(forward, scenes, cfg.features, horizon, stride=stride, device=device)
     return {"predictor": name, "data": str(data), "horizon_steps": horizon,
             "horizon_s": round(horizon * scenes[0].dt, 6), **metrics}
+
+
+def run_fit_ranges(args: argparse.Namespace) -> int:
+    """`mpp predictor fit-ranges`: the checkpoint with low/high fitted on the stores' windows."""
+    from mpp_env.data.store import ScenarioStore
+    from mpp_env.predictor import MultiPathPP
+    from mpp_env.predictor.evaluate import feature_batches
+
+    model = MultiPathPP.from_pretrained(args.checkpoint).eval()
+    scenes = [sc for path in args.data for sc in ScenarioStore(path)]
+    if not scenes:
+        raise ValueError(f"{', '.join(args.data)}: no scenes")
+    model.fit_input_ranges(feature_batches(scenes, model.cfg.features, model.cfg.horizon, stride=args.stride))
+    model.save(args.out, normalization=model.normalization,
+               **{**model.metadata, "input_ranges_from": [str(p) for p in args.data]})
+    print(f"wrote {args.out}: input ranges from {len(scenes)} scenes of {', '.join(args.data)}")
+    return 0
 
 
 def run_eval(args: argparse.Namespace) -> int:

@@ -14,7 +14,7 @@ Metrics (`evaluate`), all over the same horizon:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,8 +28,8 @@ from mpp_env.predictor.config import FeatureConfig
 from mpp_env.predictor.features import RoadCache, build_features
 from mpp_env.predictor.output import PredictorOutput
 
-__all__ = ["Window", "evaluate", "ground_truth", "prediction_windows", "predict_windows", "womd_config", "womd_inputs",
-           "womd_metrics"]
+__all__ = ["Window", "evaluate", "feature_batches", "ground_truth", "prediction_windows", "predict_windows",
+           "womd_config", "womd_inputs", "womd_metrics"]
 
 # The challenge's measurement times (s) and miss thresholds (lateral, longitudinal m).
 WOMD_STEPS = ((3.0, 1.0, 2.0), (5.0, 1.8, 3.6), (8.0, 3.0, 6.0))
@@ -74,6 +74,22 @@ def prediction_windows(
             if agents.size:
                 windows.append(Window(i, int(st), agents))
     return windows
+
+
+def feature_batches(
+    scenarios: Sequence[Scenario], features: FeatureConfig, horizon: int, stride: int | None = None,
+    batch_windows: int = 64,
+) -> Iterator[dict[str, torch.Tensor]]:
+    """`build_features` batches of the `prediction_windows` (at least one future step), `batch_windows` at a time."""
+    from tqdm import tqdm
+
+    windows = prediction_windows(scenarios, horizon, stride=stride)
+    cache = RoadCache()
+    for start in tqdm(range(0, len(windows), batch_windows), desc="feature batches", unit="batch", leave=False,
+                      disable=len(windows) <= 4 * batch_windows):
+        chunk = windows[start : start + batch_windows]
+        yield build_features([scenarios[w.scene] for w in chunk], [w.agents for w in chunk], [w.step for w in chunk],
+                             features, cache=cache)
 
 
 def ground_truth(scenarios: Sequence[Scenario], windows: Sequence[Window], horizon: int) -> dict[str, np.ndarray]:

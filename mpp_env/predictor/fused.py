@@ -102,7 +102,7 @@ class FusedPredictor:
     def __init__(self, model: MultiPathPP):
         with torch.inference_mode(False):
             cfg = model.cfg
-            self.norm = {name: (getattr(model, f"norm_{name}_mean"), getattr(model, f"norm_{name}_std"))
+            self.norm = {name: tuple(getattr(model, f"norm_{name}_{stat}") for stat in ("mean", "std", "low", "high"))
                          for name in ("history", "history_diff", "neighbors", "av", "road")}
             hist = model.history_encoder
             self.history = hist
@@ -129,10 +129,11 @@ class FusedPredictor:
 
     # ---- encoders ------------------------------------------------------------------------
     def _normalised(self, batch: dict[str, torch.Tensor], name: str, valid_key: str) -> torch.Tensor:
-        """valid * (x - mean) / std, the same operations as MultiPathPP.normalize (in place after the first)."""
-        mean, std = self.norm[name]
-        x = batch[name].to(mean.dtype) - mean
-        return x.div_(std).mul_(batch[valid_key].unsqueeze(-1).to(x.dtype))
+        """valid * (clip(x, low, high) - mean) / std, the same operations as MultiPathPP.normalize (in place after
+        the first)."""
+        mean, std, low, high = self.norm[name]
+        x = torch.clamp(batch[name].to(mean.dtype), low, high)
+        return x.sub_(mean).div_(std).mul_(batch[valid_key].unsqueeze(-1).to(x.dtype))
 
     def state(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """The history encoder's state embedding [B, S] of a raw (unnormalised) batch."""

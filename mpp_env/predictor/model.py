@@ -1,7 +1,10 @@
 """MultiPathPP: encoders -> embedding -> E heads x L anchors -> per-mode GMM trajectories -> aggregation to M.
 
 Feature normalisation statistics live in buffers (fitted by `fit_normalization`) and travel in
-checkpoints with the config, loadable with `torch.load(weights_only=True)`.
+checkpoints with the config, loadable with `torch.load(weights_only=True)`. Besides each column's mean and
+std they hold its training range: inputs are clipped into it before standardising, because a network
+cannot extrapolate along a feature it never saw vary (highway-env logs have every vehicle 5 x 2 m, so a
+5.3 m WOMD car would otherwise enter as 30 standard deviations and send forecasts kilometres away).
 """
 
 from __future__ import annotations
@@ -45,6 +48,9 @@ NORMALIZED_INPUTS = {
     "av": (STATE_DIM, STATE_CATEGORICAL, "av_valid"),
     "road": (ROAD_DIM, ROAD_CATEGORICAL, "road_mask"),
 }
+# Per column: mean and std (standardisation), low and high (the range seen in training; inputs are clipped to it).
+NORMALIZATION_STATS = ("mean", "std", "low", "high")
+UNBOUNDED = {"low": -math.inf, "high": math.inf}
 
 
 class MultiPathPP(nn.Module):
@@ -69,6 +75,8 @@ class MultiPathPP(nn.Module):
         for name, (width, _, _) in NORMALIZED_INPUTS.items():
             self.register_buffer(f"norm_{name}_mean", torch.zeros(width))
             self.register_buffer(f"norm_{name}_std", torch.ones(width))
+            self.register_buffer(f"norm_{name}_low", torch.full((width,), -math.inf))
+            self.register_buffer(f"norm_{name}_high", torch.full((width,), math.inf))
         self.register_buffer("normalization_fitted", torch.zeros((), dtype=torch.bool))
         self._fused_cache: tuple[tuple, FusedPredictor] | None = None
         self._weights_tensors: list[torch.Tensor] | None = None
@@ -115,56 +123,83 @@ class MultiPathPP(nn.Module):
     # ---- normalisation -------------------------------------------------------------------
     @property
     def normalization(self) -> dict[str, torch.Tensor]:
-        """Feature means and standard deviations by input key ("history_mean", "history_std", ...)."""
-        out = {}
-        for name in NORMALIZED_INPUTS:
-            out[f"{name}_mean"] = getattr(self, f"norm_{name}_mean")
-            out[f"{name}_std"] = getattr(self, f"norm_{name}_std")
-        return out
+        """Feature means, standard deviations and training ranges by input key ("history_mean", "history_std",
+        "history_low", "history_high", ...)."""
+        return {f"{name}_{stat}": getattr(self, f"norm_{name}_{stat}") for name in NORMALIZED_INPUTS
+                for stat in NORMALIZATION_STATS}
 
     def set_normalization(self, stats: dict[str, torch.Tensor]) -> None:
+        """Load fitted statistics; a checkpoint from before the training ranges existed leaves them unbounded."""
         for name in NORMALIZED_INPUTS:
-            if f"{name}_mean" in stats:
-                getattr(self, f"norm_{name}_mean").copy_(torch.as_tensor(stats[f"{name}_mean"]))
-                getattr(self, f"norm_{name}_std").copy_(torch.as_tensor(stats[f"{name}_std"]))
+            if f"{name}_mean" not in stats:
+                continue
+            for stat in NORMALIZATION_STATS:
+                buffer = getattr(self, f"norm_{name}_{stat}")
+                if f"{name}_{stat}" in stats:
+                    buffer.copy_(torch.as_tensor(stats[f"{name}_{stat}"]))
+                elif stat in UNBOUNDED:
+                    buffer.fill_(UNBOUNDED[stat])
         self.normalization_fitted.fill_(True)
 
-    @torch.no_grad()
-    def fit_normalization(self, batches: Iterable[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
-        """Masked per-column mean/std of every input over the training batches; stored in the model."""
-        sums: dict[str, list[torch.Tensor]] = {}
+    @staticmethod
+    def _column_moments(batches: Iterable[dict[str, torch.Tensor]]) -> dict[str, list[torch.Tensor]]:
+        """Per input key: [count, sum, sum of squares, min, max] of every column over the valid entries (float64)."""
+        acc: dict[str, list[torch.Tensor]] = {}
         for batch in batches:
             for name, (width, _, valid_key) in NORMALIZED_INPUTS.items():
                 if name not in batch:
                     continue
-                x = batch[name].reshape(-1, width).to(torch.float64)
-                m = batch[valid_key].reshape(-1).bool()
-                x = x[m]
-                zeros = torch.zeros(width, dtype=torch.float64)
-                acc = sums.setdefault(name, [torch.zeros((), dtype=torch.float64), zeros, zeros.clone()])
-                acc[0] += x.shape[0]
-                acc[1] += x.sum(0)
-                acc[2] += x.square().sum(0)
+                x = batch[name].reshape(-1, width).to(torch.float64)[batch[valid_key].reshape(-1).bool()]
+                a = acc.setdefault(name, [torch.zeros((), dtype=torch.float64), torch.zeros(width, dtype=torch.float64),
+                                          torch.zeros(width, dtype=torch.float64),
+                                          torch.full((width,), math.inf, dtype=torch.float64),
+                                          torch.full((width,), -math.inf, dtype=torch.float64)])
+                a[0] += x.shape[0]
+                a[1] += x.sum(0)
+                a[2] += x.square().sum(0)
+                if x.shape[0]:
+                    a[3], a[4] = torch.minimum(a[3], x.amin(0)), torch.maximum(a[4], x.amax(0))
+        return acc
+
+    @torch.no_grad()
+    def fit_normalization(self, batches: Iterable[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+        """Masked per-column mean, std and range of every input over the training batches; stored in the model."""
+        moments = self._column_moments(batches)
         stats = {}
         for name, (width, categorical, _) in NORMALIZED_INPUTS.items():
             mean, std = torch.zeros(width, dtype=torch.float64), torch.ones(width, dtype=torch.float64)
-            if name in sums and sums[name][0] > 0:
-                n, s, sq = sums[name]
-                mean = s / n
-                std = (sq / n - mean.square()).clamp(min=0).sqrt().clamp(min=1e-2)
+            low = torch.full((width,), -math.inf, dtype=torch.float64)
+            high = torch.full((width,), math.inf, dtype=torch.float64)
+            if name in moments and moments[name][0] > 0:
+                n, total, squares, low, high = moments[name]
+                mean = total / n
+                std = (squares / n - mean.square()).clamp(min=0).sqrt().clamp(min=1e-2)
             mean[list(categorical)] = 0.0
             std[list(categorical)] = 1.0
-            stats[f"{name}_mean"], stats[f"{name}_std"] = mean.float(), std.float()
+            for stat, value in zip(NORMALIZATION_STATS, (mean, std, low, high)):
+                stats[f"{name}_{stat}"] = value.float()
         self.set_normalization(stats)
         return stats
 
+    @torch.no_grad()
+    def fit_input_ranges(self, batches: Iterable[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+        """Only the training ranges (low/high) from the batches, keeping the fitted means and stds: for a checkpoint
+        trained before the ranges existed, given (a sample of) its training data."""
+        moments = self._column_moments(batches)
+        for name, values in moments.items():
+            if values[0] > 0:
+                getattr(self, f"norm_{name}_low").copy_(values[3].float())
+                getattr(self, f"norm_{name}_high").copy_(values[4].float())
+        return self.normalization
+
     def normalize(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """The batch with every input standardised and invalid entries zeroed."""
+        """The batch with every input clipped to its training range, standardised, and invalid entries zeroed."""
         out = dict(batch)
         for name, (_, _, valid_key) in NORMALIZED_INPUTS.items():
             if name in batch:
                 mean, std = getattr(self, f"norm_{name}_mean"), getattr(self, f"norm_{name}_std")
-                x = (batch[name].to(mean.dtype) - mean) / std
+                low, high = getattr(self, f"norm_{name}_low"), getattr(self, f"norm_{name}_high")
+                x = (torch.clamp(batch[name].to(mean.dtype), low, high) - mean) / std
                 out[name] = x * batch[valid_key].unsqueeze(-1).to(x.dtype)
         return out
 
