@@ -66,6 +66,40 @@ def _point_keys(px, py, cx, cy, nx, ny, base, starts, order, table, k):  # pragm
 
 
 @njit(cache=True)
+def _smallest_sorted(keys, k):  # pragma: no cover - compiled
+    """The k smallest of keys (len >= k), ascending: np.sort(np.partition(keys, k - 1)[:k]) without numba's
+    generic partition and sort, whose compilation took ~13 of the demo's first-run seconds. Reorders keys."""
+    n = keys.shape[0]
+    lo, hi, kth = 0, n - 1 if n > k else 0, k - 1
+    while lo < hi:  # quickselect (Hoare): afterwards keys[:k] holds the k smallest
+        pivot = keys[(lo + hi) // 2]
+        i, j = lo, hi
+        while i <= j:
+            while keys[i] < pivot:
+                i += 1
+            while keys[j] > pivot:
+                j -= 1
+            if i <= j:
+                keys[i], keys[j] = keys[j], keys[i]
+                i += 1
+                j -= 1
+        if kth <= j:
+            hi = j
+        elif kth >= i:
+            lo = i
+        else:
+            break
+    for j in range(1, k):  # insertion sort of the k
+        v = keys[j]
+        q = j
+        while q > 0 and keys[q - 1] > v:
+            keys[q] = keys[q - 1]
+            q -= 1
+        keys[q] = v
+    return keys[:k]
+
+
+@njit(cache=True)
 def grid_closest(pos, cell_xy, shape, base, starts, order, table, k):  # pragma: no cover - compiled
     """Global indices [n, k] (-1 where a point has fewer candidates) and squared distances [n, k] (inf there) of
     the k closest candidate segments of points pos [n, 2] float32, nearest first, ties to the lower index.
@@ -77,9 +111,7 @@ def grid_closest(pos, cell_xy, shape, base, starts, order, table, k):  # pragma:
     for i in range(n):
         keys = _point_keys(pos[i, 0], pos[i, 1], cell_xy[i, 0], cell_xy[i, 1], shape[i, 0], shape[i, 1], base[i],
                            starts, order, table, k)
-        if keys.shape[0] > k:
-            keys = np.partition(keys, k - 1)[:k]
-        keys = np.sort(keys)
+        keys = _smallest_sorted(keys, k)
         for q in range(k):
             seg = keys[q] & _LOW32
             pick[i, q] = -1 if seg == _LOW32 else np.int64(seg)
