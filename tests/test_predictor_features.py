@@ -19,8 +19,8 @@ from mpp_env.predictor.features import (
     RoadCache,
     build_features,
     future_targets,
-    road_segments,
 )
+from mpp_env.predictor.road_index import closest_segments, road_segments, segment_distance2
 
 CFG = FeatureConfig(history_steps=5, num_neighbors=4, num_road_segments=12, neighbor_radius=60.0, road_radius=1e4)
 
@@ -210,13 +210,18 @@ def test_invalid_agent_and_bad_step_raise_naming_the_scenario():
         build_features([sc], [np.array([0])], 99, CFG)
     with pytest.raises(ValueError, match="agent lists"):
         build_features([sc], [np.array([0]), np.array([1])], None, CFG)
+    # Each builder names itself, not build_features.
+    from mpp_env.predictor.features import build_road_features
+
+    with pytest.raises(ValueError, match=r"^build_road_features: scenario 'random-8': step 99"):
+        build_road_features([sc], [np.array([0])], 99, CFG)
+    with pytest.raises(ValueError, match=r"^future_targets: 1 scenarios but 2 agent lists"):
+        future_targets([sc], [np.array([0]), np.array([1])], None, 10)
 
 
 def _brute_closest(pos, seg, k):
     """Reference: distances to every segment, sorted by (distance, index)."""
-    from mpp_env.predictor.features import _segment_distance2
-
-    d2, _ = _segment_distance2(pos[:, :1], pos[:, 1:], seg)
+    d2, _ = segment_distance2(pos[:, :1], pos[:, 1:], seg)
     order = np.lexsort((np.broadcast_to(np.arange(seg.num_segments), d2.shape), d2), axis=1)[:, :k]
     return order, np.take_along_axis(d2, order, 1)
 
@@ -227,8 +232,6 @@ def test_grid_closest_segments_equal_brute_force(points, polylines, spread):
     """The grid candidates give exactly the P closest segments (ties to the lower index) of every agent of
     every scene, on dense maps, sparse ones with long segments, maps with fewer than P segments, single points,
     and agents far off the map (which fall back to all segments)."""
-    from mpp_env.predictor.features import _batch_closest
-
     rng = np.random.default_rng(points)
     scenes = [random_scenario(s, num_tracks=4, num_steps=12, num_map_points=points, num_polylines=polylines)
               for s in range(3)]
@@ -244,7 +247,7 @@ def test_grid_closest_segments_equal_brute_force(points, polylines, spread):
         scene += [i] * 13
     pos = np.concatenate(pos).astype(np.float32)
     scene = np.array(scene)
-    pick, dist = _batch_closest(pos, scene, batch, p_count, 200.0)
+    pick, dist = closest_segments(pos, scene, batch, p_count, 200.0)
     for i, sc in enumerate(scenes):
         seg = cache.get(sc)
         rows = scene == i
@@ -266,12 +269,11 @@ def test_road_cache_keeps_batches_of_recent_scene_lists():
     assert len(cache) == 0 and cache.batch(scenes) is not first
 
 
-def test_numba_candidate_search_equals_the_numpy_passes(monkeypatch):
+def test_numba_candidate_search_equals_the_numpy_passes():
     """road_kernels.grid_closest (the default) gives bit for bit what the numpy candidate lists, distances and
     keyed partition give, on dense and sparse maps, with off-map points (fallback rows) and ties."""
-    from mpp_env.predictor import features
+    from road_index_reference import reference_closest
 
-    kernel, calls = features._grid_closest_kernel, []
     rng = np.random.default_rng(5)
     scenes = [random_scenario(s, num_tracks=4, num_steps=12, num_map_points=n, num_polylines=p)
               for s, (n, p) in enumerate(((2000, 60), (300, 80), (40, 4)))]
@@ -284,12 +286,7 @@ def test_numba_candidate_search_equals_the_numpy_passes(monkeypatch):
         scene += [i] * 24
     pos, scene = np.concatenate(pos).astype(np.float32), np.array(scene)
     for p_count in (64, 7):
-        monkeypatch.setattr(features, "_grid_closest_kernel", lambda *a: calls.append(1) or kernel(*a))
-        fast = features._batch_closest(pos, scene, batch, p_count, 200.0)
-        assert len(calls) == 1  # the default path really ran the kernel
-        calls.clear()
-        monkeypatch.setattr(features, "_grid_closest_kernel", None)
-        slow = features._batch_closest(pos, scene, batch, p_count, 200.0)
-        monkeypatch.undo()
+        fast = closest_segments(pos, scene, batch, p_count, 200.0)
+        slow = reference_closest(pos, scene, batch, p_count, 200.0)
         np.testing.assert_array_equal(fast[0], slow[0])
         np.testing.assert_array_equal(fast[1].view(np.uint32), slow[1].view(np.uint32))

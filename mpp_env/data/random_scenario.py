@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from mpp_env.data.enums import NUM_POLYLINE_TYPES, ObjectType, SignalState
-from mpp_env.data.scenario import Scenario
+from mpp_env.data.scenario import Scenario, wrap_angle
 
 
 def random_scenario(
@@ -42,7 +42,7 @@ def random_scenario(
         sdc_index=0,
         xy=np.where(valid[..., None], xy, 0),
         z=np.zeros((n, t)),
-        heading=np.where(valid, (heading + np.pi) % (2 * np.pi) - np.pi, 0),
+        heading=np.where(valid, wrap_angle(heading), 0),
         velocity=np.where(valid[..., None], velocity, 0),
         size=np.where(valid[..., None], size, 0),
         valid=valid,

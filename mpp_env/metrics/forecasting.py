@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from mpp_env.data.scenario import wrap_angle
+
 MISS_THRESHOLD_M = 2.0
 
 
@@ -146,10 +148,6 @@ class RealismBounds:
     min_speed: float = 2.0
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
 def trajectory_realism(
     pred: Any,
     dt: float,
@@ -185,7 +183,7 @@ def trajectory_realism(
     last = np.maximum.accumulate(np.where(moving, np.arange(n), -1), axis=-1)
     held = np.where(last >= 0, np.take_along_axis(motion, np.maximum(last, 0), -1), start_heading)
     previous = np.concatenate([np.full((b, k, 1), start_heading), held[..., :-1]], axis=-1)
-    turn = np.abs(_wrap(held - previous))
+    turn = np.abs(wrap_angle(held - previous))
     wheelbase = np.maximum(bounds.wheelbase_fraction * as_numpy(length).astype(np.float64), 1.0)
     max_curvature = (np.tan(bounds.max_steer) / wheelbase).reshape(b, 1, 1)
     tri_c = (moving & (turn / np.maximum(step_len, 1e-6) > max_curvature)).any(-1)
@@ -195,9 +193,9 @@ def trajectory_realism(
     else:
         psi = as_numpy(headings).astype(np.float64)[:, :, idx]
         prev_psi = np.concatenate([np.full((b, k, 1), start_heading), psi[..., :-1]], axis=-1)
-        yaw = np.abs(_wrap(psi - prev_psi))
+        yaw = np.abs(wrap_angle(psi - prev_psi))
         # The heading at a segment's end against the segment's direction of motion.
-        slip = moving & (np.abs(_wrap(psi - motion)) > bounds.max_slip)
+        slip = moving & (np.abs(wrap_angle(psi - motion)) > bounds.max_slip)
     tri_h = ((moving & (yaw / seg_dt > bounds.max_yaw_rate)) | slip).any(-1)
     return {"tri_h": tri_h, "tri_c": tri_c, "tri_hc": tri_h | tri_c}
 

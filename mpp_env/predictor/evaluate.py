@@ -25,7 +25,7 @@ from mpp_env.metrics import waymo
 from mpp_env.metrics.argoverse import av2_metrics
 from mpp_env.metrics.forecasting import forecasting_metrics, probabilities, top_k_modes
 from mpp_env.predictor.config import FeatureConfig
-from mpp_env.predictor.features import RoadCache, build_features
+from mpp_env.predictor.features import RoadCache, build_features, future_targets
 from mpp_env.predictor.output import PredictorOutput
 
 __all__ = ["Window", "evaluate", "feature_batches", "ground_truth", "prediction_windows", "predict_windows",
@@ -93,25 +93,13 @@ def feature_batches(
 
 
 def ground_truth(scenarios: Sequence[Scenario], windows: Sequence[Window], horizon: int) -> dict[str, np.ndarray]:
-    """The track-rate metrics' ground truth per sample, in each agent's frame at its step:
-    target [B,H,2] (0 where invalid), valid [B,H], length [B]. (The Waymo metrics read whole scenes:
-    `womd_inputs`.)"""
-    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("target", "valid", "length")}
-    for w in windows:
-        sc, st, ag = scenarios[w.scene], w.step, w.agents
-        fut = st + 1 + np.arange(horizon)
-        inside = fut < sc.num_steps
-        fut = np.minimum(fut, sc.num_steps - 1)
-        origin = sc.xy[ag, st].astype(np.float64)[:, None]  # [A,1,2]
-        h0 = sc.heading[ag, st].astype(np.float64)[:, None]
-        c, s = np.cos(h0), np.sin(h0)
-        d = sc.xy[ag][:, fut].astype(np.float64) - origin
-        local = np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
-        valid = sc.valid[ag][:, fut] & inside
-        rows["target"].append(np.where(valid[..., None], local, 0.0))
-        rows["valid"].append(valid)
-        rows["length"].append(sc.size[ag, st, 0])
-    return {k: np.concatenate(v) for k, v in rows.items()}
+    """The track-rate metrics' ground truth per sample, in each agent's frame at its step (`future_targets`, the
+    training targets): target [B,H,2] (0 where invalid), valid [B,H], length [B]. (The Waymo metrics read whole
+    scenes: `womd_inputs`.)"""
+    scenes = [scenarios[w.scene] for w in windows]
+    target, valid = future_targets(scenes, [w.agents for w in windows], [w.step for w in windows], horizon)
+    length = np.concatenate([sc.size[w.agents, w.step, 0] for sc, w in zip(scenes, windows)])
+    return {"target": target.numpy(), "valid": valid.numpy(), "length": length}
 
 
 @torch.no_grad()

@@ -3,23 +3,21 @@
 Each modelled agent gets, in its own frame at its step (pose at the origin, heading along +x):
 its H+1 history states and their step differences, the K nearest neighbours' histories, the
 AV's history, and the P closest road segments [||r||, r/||r||, unit(b-a), ||b-a||, ||b-r||,
-tangent at a, one-hot type, one-hot signal state]. Per-scene road segment arrays are cached
-(`RoadCache`), so repeated calls on one scene only redo the closest-P selection.
+tangent at a, one-hot type, one-hot signal state]. The segments and the closest-P search are road_index.py's
+(per-scene arrays cached in a `RoadCache`, so repeated calls on one scene only redo the selection).
 """
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from mpp_env.data.enums import IS_POLYGON, NUM_POLYLINE_TYPES, ObjectType, SignalState
-from mpp_env.data.scenario import Scenario
+from mpp_env.data.enums import NUM_POLYLINE_TYPES, ObjectType, SignalState
+from mpp_env.data.scenario import Scenario, wrap_angle
 from mpp_env.predictor.config import FeatureConfig
-from mpp_env.predictor.road_kernels import grid_closest as _grid_closest_kernel  # numpy passes: its reference
+from mpp_env.predictor.road_index import DEFAULT_ROAD_CACHE, EPS, RoadCache, closest_segments
 
 __all__ = [
     "DIFF_DIM",
@@ -27,13 +25,9 @@ __all__ = [
     "STATE_DIM",
     "FeatureConfig",
     "RoadCache",
-    "BatchRoad",
-    "RoadSegments",
-    "SegmentGrid",
     "build_features",
     "build_road_features",
     "future_targets",
-    "road_segments",
 ]
 
 NUM_OBJECT_TYPES = len(ObjectType)
@@ -48,263 +42,6 @@ ROAD_DIM = 9 + NUM_POLYLINE_TYPES + NUM_SIGNAL_STATES
 STATE_CATEGORICAL = tuple(range(8, STATE_DIM))
 DIFF_CATEGORICAL = (6,)
 ROAD_CATEGORICAL = tuple(range(9, ROAD_DIM))
-_EPS = 1e-6
-_DISTANCE_ROWS = [0, 1, 6, 7, 8]  # a, ab, inv_len2 in the [9, S] segment table
-
-
-# ---- road segments ---------------------------------------------------------------------------
-@dataclass(frozen=True)
-class RoadSegments:
-    """All segments of one scene's map in its local frame: endpoints, tangent at a, type, signal column."""
-
-    a: np.ndarray  # [S, 2] float32, scene-local like Scenario.points
-    b: np.ndarray  # [S, 2]
-    tangent: np.ndarray  # [S, 2] unit tangent of the polyline at a
-    type: np.ndarray  # [S] int
-    signal_column: np.ndarray  # [S] column of Scenario.signal_state controlling the segment's lane, -1 if none
-    ab: np.ndarray = None  # [S, 2] b - a (derived)
-    inv_len2: np.ndarray = None  # [S] 1 / ||b - a||^2, 0 for zero-length segments (derived)
-
-    def __post_init__(self) -> None:
-        for name in ("a", "b", "tangent"):
-            object.__setattr__(self, name, np.ascontiguousarray(getattr(self, name), np.float32))
-        ab = self.b.astype(np.float64) - self.a
-        len2 = (ab * ab).sum(-1)
-        object.__setattr__(self, "ab", ab.astype(np.float32))
-        inv = np.where(len2 > 1e-12, 1.0 / np.maximum(len2, 1e-12), 0.0)
-        object.__setattr__(self, "inv_len2", inv.astype(np.float32))
-
-    @property
-    def num_segments(self) -> int:
-        return int(self.a.shape[0])
-
-    @property
-    def grid(self) -> SegmentGrid:
-        """The segments bucketed by midpoint (built on first use, kept with the cached segments)."""
-        grid = self.__dict__.get("_grid")
-        if grid is None:
-            grid = SegmentGrid.build(self)
-            object.__setattr__(self, "_grid", grid)
-        return grid
-
-    @property
-    def table(self) -> np.ndarray:
-        """[S, 9] float32 rows (a, b, tangent, ab, inv_len2): one gather fetches everything the features use."""
-        table = self.__dict__.get("_table")
-        if table is None:
-            table = np.concatenate([self.a, self.b, self.tangent, self.ab, self.inv_len2[:, None]], 1)
-            object.__setattr__(self, "_table", np.ascontiguousarray(table, np.float32))
-        return table
-
-
-@dataclass(frozen=True)
-class SegmentGrid:
-    """Segments bucketed by the square cell of their midpoint (CSR), plus the long ones kept apart.
-
-    A short segment whose midpoint is outside the 3x3 cells around a point is at least the block's margin
-    less a quarter cell away from it (`BatchRoad.candidates`), so the P closest among the candidates are the
-    P closest overall whenever the P-th is nearer than that.
-    """
-
-    origin: np.ndarray  # [2] lower-left corner of cell (0, 0)
-    cell: float  # cell side, metres
-    shape: tuple[int, int]  # cells along x and y
-    starts: np.ndarray  # [nx * ny + 1] CSR offsets into `order`
-    order: np.ndarray  # [S_short] segment indices sorted by cell
-    long: np.ndarray  # segments longer than cell / 2: candidates of every point
-
-    @staticmethod
-    def build(seg: RoadSegments, cell: float = 16.0, max_cells: int = 250_000) -> SegmentGrid:
-        mid = 0.5 * (seg.a.astype(np.float64) + seg.b)
-        length = np.sqrt((seg.ab.astype(np.float64) ** 2).sum(-1))
-        if mid.shape[0] == 0:
-            empty = np.zeros(0, np.int64)
-            return SegmentGrid(np.zeros(2), cell, (1, 1), np.zeros(2, np.int64), empty, empty)
-        lo, hi = mid.min(0), mid.max(0)
-        while np.prod(np.floor((hi - lo) / cell) + 1) > max_cells:  # huge maps: coarser cells
-            cell *= 2.0
-        shape = tuple(int(v) for v in np.floor((hi - lo) / cell) + 1)
-        long = np.flatnonzero(length > cell / 2)
-        short = np.flatnonzero(length <= cell / 2)
-        ij = np.floor((mid[short] - lo) / cell).astype(np.int64)
-        flat = ij[:, 0] * shape[1] + ij[:, 1]
-        order_in = np.argsort(flat, kind="stable")
-        counts = np.bincount(flat, minlength=shape[0] * shape[1])
-        starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        return SegmentGrid(lo, cell, shape, starts, short[order_in], long)
-
-
-@dataclass(frozen=True)
-class BatchRoad:
-    """The segments and grids of a list of scenes concatenated, so one vectorised pass serves every agent.
-
-    Cells of scene i are numbered from cell_base[i]; each scene's segments longer than half a cell sit in
-    one extra cell of its own (cell_base[i] + nx*ny), a candidate of every agent of that scene.
-    """
-
-    segments: list[RoadSegments]
-    seg_offset: np.ndarray  # [scenes] index of each scene's first segment in the concatenation
-    table: np.ndarray  # [9, S_total] float32: a, b, tangent, ab, inv_len2 (components first: contiguous rows)
-    type: np.ndarray  # [S_total]
-    signal_column: np.ndarray  # [S_total]
-    origin: np.ndarray  # [scenes, 2]
-    cell: np.ndarray  # [scenes]
-    shape: np.ndarray  # [scenes, 2]
-    cell_base: np.ndarray  # [scenes]
-    starts: np.ndarray  # [cells_total + 1] CSR offsets into order
-    order: np.ndarray  # global segment indices sorted by global cell
-
-    @staticmethod
-    def build(segments: list[RoadSegments]) -> BatchRoad:
-        counts = np.array([sg.num_segments for sg in segments], np.int64)
-        seg_offset = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-        grids = [sg.grid for sg in segments]
-        cells = np.array([g.shape[0] * g.shape[1] + 1 for g in grids], np.int64)  # + the long-segment cell
-        cell_base = np.concatenate([[0], np.cumsum(cells)[:-1]]).astype(np.int64)
-        runs, orders = [np.zeros(1, np.int64)], []
-        for g, off in zip(grids, seg_offset):
-            per_cell = np.diff(g.starts)
-            runs.append(np.concatenate([per_cell, [g.long.size]]))
-            orders += [g.order + off, g.long + off]
-        starts = np.cumsum(np.concatenate(runs)).astype(np.int64)
-        cat = np.concatenate
-        return BatchRoad(
-            segments, seg_offset, np.ascontiguousarray(cat([sg.table for sg in segments]).T),
-            cat([sg.type for sg in segments]), cat([sg.signal_column for sg in segments]),
-            np.array([g.origin for g in grids], np.float64).reshape(-1, 2), np.array([g.cell for g in grids]),
-            np.array([g.shape for g in grids], np.int64).reshape(-1, 2), cell_base, starts,
-            cat(orders).astype(np.int64) if orders else np.zeros(0, np.int64))
-
-    @property
-    def distance_table(self) -> np.ndarray:
-        """[5, S_total] rows a, ab, inv_len2 of `table`: all the distance computation reads."""
-        dt = self.__dict__.get("_distance_table")
-        if dt is None:
-            dt = np.ascontiguousarray(self.table[_DISTANCE_ROWS])
-            object.__setattr__(self, "_distance_table", dt)
-        return dt
-
-    def candidates(self, pos: np.ndarray, scene: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Candidate global segment indices [n, C] (-1 padded) of points pos [n, 2] of scenes `scene` [n], and
-        the distance [n] within which no other segment of the scene can lie (the 3x3 block's margin less a
-        quarter cell: a short segment outside the block has its midpoint outside it)."""
-        ci, margin = self.cells(pos, scene)
-        shape = self.shape[scene]
-        di = np.repeat(np.arange(-1, 2), 3)
-        dj = np.tile(np.arange(-1, 2), 3)
-        cx, cy = ci[:, :1] + di, ci[:, 1:] + dj  # [n, 9]
-        nx, ny = shape[:, :1], shape[:, 1:]
-        inside = (cx >= 0) & (cx < nx) & (cy >= 0) & (cy < ny)
-        long_cell = self.cell_base[scene] + shape[:, 0] * shape[:, 1]
-        flat = np.concatenate([np.where(inside, self.cell_base[scene, None] + cx * ny + cy, 0), long_cell[:, None]],
-                              1)  # [n, 10]
-        begin = self.starts[flat]
-        count = self.starts[flat + 1] - begin
-        count[:, :9] *= inside
-        per_point = count.sum(1)
-        out = np.full((pos.shape[0], max(int(per_point.max(initial=0)), 1)), -1, np.int64)
-        total = int(per_point.sum())
-        if total:
-            cf = count.ravel()
-            run_start = np.cumsum(cf) - cf
-            within = np.arange(total) - np.repeat(run_start, cf)
-            row = np.repeat(np.arange(pos.shape[0]), per_point)
-            slot = np.repeat((np.cumsum(count, 1) - count).ravel(), cf) + within
-            out[row, slot] = self.order[np.repeat(begin.ravel(), cf) + within]
-        return out, margin
-
-    def cells(self, pos: np.ndarray, scene: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The grid cell [n, 2] of points pos [n, 2] of scenes `scene` [n], and the distance [n] within which no
-        segment outside the 3x3 block around it can lie (the block's margin less a quarter cell: a short segment
-        outside the block has its midpoint outside it)."""
-        cell = self.cell[scene]
-        rel = (pos.astype(np.float64) - self.origin[scene]) / cell[:, None]
-        ci = np.floor(rel).astype(np.int64)
-        frac = rel - ci
-        return ci, (1.0 + np.minimum(frac, 1.0 - frac).min(1)) * cell - cell / 4
-
-
-def road_segments(scenario: Scenario) -> RoadSegments:
-    """Consecutive point pairs of every polyline (polygons closed, single points as zero-length segments)."""
-    q = scenario.num_map_points
-    lengths = scenario.polyline_length.astype(np.int64)
-    starts = scenario.polyline_start.astype(np.int64)
-    if q == 0 or lengths.size == 0:
-        z2 = np.zeros((0, 2))
-        return RoadSegments(z2, z2, z2, np.zeros(0, np.int64), np.zeros(0, np.int64))
-    poly = np.repeat(np.arange(lengths.size), lengths)  # polyline of each listed point
-    # Points of each polyline, listed in order (starts may not be sorted): global point index per slot.
-    offset_in_poly = np.arange(poly.size) - np.repeat(np.cumsum(lengths) - lengths, lengths)
-    idx = starts[poly] + offset_in_poly
-    last = offset_in_poly == lengths[poly] - 1
-    first_idx = starts[poly]
-    polygon = IS_POLYGON[scenario.polyline_type[poly]] & (lengths[poly] > 2)
-    single = lengths[poly] == 1
-    nxt = np.where(last, np.where(polygon, first_idx, idx), idx + 1)
-    keep = ~last | polygon | single
-    prv = np.where(offset_in_poly == 0, np.where(polygon, starts[poly] + lengths[poly] - 1, idx), idx - 1)
-    pts = scenario.points[:, :2].astype(np.float64)
-    a, b, p = pts[idx[keep]], pts[nxt[keep]], pts[prv[keep]]
-    tangent = b - p
-    norm = np.linalg.norm(tangent, axis=-1, keepdims=True)
-    # Fall back to the segment direction, then +x, where the central difference vanishes.
-    seg = b - a
-    seg_norm = np.linalg.norm(seg, axis=-1, keepdims=True)
-    tangent = np.where(norm > _EPS, tangent / np.maximum(norm, _EPS), np.where(seg_norm > _EPS, seg / np.maximum(
-        seg_norm, _EPS), np.array([1.0, 0.0])))
-    seg_poly = poly[keep]
-    polyline_signal = np.full(lengths.size, -1, np.int64)
-    lanes = scenario.signal_lane.astype(np.int64)
-    ok = lanes >= 0
-    # The first signal column naming a lane wins (reverse assignment keeps the first).
-    cols = np.nonzero(ok)[0][::-1]
-    polyline_signal[lanes[cols]] = cols
-    return RoadSegments(a, b, tangent, scenario.polyline_type[seg_poly].astype(np.int64), polyline_signal[seg_poly])
-
-
-class RoadCache:
-    """Per-scene `RoadSegments`, keyed by scenario id and map size, least recently used evicted."""
-
-    def __init__(self, max_scenes: int = 512) -> None:
-        self.max_scenes = max_scenes
-        self._cache: OrderedDict[tuple, RoadSegments] = OrderedDict()
-        self._batches: OrderedDict[tuple, BatchRoad] = OrderedDict()
-
-    def get(self, scenario: Scenario) -> RoadSegments:
-        key = (scenario.scenario_id, scenario.num_map_points, scenario.num_polylines)
-        hit = self._cache.get(key)
-        if hit is not None:
-            self._cache.move_to_end(key)
-            return hit
-        segments = road_segments(scenario)
-        self._cache[key] = segments
-        if len(self._cache) > self.max_scenes:
-            self._cache.popitem(last=False)
-        return segments
-
-    def batch(self, scenarios: Sequence[Scenario]) -> BatchRoad:
-        """The scenes' segments concatenated with their grids; the last few scene lists are kept (an env
-        forecasts the same scenes step after step)."""
-        key = tuple((sc.scenario_id, sc.num_map_points, sc.num_polylines) for sc in scenarios)
-        hit = self._batches.get(key)
-        if hit is not None:
-            self._batches.move_to_end(key)
-            return hit
-        batch = BatchRoad.build([self.get(sc) for sc in scenarios])
-        self._batches[key] = batch
-        if len(self._batches) > 4:
-            self._batches.popitem(last=False)
-        return batch
-
-    def clear(self) -> None:
-        self._cache.clear()
-        self._batches.clear()
-
-    def __len__(self) -> int:
-        return len(self._cache)
-
-
-DEFAULT_ROAD_CACHE = RoadCache()
 
 
 # ---- helpers -----------------------------------------------------------------------------------
@@ -316,18 +53,20 @@ def _prepare(scenarios: Sequence[Scenario], agents: Sequence[np.ndarray] | None,
     scenarios = list(scenarios)
     if not scenarios:
         raise ValueError(f"{caller}: no scenarios")
-    agent_arrs, step_arr = _normalise_inputs(scenarios, agents, steps)
+    agent_arrs, step_arr = _normalise_inputs(scenarios, agents, steps, caller)
     return (scenarios, agent_arrs, step_arr, cfg or FeatureConfig(),
             cache if cache is not None else DEFAULT_ROAD_CACHE)
 
 
 def _normalise_inputs(
-    scenarios: Sequence[Scenario], agents: Sequence[np.ndarray] | None, steps: Sequence[int] | int | None
+    scenarios: Sequence[Scenario], agents: Sequence[np.ndarray] | None, steps: Sequence[int] | int | None,
+    caller: str,
 ) -> tuple[list[np.ndarray], np.ndarray]:
+    """Per-scene agent index arrays and one step per scene, checked; errors name `caller`, the scene and the field."""
     if agents is None:
         agents = [sc.tracks_to_predict for sc in scenarios]
     if len(agents) != len(scenarios):
-        raise ValueError(f"build_features: {len(scenarios)} scenarios but {len(agents)} agent lists")
+        raise ValueError(f"{caller}: {len(scenarios)} scenarios but {len(agents)} agent lists")
     if steps is None:
         step_arr = np.array([sc.current_index for sc in scenarios], np.int64)
     elif np.isscalar(steps):
@@ -335,17 +74,17 @@ def _normalise_inputs(
     else:
         step_arr = np.asarray(steps, np.int64)
         if step_arr.shape != (len(scenarios),):
-            raise ValueError(f"build_features: steps has shape {step_arr.shape}, expected ({len(scenarios)},)")
+            raise ValueError(f"{caller}: steps has shape {step_arr.shape}, expected ({len(scenarios)},)")
     agent_arrs = []
     for sc, ag, st in zip(scenarios, agents, step_arr):
         ag = np.asarray(ag, np.int64).reshape(-1)
         if not 0 <= st < sc.num_steps:
-            raise ValueError(f"scenario {sc.scenario_id!r}: step {st} outside [0, {sc.num_steps})")
+            raise ValueError(f"{caller}: scenario {sc.scenario_id!r}: step {st} outside [0, {sc.num_steps})")
         if ag.size and (ag.min() < 0 or ag.max() >= sc.num_tracks):
-            raise ValueError(f"scenario {sc.scenario_id!r}: agent index outside [0, {sc.num_tracks}): {ag}")
+            raise ValueError(f"{caller}: scenario {sc.scenario_id!r}: agent index outside [0, {sc.num_tracks}): {ag}")
         bad = ag[~sc.valid[ag, st]]
         if bad.size:
-            raise ValueError(f"scenario {sc.scenario_id!r}: agents {bad.tolist()} are not valid at step {st}")
+            raise ValueError(f"{caller}: scenario {sc.scenario_id!r}: agents {bad.tolist()} are not valid at step {st}")
         agent_arrs.append(ag)
     return agent_arrs, step_arr
 
@@ -432,84 +171,6 @@ def _diff_features(states: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return diff
 
 
-def _segment_distance2(px: np.ndarray, py: np.ndarray, seg: RoadSegments) -> tuple[np.ndarray, np.ndarray]:
-    """Squared distance [n, S] from points (px, py) [n, 1] to every segment, and the clipped projection t."""
-    dx, dy = px - seg.a[:, 0], py - seg.a[:, 1]
-    t = (dx * seg.ab[:, 0] + dy * seg.ab[:, 1]) * seg.inv_len2
-    np.clip(t, 0.0, 1.0, out=t)
-    dx -= t * seg.ab[:, 0]
-    dy -= t * seg.ab[:, 1]
-    return dx * dx + dy * dy, t
-
-
-def _candidate_distance2(pos: np.ndarray, table: np.ndarray, cand: np.ndarray) -> np.ndarray:
-    """Squared distance [n, C] from points pos [n, 2] to candidate segments cand [n, C] (-1: none, inf) of the
-    [5, S] distance table (or the [9, S] segment table): the same float32 arithmetic, element for element, as
-    `_segment_distance2` (one `take` for the gather, in-place updates: ~2.5x faster than fancy indexing)."""
-    if table.shape[0] == 9:
-        table = table[_DISTANCE_ROWS]
-    ax, ay, abx, aby, inv = table.take(np.maximum(cand, 0), axis=1)
-    dx, dy = pos[:, :1] - ax, pos[:, 1:] - ay
-    t = dx * abx
-    t += dy * aby
-    t *= inv
-    np.clip(t, 0.0, 1.0, out=t)
-    dx -= t * abx
-    dy -= t * aby
-    dx *= dx
-    dy *= dy
-    dx += dy
-    dx[cand < 0] = np.inf
-    return dx
-
-
-def _closest(dist2: np.ndarray, index: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """The k smallest of each row of dist2 [n, C] (float32 >= 0, k <= C) as (segment indices, distances),
-    nearest first, ties to the lower segment index; `index` [n, C] or [C] maps columns to segment indices
-    (-1: none). Each entry becomes one uint64 key (distance bits, then index): non-negative float32 bits order
-    like the floats, so one partition and one sort of unique keys give exactly that order, ties included."""
-    bits = np.ascontiguousarray(dist2, np.float32).view(np.uint32).astype(np.uint64) << np.uint64(32)
-    keys = bits | np.broadcast_to(index, dist2.shape).astype(np.uint64) & np.uint64(0xFFFFFFFF)
-    if k < keys.shape[1]:
-        keys = np.partition(keys, k - 1, axis=1)[:, :k]
-    keys = np.sort(keys, axis=1)
-    seg = (keys & np.uint64(0xFFFFFFFF)).astype(np.int64)
-    seg[seg == 0xFFFFFFFF] = -1
-    return seg, (keys >> np.uint64(32)).astype(np.uint32).view(np.float32)
-
-
-def _batch_closest(pos: np.ndarray, scene: np.ndarray, batch: BatchRoad, p_count: int, radius: float
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Global indices [n, P] (-1 past a scene's segment count) and squared distances (inf there) of the P
-    closest segments of each point's scene, nearest first. Candidates come from the grids; rows whose P-th
-    candidate is not provably the P-th overall (and could lie within `radius`, past which segments are
-    masked anyway) are redone against all of their scene's segments."""
-    n = pos.shape[0]
-    if _grid_closest_kernel is not None and n:
-        cell_xy, margin = batch.cells(pos, scene)
-        pick, dist = _grid_closest_kernel(np.ascontiguousarray(pos, np.float32), cell_xy, batch.shape[scene],
-                                          batch.cell_base[scene], batch.starts, batch.order, batch.distance_table,
-                                          p_count)
-    else:
-        cand, margin = batch.candidates(pos, scene)
-        if cand.shape[1] < p_count:
-            cand = np.concatenate([cand, np.full((n, p_count - cand.shape[1]), -1, np.int64)], 1)
-        pick, dist = _closest(_candidate_distance2(pos, batch.distance_table, cand), cand, p_count)
-    margin2 = np.square(margin) * (1 - 1e-4)  # slack for float32 rounding of the computed distances
-    ok = (dist[:, -1] < margin2) | (radius**2 < margin2)
-    for i in np.unique(scene[~ok]):  # rare: sparse maps, agents off the map, scenes with fewer than P segments
-        rows = np.flatnonzero(~ok & (scene == i))
-        seg = batch.segments[i]
-        pick[rows], dist[rows] = -1, np.inf
-        if seg.num_segments == 0:
-            continue
-        k = min(p_count, seg.num_segments)
-        d2, _ = _segment_distance2(pos[rows, :1], pos[rows, 1:], seg)
-        sub, dsub = _closest(d2, np.arange(seg.num_segments) + batch.seg_offset[i], k)
-        pick[rows, :k], dist[rows, :k] = sub, dsub
-    return pick, dist
-
-
 def _road_features(
     scenarios: Sequence[Scenario], agent_arrs: list[np.ndarray], steps: np.ndarray, poses: np.ndarray,
     cfg: FeatureConfig, cache: RoadCache,
@@ -523,7 +184,7 @@ def _road_features(
         return feats, np.zeros((total, p_count), bool)
     scene = np.repeat(np.arange(len(scenarios)), [a.size for a in agent_arrs])
     pos = poses[:, :2].astype(np.float32)
-    pick, dist = _batch_closest(pos, scene, batch, p_count, cfg.road_radius)
+    pick, dist = closest_segments(pos, scene, batch, p_count, cfg.road_radius)
     mask = dist <= cfg.road_radius**2  # inf (no segment) is never within
     g = batch.table.take(np.maximum(pick, 0), axis=1)  # [9, B, P]
     pax, pay, pbx, pby, ptx, pty, abx, aby, inv = g
@@ -539,10 +200,10 @@ def _road_features(
     r_norm = np.hypot(rx, ry)
     ab_norm = np.hypot(abx, aby)
     br_norm = np.hypot(pbx - cx, pby - cy)
-    safe_r, safe_ab = np.maximum(r_norm, _EPS), np.maximum(ab_norm, _EPS)
+    safe_r, safe_ab = np.maximum(r_norm, EPS), np.maximum(ab_norm, EPS)
     # Zero-length pieces: unit vectors fall back to the tangent (segment) or zero (agent on the segment).
-    ux, uy = np.where(ab_norm > _EPS, abx / safe_ab, tx), np.where(ab_norm > _EPS, aby / safe_ab, ty)
-    dx, dy = np.where(r_norm > _EPS, rx / safe_r, 0.0), np.where(r_norm > _EPS, ry / safe_r, 0.0)
+    ux, uy = np.where(ab_norm > EPS, abx / safe_ab, tx), np.where(ab_norm > EPS, aby / safe_ab, ty)
+    dx, dy = np.where(r_norm > EPS, rx / safe_r, 0.0), np.where(r_norm > EPS, ry / safe_r, 0.0)
     for j, v in enumerate((r_norm, dx, dy, ux, uy, ab_norm, br_norm, tx, ty)):
         feats[..., j] = v
     # Type and signal one-hots: one write per used slot (flat indices into feats, not a [B, P, types] gather).
@@ -652,7 +313,7 @@ def build_features(
     origin = np.stack([sc.origin for sc in scenarios])[scene_index]
     fh = np.array([sc.frame_heading for sc in scenarios])[scene_index]
     gx, gy = _rotate(x0, y0, np.cos(fh), np.sin(fh))
-    gh = (h0 + fh + np.pi) % (2 * np.pi) - np.pi
+    gh = wrap_angle(h0 + fh)
     pose = np.stack([origin[:, 0] + gx, origin[:, 1] + gy, gh], -1)
 
     out = {
@@ -710,7 +371,7 @@ def future_targets(
 ) -> tuple[torch.Tensor, ...]:
     """Future positions [B,H,2] in each agent's frame at its step and their validity [B,H] (+ headings [B,H])."""
     scenarios = list(scenarios)
-    agent_arrs, step_arr = _normalise_inputs(scenarios, agents, steps)
+    agent_arrs, step_arr = _normalise_inputs(scenarios, agents, steps, "future_targets")
     rows = []
     for sc, ag, st in zip(scenarios, agent_arrs, step_arr):
         fut = st + 1 + np.arange(horizon)
@@ -722,7 +383,7 @@ def future_targets(
         xy = sc.xy[ag][:, fut].astype(np.float64)
         px, py = _rotate(xy[..., 0] - x0[:, None, 0], xy[..., 1] - x0[:, None, 1], c0, -s0)
         valid = sc.valid[ag][:, fut] & inside
-        head = (sc.heading[ag][:, fut] - h0[:, None] + np.pi) % (2 * np.pi) - np.pi
+        head = wrap_angle(sc.heading[ag][:, fut] - h0[:, None])
         rows.append((np.stack([px, py], -1), valid, head))
     xy = np.concatenate([r[0] for r in rows]).astype(np.float32)
     valid = np.concatenate([r[1] for r in rows])
