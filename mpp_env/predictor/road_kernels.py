@@ -3,18 +3,44 @@
 `grid_closest` fuses what features.py otherwise does in three numpy passes (the 3x3-cell candidate lists
 padded to one width, their distances, the keyed partition): per point, the candidates are read straight from the
 cell CSR arrays, their squared distances computed with the same float32 operations in the same order (no fused
-multiply-adds: numba leaves fastmath off), and the same (distance bits, index) keys partitioned and sorted, so
+multiply-adds: numba leaves fastmath off), and the same (distance bits, index) keys selected and sorted, so
 the picks and distances are identical to the numpy path's (tests/test_predictor_features.py checks it).
+
+Written with scalar loops, bit casts and a hand-written selection rather than numba's array views, row-slice
+assignments, np.partition and np.sort: those compile large generic implementations (~18 s of CPU on the first
+run, now ~3.5 s; tests/test_road_kernels.py pins the selection against numpy's).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 __all__ = ["grid_closest"]
 
 _LOW32 = np.uint64(0xFFFFFFFF)
+# The key of a padding slot: (inf distance bits, index -1 as uint32).
+_PAD = np.uint64((int(np.float32(np.inf).view(np.uint32)) << 32) | 0xFFFFFFFF)
+
+
+@intrinsic
+def _f32_bits(typingctx, x):  # pragma: no cover - compiled
+    """The IEEE bits of a float32 as uint32 (what `.view(np.uint32)` gives, without compiling array views)."""
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.IntType(32))
+
+    return types.uint32(types.float32), codegen
+
+
+@intrinsic
+def _bits_f32(typingctx, x):  # pragma: no cover - compiled
+    """The float32 whose IEEE bits are the uint32 x (`.view(np.float32)`)."""
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.FloatType())
+
+    return types.float32(types.uint32), codegen
 
 
 @njit(cache=True)
@@ -33,8 +59,9 @@ def _point_keys(px, py, cx, cy, nx, ny, base, starts, order, table, k):  # pragm
     long_cell = base + nx * ny
     total += starts[long_cell + 1] - starts[long_cell]
     size = max(total, k)
-    d2 = np.full(size, np.inf, np.float32)
-    index = np.full(size, -1, np.int64)
+    keys = np.empty(size, np.uint64)
+    for j in range(total, size):
+        keys[j] = _PAD
     j = 0
     zero, one = np.float32(0.0), np.float32(1.0)
     for cell_i in range(10):
@@ -58,10 +85,9 @@ def _point_keys(px, py, cx, cy, nx, ny, base, starts, order, table, k):  # pragm
                 t = one
             dx = dx - t * table[2, s]
             dy = dy - t * table[3, s]
-            d2[j] = dx * dx + dy * dy
-            index[j] = s
+            d2 = np.float32(dx * dx + dy * dy)
+            keys[j] = (np.uint64(_f32_bits(d2)) << np.uint64(32)) | (np.uint64(s) & _LOW32)
             j += 1
-    keys = (d2.view(np.uint32).astype(np.uint64) << np.uint64(32)) | (index.astype(np.uint64) & _LOW32)
     return keys
 
 
@@ -112,8 +138,8 @@ def grid_closest(pos, cell_xy, shape, base, starts, order, table, k):  # pragma:
         keys = _point_keys(pos[i, 0], pos[i, 1], cell_xy[i, 0], cell_xy[i, 1], shape[i, 0], shape[i, 1], base[i],
                            starts, order, table, k)
         keys = _smallest_sorted(keys, k)
-        for q in range(k):
+        for q in range(k):  # element by element: a row slice assignment compiles numba's shape-error path (~7 s)
             seg = keys[q] & _LOW32
             pick[i, q] = -1 if seg == _LOW32 else np.int64(seg)
-        dist[i] = (keys >> np.uint64(32)).astype(np.uint32).view(np.float32)
+            dist[i, q] = _bits_f32(np.uint32(keys[q] >> np.uint64(32)))
     return pick, dist
