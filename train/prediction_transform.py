@@ -28,13 +28,11 @@ from mpp_env.envs.observation import OBS_LIMIT, nearest_agents
 from mpp_env.envs.prediction import rotated_covariance_entries, simulated_scenario
 from mpp_env.predictor.config import FeatureConfig
 from mpp_env.predictor.features import RoadCache, build_features
+from mpp_env.predictor.model import MODEL_INPUTS
 from train.torchrl_env import MPPTorchEnv
 
 FEATURES = "predictor_features"
 PREDICTION = "prediction"
-# What MultiPathPP.forward reads from a build_features batch (the predictor trainer's cached keys).
-MODEL_INPUTS = ("history", "history_diff", "history_valid", "neighbors", "neighbors_valid", "neighbors_mask", "av",
-                "av_valid", "road", "road_mask", "agent_size", "current_speed", "agent_type")
 ROW_POSE, ROW_MASK = "row_pose", "row_mask"  # [R, 3] float64 (x, y, heading) in the ego frame; [R] bool
 PREDICTION_KEYS = ("embedding", "means", "covariances", "probs", "mask")
 

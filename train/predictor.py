@@ -193,13 +193,12 @@ class FeatureCache:
     """Features and targets of a set of windows, built once and indexed by row, stored exactly as built
     (float32: training sees the features inference computes; float16 lost 0.06-0.125 m at 64-128 m)."""
 
-    KEEP = ("history", "history_diff", "history_valid", "neighbors", "neighbors_valid", "neighbors_mask", "av",
-            "av_valid", "road", "road_mask", "agent_size", "current_speed", "agent_type")
 
     def __init__(self, scenes: list[Scenario], windows: list[Window], cfg: PredictorConfig, chunk: int = 64) -> None:
         import torch
 
         from mpp_env.predictor.features import RoadCache, build_features, future_targets
+        from mpp_env.predictor.model import MODEL_INPUTS
 
         parts: dict[str, list[torch.Tensor]] = {}
         road_cache = RoadCache()
@@ -208,17 +207,18 @@ class FeatureCache:
             sc, ag, st = [scenes[w.scene] for w in ws], [w.agents for w in ws], [w.step for w in ws]
             batch = build_features(sc, ag, st, cfg.features, cache=road_cache)
             targets, valid, headings = future_targets(sc, ag, st, cfg.horizon, return_headings=True)
-            for key in self.KEEP:
+            for key in MODEL_INPUTS:
                 v = batch[key]
                 parts.setdefault(key, []).append(v)
             parts.setdefault("targets", []).append(targets)
             parts.setdefault("target_valid", []).append(valid)
             parts.setdefault("target_headings", []).append(headings)
         self.data = {k: torch.cat(v) for k, v in parts.items()}
+        self.input_keys = MODEL_INPUTS
         self.size = int(self.data["targets"].shape[0]) if parts else 0
 
     def batch(self, rows: torch.Tensor, device: torch.device) -> tuple[dict[str, torch.Tensor], ...]:
-        feats = {k: self.data[k][rows].to(device) for k in self.KEEP}
+        feats = {k: self.data[k][rows].to(device) for k in self.input_keys}
         return feats, self.data["targets"][rows].to(device), self.data["target_valid"][rows].to(device), \
             self.data["target_headings"][rows].to(device)
 

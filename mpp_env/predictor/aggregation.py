@@ -17,9 +17,10 @@ import math
 import numpy as np
 import torch
 
+from mpp_env.predictor.aggregation_kernel import VARIANCE_JITTER
+
 __all__ = ["aggregate_gmm", "aggregate_mixture", "greedy_coverage_centroids", "trajectory_distance"]
 
-_JITTER = 1e-4  # m^2 added to every fitted variance
 
 
 def _softmax_last(a: torch.Tensor) -> torch.Tensor:
@@ -91,8 +92,8 @@ def _covariance_table(sigma_x: torch.Tensor, sigma_y: torch.Tensor, rho: torch.T
 def _covariances(second: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
     """Fitted (xx, xy, yy) [B,M,3,H] from the weighted second moments [B,M,3,H] and means [B,M,2,H]."""
     mx, my = mean[:, :, 0], mean[:, :, 1]
-    vxx = (second[:, :, 0] - mx * mx).clamp(min=0) + _JITTER
-    vyy = (second[:, :, 2] - my * my).clamp(min=0) + _JITTER
+    vxx = (second[:, :, 0] - mx * mx).clamp(min=0) + VARIANCE_JITTER
+    vyy = (second[:, :, 2] - my * my).clamp(min=0) + VARIANCE_JITTER
     # keep |corr| < 1 under rounding (the bound needs no float64: float64 sqrt is ~4x slower here)
     lim = (vxx * vyy).to(torch.float32).sqrt_().to(vxx.dtype).mul_(0.999)
     vxy = torch.clamp(second[:, :, 1] - mx * my, min=-lim, max=lim)

@@ -15,7 +15,7 @@ import math
 import numpy as np
 from numba import njit
 
-_JITTER = 1e-4  # m^2 added to every fitted variance (as in aggregation.py)
+VARIANCE_JITTER = 1e-4  # m^2 added to every fitted variance, here and in aggregation.py's torch version
 _LOG_2PI = math.log(2.0 * math.pi)
 # Reassociation lets LLVM vectorise the sums over steps (changes rounding only); no finite-math assumptions
 # (the kernel uses infinities as initial maxima).
@@ -179,8 +179,8 @@ def _row(mu, sx, sy, rho, logw, heads, has_heads, m, tau, em_iters,
                     ayy[t] += w * (dy * dy + cyy[i, t])
             for t in range(h):
                 mx[j, t], my[j, t] = sx_[t], sy_[t]
-                vx = max(axx[t], 0.0) + _JITTER
-                vy = max(ayy[t], 0.0) + _JITTER
+                vx = max(axx[t], 0.0) + VARIANCE_JITTER
+                vy = max(ayy[t], 0.0) + VARIANCE_JITTER
                 lim = 0.999 * math.sqrt(vx * vy)  # keep |corr| < 1 under rounding
                 vxx[j, t], vyy[j, t] = vx, vy
                 vxy[j, t] = min(max(axy[t], -lim), lim)

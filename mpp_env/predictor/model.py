@@ -35,7 +35,7 @@ from mpp_env.predictor.loss import gaussian_nll, mixture_loss
 from mpp_env.predictor.output import PredictorOutput
 from mpp_env.predictor.trajectory import TrajectoryDecoder
 
-__all__ = ["MultiPathPP", "RoadEncodingCache", "CHECKPOINT_DIR", "CHECKPOINT_FORMAT"]
+__all__ = ["MultiPathPP", "RoadEncodingCache", "CHECKPOINT_DIR", "CHECKPOINT_FORMAT", "MODEL_INPUTS"]
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 CHECKPOINT_FORMAT = "mpp-predictor-checkpoint"
@@ -48,6 +48,9 @@ NORMALIZED_INPUTS = {
     "av": (STATE_DIM, STATE_CATEGORICAL, "av_valid"),
     "road": (ROAD_DIM, ROAD_CATEGORICAL, "road_mask"),
 }
+# What forward reads from a build_features batch (the keys a training cache or an env transform must carry).
+MODEL_INPUTS = ("history", "history_diff", "history_valid", "neighbors", "neighbors_valid", "neighbors_mask", "av",
+                "av_valid", "road", "road_mask", "agent_size", "current_speed", "agent_type")
 # Per column: mean and std (standardisation), low and high (the range seen in training; inputs are clipped to it).
 NORMALIZATION_STATS = ("mean", "std", "low", "high")
 UNBOUNDED = {"low": -math.inf, "high": math.inf}
