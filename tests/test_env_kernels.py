@@ -199,3 +199,34 @@ def test_kernel_cache_is_keyed_on_helper_sources(tmp_path, monkeypatch):
     assert (tmp_path / "__pycache__" / "jit_user.sources").exists()
     (tmp_path / "jit_helper.py").write_text("from numba import njit\n\n@njit(cache=True)\ndef one():\n    return 5\n")
     assert key_cache_on_sources(vars(user), "jit_helper")  # an edited helper: the user's cache is flushed
+
+
+def _search_radius_by_argsort(x, y, boxes, counts, need):
+    """The pre-selection formula of kernels._search_radius: blocks by np.argsort of their farthest corner."""
+    fx = np.maximum(np.abs(x - boxes[:, 0]), np.abs(x - boxes[:, 2]))
+    fy = np.maximum(np.abs(y - boxes[:, 1]), np.abs(y - boxes[:, 3]))
+    upper = np.where(counts == 0, np.inf, np.sqrt(fx * fx + fy * fy))
+    held = 0
+    for k in np.argsort(upper):
+        if not np.isfinite(upper[k]):
+            break
+        held += counts[k]
+        if held >= need:
+            return upper[k]
+    return np.inf
+
+
+def test_search_radius_equals_the_argsort_walk():
+    """Random blocks, empty blocks, tied corners (copied boxes) and needs beyond what the blocks hold."""
+    for trial in range(200):
+        nb = int(RNG.integers(1, 40))
+        lo = RNG.uniform(-100, 100, (nb, 2)).round(int(RNG.integers(0, 3)))
+        boxes = np.concatenate([lo, lo + RNG.uniform(0, 30, (nb, 2)).round(1)], 1)
+        if trial % 3 == 0:
+            boxes[nb // 2:] = boxes[0]  # ties
+        counts = RNG.integers(0, 33, nb) * (RNG.random(nb) > 0.2)
+        x, y = RNG.uniform(-120, 120, 2).round(1)
+        need = int(RNG.integers(1, max(2, counts.sum() + 5)))
+        lower, upper = np.empty(nb), np.empty(nb)
+        got = kernels._search_radius(x, y, boxes, counts.astype(np.int64), need, lower, upper)
+        assert got == _search_radius_by_argsort(x, y, boxes, counts, need)

@@ -237,14 +237,23 @@ def _search_radius(x: float, y: float, boxes: np.ndarray, counts: np.ndarray, ne
         lower[k] = math.sqrt(dx * dx + dy * dy)
         fx, fy = max(abs(x - lo_x), abs(x - hi_x)), max(abs(y - lo_y), abs(y - hi_y))
         upper[k] = math.sqrt(fx * fx + fy * fy)
-    held = 0
-    for k in np.argsort(upper):
-        if not np.isfinite(upper[k]):
-            break
-        held += counts[k]
+    # The blocks by ascending farthest corner, one tie group at a time (the smallest value above the last), until
+    # they hold `need`: what iterating np.argsort(upper) gave (a tie group's order cannot change the answer), in a
+    # few passes for the few blocks needed, and without compiling numba's generic argsort (~3 s on a first run).
+    held, last = 0, -np.inf
+    while True:
+        value = np.inf
+        for k in range(nb):
+            if last < upper[k] < value:
+                value = upper[k]
+        if value == np.inf:
+            return np.inf
+        for k in range(nb):
+            if upper[k] == value:
+                held += counts[k]
         if held >= need:
-            return upper[k]
-    return np.inf
+            return value
+        last = value
 
 
 @njit(cache=True)
