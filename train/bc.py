@@ -70,15 +70,15 @@ class Config:
     """Behaviour cloning of the MPPReplay expert (inverse-dynamics actions)."""
 
     data: str = "default"  # store path or dataset name
-    out: str = "runs/bc"
-    seed: int = 0
-    device: str = "cpu"
+    out: str = "runs/bc"  # run folder: policy.pt, TensorBoard logs, config.json, scalars.jsonl
+    seed: int = 0  # seeds Python, numpy and torch (the same seed gives the same run)
+    device: str = "cpu"  # torch device: cpu | cuda | cuda:N
     threads: int = 1  # torch CPU threads (the CPUs are shared)
     minutes: float = 5.0  # training wall-clock budget (collection and evaluation not counted; unused with max_steps)
     kind: str = "set"  # policy encoder: set | mlp
     use_prediction: bool = True  # False: the prediction-blind twin (env built without `prediction`)
     predictor: str = "default"  # predictor checkpoint for the env's forecasts ("none": no predictor)
-    forecast_every: int = 1
+    forecast_every: int = 1  # the env forecasts every N steps (in between, forecasts advance one step)
     terminate_on: str = "collision"  # comma-separated episode ends: collision, offroad, goal ("" = none)
     holdout_fraction: float = 0.2  # the last fraction of the store's scenarios is held out
     holdout_seeds_from: int = -1  # >= 0: hold out instead the scenes whose metadata seed is >= this
@@ -88,14 +88,14 @@ class Config:
     dart_passes: int = 1  # extra passes over the training scenes with noisy executed actions
     dart_noise: float = 0.15  # std of the executed-action noise in those passes
     loss: str = "nll"  # nll | mse
-    batch_size: int = 256
-    lr: float = 1e-3
-    weight_decay: float = 1e-5
-    width: int = 64
-    num_blocks: int = 2
+    batch_size: int = 256  # expert pairs per gradient step
+    lr: float = 1e-3  # peak AdamW learning rate
+    weight_decay: float = 1e-5  # AdamW weight decay
+    width: int = 64  # policy encoder width
+    num_blocks: int = 2  # policy encoder blocks
     read_embedding: bool = False  # the aware policy also reads the predictor's embedding (measured: it then reacts
     # to forecasts being present more than to what they say; see policies/checkpoints/README.md)
-    eval_every_minutes: float = 2.5
+    eval_every_minutes: float = 2.5  # closed-loop evaluation on the held-out scenes every N training minutes
     max_steps: int = 0  # > 0: exactly this many gradient steps, the lr schedule over them (twins get equal steps)
     forecast_dropout: float = 0.1  # share of agents' forecasts masked in each training batch (aware policy only)
     dataset_cache: str = ""  # a file for the expert pairs: loaded if it exists, else written after collection
@@ -292,7 +292,7 @@ def run(cfg: Config) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from train.common import parse_config
+    from train.config import parse_config
 
     run(parse_config(Config, argv, prog="python -m train.bc"))
     return 0

@@ -3,32 +3,30 @@ TensorBoard logging with the run's config, and observation dicts -> TensorDicts.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import random
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, NamedTuple, TypeVar
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 from tensordict import TensorDict
 
 from mpp_env.data.splits import split_ids
-
-C = TypeVar("C")
+from train.config import parse_config  # noqa: F401  (re-exported for train.ppo and train.mappo)
 
 
 @dataclasses.dataclass
 class RunConfig:
     """The settings every RL trainer shares (each trainer's Config subclasses it, overriding defaults)."""
 
-    data: str = "default"
-    out: str = "runs/run"
-    seed: int = 0
-    device: str = "cpu"
+    data: str = "default"  # scenario store folder, or `default` (the embedded synthetic scenes) or `bench`
+    out: str = "runs/run"  # run folder: checkpoints, TensorBoard logs, config.json, scalars.jsonl
+    seed: int = 0  # seeds Python, numpy and torch (the same seed gives the same run)
+    device: str = "cpu"  # torch device of the learner: cpu | cuda | cuda:N
     threads: int = 1  # torch CPU threads (the CPUs are shared)
     minutes: float = 10.0  # wall-clock budget of the training loop
     max_iters: int = 0  # stop after this many iterations (0 = time budget only)
@@ -39,16 +37,16 @@ class RunConfig:
 class PPOSettings(RunConfig):
     """RunConfig + the clipped-PPO hyperparameters train.ppo, train.mappo and train.joint share."""
 
-    epochs: int = 4
-    minibatch_size: int = 256
+    epochs: int = 4  # PPO epochs over each collected batch
+    minibatch_size: int = 256  # transitions per gradient step
     lr: float = 3e-5  # fine-tuning a BC policy: 1e-4 traded collisions for speed in train.ppo's measured runs
-    critic_lr: float = 5e-4
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_epsilon: float = 0.2
-    entropy_coeff: float = 0.0
-    critic_coeff: float = 0.5
-    max_grad_norm: float = 0.5
+    critic_lr: float = 5e-4  # Adam learning rate of the critic
+    gamma: float = 0.99  # discount per env step
+    gae_lambda: float = 0.95  # GAE lambda of the advantages
+    clip_epsilon: float = 0.2  # PPO ratio clip
+    entropy_coeff: float = 0.0  # weight of the entropy bonus (0: off)
+    critic_coeff: float = 0.5  # weight of the critic's l2 loss
+    max_grad_norm: float = 0.5  # gradient norm clip
 
 
 def ppo_loss(cfg: PPOSettings, actor: torch.nn.Module, critic: torch.nn.Module) -> torch.nn.Module:
@@ -64,28 +62,6 @@ def actor_critic_groups(cfg: PPOSettings, actor: torch.nn.Module, critic: torch.
     """Adam parameter groups: the actor at `lr`, the critic at `critic_lr`."""
     return [{"params": list(actor.parameters()), "lr": cfg.lr},
             {"params": list(critic.parameters()), "lr": cfg.critic_lr}]
-
-
-def parse_config(cls: type[C], argv: Sequence[str] | None = None, prog: str | None = None) -> C:
-    """The dataclass `cls` with every field settable as `--field-name VALUE` (bools: true/false)."""
-    parser = argparse.ArgumentParser(prog=prog, description=(cls.__doc__ or "").strip())
-    for f in dataclasses.fields(cls):
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(default, bool):
-            parser.add_argument(flag, type=_bool, default=default, metavar="BOOL", help=f"(default {default})")
-        else:
-            kind = type(default) if default is not None else str
-            parser.add_argument(flag, type=kind, default=default, help=f"(default {default})")
-    return cls(**vars(parser.parse_args(argv)))
-
-
-def _bool(text: str) -> bool:
-    if text.lower() in ("1", "true", "yes", "on"):
-        return True
-    if text.lower() in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
 
 
 def seed_everything(seed: int) -> None:

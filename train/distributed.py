@@ -211,19 +211,19 @@ def serve_worker(rank: int, num_workers: int, master_addr: str, tcp_port: int, b
 class Config:
     """Smoke run and throughput of distributed collection with the shipped prediction-aware policy."""
 
-    workers: int = 2
-    iters: int = 3
-    envs_per_worker: int = 4
+    workers: int = 2  # collector processes
+    iters: int = 3  # batches collected (the workers' weights are updated after each)
+    envs_per_worker: int = 4  # scenes each worker steps together
     steps: int = 32  # steps per env per batch: a batch is workers (async: 1) x envs_per_worker x steps frames
-    policy: str = "policies/checkpoints/set_aware.pt"
-    data: str = "default"
-    predictor: str = "default"
-    sync: bool = True
-    launcher: str = "mp"
+    policy: str = "policies/checkpoints/set_aware.pt"  # policy checkpoint the workers run
+    data: str = "default"  # scenario store folder, or `default`
+    predictor: str = "default"  # predictor checkpoint for the workers' forecasts ("none": no predictor)
+    sync: bool = True  # synchronous collection (false: asynchronous, one worker's batch at a time)
+    launcher: str = "mp"  # how workers start: mp (local processes) | submitit | submitit_delayed
     port: int = 0  # 0: a free port (or $TCP_PORT); give it for submitit_delayed, the workers need it
-    seed: int = 0
+    seed: int = 0  # seeds the trainer and, offset by rank, each worker
     worker_rank: int = 0  # > 0: serve as that worker of a submitit_delayed trainer at --master-addr --port
-    master_addr: str = "localhost"
+    master_addr: str = "localhost"  # the trainer's host, for workers started elsewhere (submitit_delayed)
 
 
 def run(cfg: Config) -> dict[str, float]:
@@ -274,7 +274,7 @@ def run(cfg: Config) -> dict[str, float]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from train.common import parse_config
+    from train.config import parse_config
 
     run(parse_config(Config, argv, prog="python -m train.distributed"))
     return 0

@@ -65,22 +65,22 @@ class Config(PPOSettings):
     policy_grad: str = "auto"  # recomputed with gradients: ego (embedding) | all (~9x cost) | auto (ego if read)
     predictor_lr: float = 2e-5  # 1e-4 drifted the forecasts (minFDE6 +2% in 10 minutes); 2e-5 did not
     predictor_batch_size: int = 64  # predictor windows per PPO minibatch
-    predictor_grad_clip: float = 5.0
+    predictor_grad_clip: float = 5.0  # gradient norm clip of the predictor's update
     window_stride: int = 10  # sliding windows over the logs (train/predictor.py)
     max_cache_samples: int = 20_000  # predictor training samples whose features are cached
     max_val_windows: int = 400  # held-out predictor windows evaluated
     forecast_every: int = 1  # kept for the eval env; the transform forecasts every step
-    terminate_on: str = "collision"
-    holdout_fraction: float = 0.2
-    holdout_seeds_from: int = -1
-    max_train_scenarios: int = 0
-    max_eval_scenarios: int = 48
-    num_envs: int = 8
-    rollout_steps: int = 64
+    terminate_on: str = "collision"  # comma-separated episode ends: collision, offroad, goal ("" = none)
+    holdout_fraction: float = 0.2  # the last fraction of the store's scenarios is held out
+    holdout_seeds_from: int = -1  # >= 0: hold out instead the scenes whose metadata seed is >= this
+    max_train_scenarios: int = 0  # 0 = all training scenarios
+    max_eval_scenarios: int = 48  # held-out scenarios per closed-loop evaluation (0 = all)
+    num_envs: int = 8  # scenes stepped together by the collector
+    rollout_steps: int = 64  # steps per env per PPO iteration
     critic_warmup_iters: int = 2  # with --init: iterations fitting only the critic (and the predictor)
-    eval_every: int = 10
+    eval_every: int = 10  # iterations between closed-loop evaluations
     width: int = 64  # without --init
-    num_blocks: int = 2
+    num_blocks: int = 2  # policy encoder blocks (without --init)
 
 
 def env_options(cfg: Config) -> dict[str, Any]:
@@ -293,7 +293,7 @@ def save_checkpoints(out: Path, actor: Any, critic: Any, model: Any, cfg: Config
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from train.common import parse_config
+    from train.config import parse_config
 
     run(parse_config(Config, argv, prog="python -m train.joint"))
     return 0

@@ -22,11 +22,12 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
 from mpp_env.checkpoint_io import load_checkpoint
+from train.config import add_config_arguments, config_from_namespace, parse_config
 
 if TYPE_CHECKING:  # torch and the model load lazily, so `mpp --help` stays fast
     import torch
@@ -38,73 +39,48 @@ if TYPE_CHECKING:  # torch and the model load lazily, so `mpp --help` stays fast
 
 @dataclass
 class Args:
-    """Hyperparameters and paths; every field is a command-line flag."""
+    """Train the MultiPath++ predictor on scenario stores (`mpp predictor train` / `python -m train.predictor`).
+    Adam, batch 64, lr 1e-3 with a 100-step warm-up then a cosine decay to 1% over the budget (printed at the
+    start); TensorBoard logs in CKPT.tb, resumable state in CKPT.state.pt."""
 
-    data: list[str] = field(default_factory=list)
-    out: str = "predictor.pt"
-    config: str = "small"
-    max_steps: int | None = None
-    max_minutes: float | None = None
-    epochs: float | None = None  # when no step/time budget is given: 10 epochs
-    batch_size: int = 64  # global batch (split across processes)
-    lr: float = 1e-3  # peak learning rate of the schedule
-    lr_halve_epochs: float | None = None  # the paper's schedule (halve every N epochs) instead of cosine
-    warmup_steps: int = 100
-    grad_clip: float = 5.0
-    seed: int = 0
-    device: str = "cpu"
-    val_fraction: float = 0.1
-    split: str = "random"
-    window_stride: int = 10
-    max_cache_samples: int = 60_000
-    eval_every: int = 1000
-    checkpoint_every: int = 250
-    max_val_windows: int = 400
-    log_dir: str | None = None
-    resume: bool = True
-    init: str | None = None
-    threads: int | None = None
-    quiet: bool = False
+    data: list[str] = field(default_factory=list, metadata={"required": True, "metavar": "STORE",
+                                                            "help": "scenario store folders (or `default`)"})
+    out: str = field(default="predictor.pt", metadata={"required": True, "metavar": "CKPT",
+                                                       "help": "checkpoint to write (training state: CKPT.state.pt)"})
+    config: str = "small"  # predictor preset: small, paper or a small-<ablation> (PredictorConfig.presets())
+    max_steps: int | None = None  # stop after this many optimizer steps
+    max_minutes: float | None = None  # stop after this much wall-clock time
+    epochs: float | None = None  # stop after this many epochs (10 when no step or time budget is given)
+    batch_size: int = 64  # global batch, split across processes (paper: 64)
+    lr: float = 1e-3  # peak Adam learning rate of the schedule (paper: 2e-4)
+    lr_halve_epochs: float | None = field(default=None, metadata={
+        "help": "the paper's schedule, tied to WOMD's size: halve the lr every N epochs (default: cosine decay to 1% "
+                "over the budget, whatever the store's size)"})
+    warmup_steps: int = 100  # linear warm-up steps of the cosine schedule
+    grad_clip: float = 5.0  # gradient norm clip (0: off)
+    seed: int = 0  # torch and sampling seed (each process adds its rank)
+    device: str = "cpu"  # cpu | cuda | cuda:N
+    val_fraction: float = 0.1  # fraction of the scenes held out for validation
+    split: Literal["random", "time"] = "random"  # validation split of the scenes (time: the latest scenes)
+    window_stride: int = 10  # sliding-window stride in long logs
+    max_cache_samples: int = 60_000  # samples whose features are cached per epoch (a random subset beyond that)
+    eval_every: int = 1000  # validate every N steps
+    checkpoint_every: int = 250  # save every N steps
+    max_val_windows: int = 400  # validation windows evaluated
+    log_dir: str | None = None  # TensorBoard folder (default: CKPT.tb)
+    resume: bool = True  # continue from an existing CKPT.state.pt (`--no-resume`: start afresh)
+    init: str | None = None  # start from this checkpoint's weights and normalisation
+    threads: int | None = None  # torch threads per process (default: the CPUs divided among the processes)
+    quiet: bool = False  # no progress bar
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The trainer's flags (shared by `mpp predictor train` and `python -m train.predictor`)."""
-    d = Args()
-    p.add_argument("--data", nargs="+", required=True, metavar="STORE", help="scenario store folders (or `default`)")
-    p.add_argument("--out", required=True, metavar="CKPT", help="checkpoint to write (training state: CKPT.state.pt)")
-    p.add_argument("--config", default=d.config, help="predictor preset: small, paper or a small-<ablation> "
-                   "(PredictorConfig.presets())")
-    p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps")
-    p.add_argument("--max-minutes", type=float, default=None, help="stop after this much wall-clock time")
-    p.add_argument("--epochs", type=float, default=None, help="stop after this many epochs (default 10 if no budget)")
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help="global batch size (paper: 64)")
-    p.add_argument("--lr", type=float, default=d.lr, help=f"peak Adam learning rate (default {d.lr:g}; paper: 2e-4)")
-    p.add_argument("--lr-halve-epochs", type=float, default=None,
-                   help="the paper's schedule, tied to WOMD's size: halve the lr every N epochs (default: cosine "
-                        "decay to 1%% over the budget, whatever the store's size)")
-    p.add_argument("--warmup-steps", type=int, default=d.warmup_steps,
-                   help=f"linear warm-up steps of the cosine schedule (default {d.warmup_steps})")
-    p.add_argument("--grad-clip", type=float, default=d.grad_clip, help="gradient norm clip (0: off)")
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--device", default=d.device, help="cpu | cuda | cuda:N")
-    p.add_argument("--val-fraction", type=float, default=d.val_fraction, help="scenes held out for validation")
-    p.add_argument("--split", choices=["random", "time"], default=d.split, help="validation split of the scenes")
-    p.add_argument("--window-stride", type=int, default=d.window_stride, help="sliding-window stride in long logs")
-    p.add_argument("--max-cache-samples", type=int, default=d.max_cache_samples,
-                   help="samples whose features are cached per epoch (a random subset of windows beyond that)")
-    p.add_argument("--eval-every", type=int, default=d.eval_every, help="validate every N steps")
-    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="save every N steps")
-    p.add_argument("--max-val-windows", type=int, default=d.max_val_windows, help="validation windows evaluated")
-    p.add_argument("--log-dir", default=None, help="TensorBoard folder (default: CKPT.tb)")
-    p.add_argument("--no-resume", dest="resume", action="store_false", help="ignore an existing CKPT.state.pt")
-    p.add_argument("--init", default=None, help="start from this checkpoint's weights and normalisation")
-    p.add_argument("--threads", type=int, default=None, help="torch threads per process")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_config_arguments(p, Args)
 
 
 def args_from_namespace(ns: argparse.Namespace) -> Args:
-    known = {f for f in Args.__dataclass_fields__}
-    return Args(**{k: v for k, v in vars(ns).items() if k in known})
+    return config_from_namespace(Args, ns)
 
 
 # ---- distributed -------------------------------------------------------------------------
@@ -162,9 +138,10 @@ def load_scenarios(paths: list[str]) -> list[Scenario]:
 def split_scenes(scenes: list[Scenario], fraction: float, kind: str, seed: int) -> tuple[list[int], list[int]]:
     """Train and validation scene indices. `time`: ordered by (scene, first frame), the last
     `fraction` validates and training scenes whose frames reach into the validation period are dropped."""
+    from mpp_env.data.splits import holdout_count
+
     n = len(scenes)
-    n_val = int(round(n * fraction)) if n > 1 and fraction > 0 else 0
-    n_val = min(max(n_val, 1 if fraction > 0 and n > 1 else 0), n - 1)
+    n_val = holdout_count(n, fraction) if n > 1 else 0
     if kind == "random":
         order = np.random.default_rng(seed).permutation(n)
         return sorted(order[n_val:].tolist()), sorted(order[:n_val].tolist())
@@ -396,12 +373,22 @@ def train(args: Args) -> dict[str, Any]:
                         file=sys.stderr)
 
     start = time.time()
-    perm, pos, cache_epoch = torch.randperm(cache.size), 0, 0
+    perm, pos = torch.randperm(cache.size), 0
     last_val: dict[str, float] = {}
     stats: dict[str, float] = {}
 
     def elapsed() -> float:
         return elapsed_before + time.time() - start
+
+    def run_validation() -> None:
+        """Validate on the main process and log the headline metrics (kept in `last_val` for the checkpoint)."""
+        nonlocal last_val
+        if not (d.main and val_windows):
+            return
+        last_val = validate(model, val_scenes, val_windows, device, val_cache)
+        for k in ("loss", "minADE6", "minFDE6", "miss_rate6"):
+            if k in last_val and writer is not None:
+                writer.add_scalar(f"val/{k}", last_val[k], step)
 
     def checkpoint(final: bool = False) -> None:
         if not d.main:
@@ -417,7 +404,6 @@ def train(args: Args) -> dict[str, Any]:
         if any_rank(out_of_budget, d):
             break
         if pos + local_batch > cache.size:  # next epoch of this shard: reshuffle (resample if capped)
-            cache_epoch += 1
             if window_samples(shard) > per_rank_cap:
                 cache = FeatureCache(train_scenes, subsample_windows(shard, per_rank_cap, rng), cfg)
             perm, pos = torch.randperm(cache.size), 0
@@ -452,22 +438,14 @@ def train(args: Args) -> dict[str, Any]:
             if step % 10 == 0:
                 progress.set_postfix(loss=f"{stats.get('loss', float('nan')):.3f}", lr=f"{lr:.1e}",
                                      epoch=f"{epoch:.2f}")
-        if d.main and val_windows and args.eval_every > 0 and step % args.eval_every == 0:
-            last_val = validate(model, val_scenes, val_windows, device, val_cache)
-            for k in ("loss", "minADE6", "minFDE6", "miss_rate6"):
-                if k in last_val and writer is not None:
-                    writer.add_scalar(f"val/{k}", last_val[k], step)
+        if args.eval_every > 0 and step % args.eval_every == 0:
+            run_validation()
         if args.checkpoint_every > 0 and step % args.checkpoint_every == 0:
             checkpoint()
 
     if progress is not None:
         progress.close()
-    if d.main and val_windows:
-        last_val = validate(model, val_scenes, val_windows, device, val_cache)
-        if writer is not None:
-            for k in ("loss", "minADE6", "minFDE6", "miss_rate6"):
-                if k in last_val:
-                    writer.add_scalar(f"val/{k}", last_val[k], step)
+    run_validation()
     checkpoint(final=True)
     summary = {"steps": step, "minutes": round(elapsed() / 60, 2), "samples": total_samples,
                "checkpoint": str(args.out), "val": last_val, "world_size": d.world}
@@ -482,9 +460,7 @@ def train(args: Args) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m train.predictor", description=__doc__.split("\n")[0])
-    add_arguments(parser)
-    train(args_from_namespace(parser.parse_args(argv)))
+    train(parse_config(Args, argv, prog="python -m train.predictor"))
     return 0
 
 

@@ -38,34 +38,34 @@ class Config(RunConfig):
     out: str = "runs/sac"
     kind: str = "set"  # without --init: set | mlp
     use_prediction: bool = True  # without --init
-    predictor: str = "default"
-    forecast_every: int = 1
+    predictor: str = "default"  # predictor checkpoint for the env's forecasts ("none": no predictor)
+    forecast_every: int = 1  # the env forecasts every N steps
     terminate_on: str = "collision"  # comma-separated episode ends: collision, offroad, goal ("" = none)
-    holdout_fraction: float = 0.2
+    holdout_fraction: float = 0.2  # the last fraction of the store's scenarios is held out
     holdout_seeds_from: int = -1  # >= 0: hold out instead the scenes whose metadata seed is >= this
-    max_train_scenarios: int = 0
-    max_eval_scenarios: int = 48
-    num_envs: int = 8
+    max_train_scenarios: int = 0  # 0 = all training scenarios
+    max_eval_scenarios: int = 48  # held-out scenarios per closed-loop evaluation (0 = all)
+    num_envs: int = 8  # scenes stepped together by the collector
     steps_per_iter: int = 8  # steps per env per iteration: frames_per_batch = num_envs x steps_per_iter
     updates_per_iter: int = 16  # gradient steps per iteration (update-to-data ratio = this / frames_per_batch)
     buffer_size: int = 20_000  # transitions (one with forecasts holds ~80 kB: observation and next observation)
-    batch_size: int = 64
+    batch_size: int = 64  # transitions per gradient step
     warmup_frames: int = 512  # frames collected before the first update (random actions without --init)
     q_warmup_updates: int = 200  # with --init: updates fitting only the Q-networks (and alpha)
     bc_coeff: float = 1.0  # with --init: weight of |mean action - initial policy's mean action|^2 (0: plain SAC)
-    actor_lr: float = 3e-5
-    q_lr: float = 3e-4
-    alpha_lr: float = 3e-4
-    alpha_init: float = 0.01
-    gamma: float = 0.99
+    actor_lr: float = 3e-5  # Adam learning rate of the actor
+    q_lr: float = 3e-4  # Adam learning rate of the Q-networks
+    alpha_lr: float = 3e-4  # Adam learning rate of the entropy temperature
+    alpha_init: float = 0.01  # initial entropy temperature
+    gamma: float = 0.99  # discount per env step
     tau: float = 0.005  # target-network soft update rate
     q_hidden: int = 256  # width of the two hidden layers of the Q head
     q_encoder_from_actor: bool = True  # start the Q encoders from the actor's encoder weights
-    max_grad_norm: float = 1.0
+    max_grad_norm: float = 1.0  # gradient norm clip
     vmap_q: bool = True  # vmap over the twin Q parameters (False: SACLoss's plain loop, deactivate_vmap)
     eval_every: int = 40  # iterations between closed-loop evaluations
-    width: int = 64
-    num_blocks: int = 2
+    width: int = 64  # policy encoder width (without --init)
+    num_blocks: int = 2  # policy encoder blocks (without --init)
 
 
 def run(cfg: Config) -> dict[str, Any]:
@@ -231,7 +231,7 @@ def save_checkpoint(out: Path, actor: Any, loss_module: Any, extra: dict[str, An
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from train.common import parse_config
+    from train.config import parse_config
 
     run(parse_config(Config, argv, prog="python -m train.sac"))
     return 0

@@ -39,12 +39,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     pred = sub.add_parser("predictor", help="train and evaluate the MultiPath++ predictor")
     pred_sub = pred.add_subparsers(dest="predictor_command", metavar="PREDICTOR_COMMAND", required=True)
 
-    tr = pred_sub.add_parser("train", help="train a predictor on scenario stores (torchrun-able)",
-                             description="Adam, batch 64, lr 1e-3 with a 100-step warm-up and a cosine decay to 1%% "
-                             "over the budget (--max-steps / --max-minutes; printed at the start); TensorBoard logs "
-                             "in CKPT.tb, resumable state in CKPT.state.pt.")
-    from train.predictor import add_arguments
+    from train.predictor import Args, add_arguments
 
+    tr = pred_sub.add_parser("train", help="train a predictor on scenario stores (torchrun-able)",
+                             description=" ".join((Args.__doc__ or "").split()))
     add_arguments(tr)
     tr.set_defaults(func=run_train)
 
