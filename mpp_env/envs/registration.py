@@ -13,4 +13,4 @@ def register_envs() -> None:
     if "MPPHighway-v0" not in registry:
         # Live highway-env traffic with MPPReplay's observation; kwargs: env_id (highway-fast-v0, merge-v0,
         # roundabout-v0, intersection-v0, ...), config, predictor, observation, max_agents, ...
-        register(id="MPPHighway-v0", entry_point="mpp_env.wrappers:make_highway", disable_env_checker=False)
+        register(id="MPPHighway-v0", entry_point="mpp_env.envs.live_highway:make_highway", disable_env_checker=False)

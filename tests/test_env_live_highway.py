@@ -1,4 +1,4 @@
-"""mpp_env.wrappers.PredictionObservation / MPPHighway-v0 on live highway-env traffic, and RecordVideo."""
+"""mpp_env.envs.live_highway.PredictionObservation / MPPHighway-v0 on live highway-env traffic, and RecordVideo."""
 
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ def test_highway_fast_observation_matches_mpp_replay(model):
     import highway_env  # noqa: F401
 
     from mpp_env.envs.replay import MPPReplay
-    from mpp_env.wrappers import PredictionObservation
+    from mpp_env.envs.live_highway import PredictionObservation
 
     env = PredictionObservation(gym.make("highway-fast-v0"), predictor=model, forecast_horizon=10)
     replay = MPPReplay(data=[__import__("mpp_env.data.random_scenario", fromlist=["x"]).random_scenario(0)],
@@ -62,7 +62,7 @@ def test_live_history_tracks_vehicles_in_the_canonical_frame(model):
     import highway_env  # noqa: F401
 
     from mpp_env.data.formats import highway_env as hwc
-    from mpp_env.wrappers import PredictionObservation
+    from mpp_env.envs.live_highway import PredictionObservation
 
     env = PredictionObservation(gym.make("highway-fast-v0"), predictor=None)
     env.reset(seed=1)
@@ -80,7 +80,7 @@ def test_live_history_tracks_vehicles_in_the_canonical_frame(model):
 def test_other_highway_envs(model, env_id):
     import highway_env  # noqa: F401
 
-    from mpp_env.wrappers import PredictionObservation
+    from mpp_env.envs.live_highway import PredictionObservation
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
