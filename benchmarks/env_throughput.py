@@ -4,6 +4,12 @@ every 5 steps, on the default data and on WOMD-sized random scenes, beside highw
 highway-fast-v0 (default config: 1 s simulated per step) measured in the same run; random actions.
 
     python benchmarks/env_throughput.py [--seconds 5] [--threads 1] [--predictor default|random]
+    python benchmarks/env_throughput.py --thread-rounds 6   # only: the predictor-thread comparison below
+
+`--thread-rounds N` measures instead `mpp_env.make_vec(16)` exactly as the README shows (default data and
+predictor, forecasts every step, torch left at its default) in N rounds that alternate highway-fast-v0 with the
+env under each predictor thread setting (`mpp_env.envs.prediction.PREDICTOR_THREADS`: 1, 2, None = torch's
+default), so that the machine's load drifts out of the ratios.
 
 Targets (16 scenes batched, against highway-fast-v0's simulated s/s): no prediction >= 50x,
 prediction every step >= 2x, every 5 steps >= 6x. Peak memory is the process's max RSS so far.
@@ -84,6 +90,77 @@ def measure(num_envs: int, scenes: list, options: dict, seconds: float, warmup: 
     return steps / wall, steps * env.num_envs / wall, resets
 
 
+class HighwayFast:
+    """One highway-fast-v0 env (default config, random actions) run for a few seconds at a time."""
+
+    def __init__(self) -> None:
+        import gymnasium as gym
+        import highway_env  # noqa: F401
+
+        self.env = gym.make("highway-fast-v0")
+        self.env.reset(seed=0)
+        self.env.action_space.seed(0)
+        self.sim_per_step = 1.0 / self.env.unwrapped.config["policy_frequency"]
+
+    def sim_rate(self, seconds: float) -> float:
+        """Simulated seconds per wall-clock second over `seconds`."""
+        steps, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            _, _, terminated, truncated, _ = self.env.step(self.env.action_space.sample())
+            steps += 1
+            if terminated or truncated:
+                self.env.reset()
+        return steps * self.sim_per_step / (time.perf_counter() - start)
+
+
+def thread_rounds(rounds: int, seconds: float, warmup: float) -> None:
+    """Alternating rounds: highway-fast-v0, then make_vec(16) (as the README calls it) under each predictor
+    thread setting, the order reversed every other round; prints each setting's ratio to highway-fast-v0."""
+    import torch
+
+    import mpp_env
+    from mpp_env.envs import prediction
+
+    settings = {"1": 1, "2": 2, f"default ({torch.get_num_threads()})": None}
+    hw = HighwayFast()
+    vec = mpp_env.make_vec(16)
+    dt = float(np.mean([sc.dt for sc in default_scenes(16)[0]]))  # the default data's step
+    vec.reset(seed=0)
+    vec.action_space.seed(0)
+    start = time.perf_counter()
+    while time.perf_counter() - start < warmup:
+        vec.step(vec.action_space.sample())
+
+    def vec_sim_rate() -> float:
+        steps, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            vec.step(vec.action_space.sample())
+            steps += 1
+        return steps * vec.num_envs * dt / (time.perf_counter() - t0)
+
+    ratios: dict[str, list[float]] = {k: [] for k in settings}
+    print(f"make_vec(16), README defaults, forecasts every step; {rounds} rounds of {seconds:g} s per setting "
+          f"alternating with highway-fast-v0; torch's own setting: {torch.get_num_threads()} threads")
+    for r in range(rounds):
+        hw_rate = hw.sim_rate(seconds)
+        names = list(settings) if r % 2 == 0 else list(settings)[::-1]
+        line = [f"round {r}: highway-fast-v0 {hw_rate:.1f} sim s/s"]
+        for name in names:
+            prediction.PREDICTOR_THREADS = settings[name]
+            rate = vec_sim_rate()
+            ratios[name].append(rate / hw_rate)
+            line.append(f"threads {name} {rate:.1f} ({rate / hw_rate:.2f}x)")
+        print("; ".join(line), flush=True)
+    prediction.PREDICTOR_THREADS = 1
+    base = ratios[list(settings)[-1]]
+    print("\nmedian x highway-fast-v0 per setting (and per round relative to torch's default):")
+    for name, values in ratios.items():
+        rel = [v / b for v, b in zip(values, base)]
+        print(f"  threads {name:<12} {np.median(values):5.2f}x   vs default {np.median(rel):5.2f}x "
+              f"(rounds {min(rel):.2f}-{max(rel):.2f})")
+    print(f"torch threads after the run: {torch.get_num_threads()} (unchanged by the env)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=5.0, help="wall time per measurement")
@@ -91,7 +168,12 @@ def main() -> None:
     parser.add_argument("--predictor", default="default", help="'default' checkpoint, a path, or 'random' init")
     parser.add_argument("--batches", default="1,16")
     parser.add_argument("--warmup", type=float, default=3.0, help="seconds of warm-up per row (caches fill)")
+    parser.add_argument("--thread-rounds", type=int, default=0,
+                        help="only the alternating predictor-thread comparison, this many rounds")
     args = parser.parse_args()
+    if args.thread_rounds:
+        thread_rounds(args.thread_rounds, args.seconds, args.warmup)
+        return
 
     import torch
 

@@ -88,3 +88,27 @@ def test_road_encodings_of_ended_episodes_are_dropped(scenes, model):
     assert episodes >= 4
     live = {(b, int(vec.forecaster.episode[b])) for b in range(2)}
     assert store and all((k[0], k[1]) in live for k in store)  # only the running episodes' agents remain
+
+
+@pytest.mark.parametrize("setting", [1, 2, None])
+def test_predictor_calls_run_at_the_thread_setting_and_restore_the_callers(scenes, model, monkeypatch, setting):
+    """PREDICTOR_THREADS holds during the predictor call only; the caller's torch setting (3 here) is untouched."""
+    seen = []
+    monkeypatch.setattr(prediction, "PREDICTOR_THREADS", setting)
+    before = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        vec = mpp_env.make_vec(2, data=scenes[:2], predictor=model)
+        build = vec.forecaster.build_features
+        vec.forecaster.build_features = lambda *a, **k: seen.append(torch.get_num_threads()) or build(*a, **k)
+        vec.reset(seed=0)
+        vec.step(vec.action_space.sample())
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)
+    assert seen and set(seen) == {3 if setting is None else setting}
+
+
+def test_default_predictor_threads_is_one():
+    """One thread was the fastest setting measured for the env's small predictor batches (BENCHMARKS.md)."""
+    assert prediction.PREDICTOR_THREADS == 1

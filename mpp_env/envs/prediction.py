@@ -15,6 +15,8 @@ torch and the predictor are imported here only, when an env with a predictor is 
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +59,25 @@ def simulated_scenario(engine: SceneBatch, b: int, upto: int | None = None, star
 
 
 RESET_CACHE_SIZE = 512  # first-step forecasts kept (about 0.1 MB each)
+# torch intra-op threads for the env's predictor calls (None: whatever torch is set to). The calls are many small
+# batches (tens to hundreds of agents), for which extra threads cost more in hand-off than they save; one thread
+# was the fastest setting measured (docs/BENCHMARKS.md, "Predictor threads"). Only this call is affected: the
+# caller's torch setting is restored when the call returns.
+PREDICTOR_THREADS: int | None = 1
+
+
+@contextmanager
+def torch_threads(torch: Any, threads: int | None) -> Iterator[None]:
+    """Run the block with torch's intra-op thread count at `threads` (None: unchanged), restoring it after."""
+    before = torch.get_num_threads()
+    if threads is None or threads == before:
+        yield
+        return
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 class PredictorUnavailableError(RuntimeError):
@@ -66,7 +87,10 @@ class PredictorUnavailableError(RuntimeError):
 def load_predictor(predictor: Any) -> Any:
     """A MultiPathPP model from `default`, a checkpoint path, or a model instance (returned as is)."""
     from mpp_env.predictor import MultiPathPP
+    from mpp_env.predictor.fused import FastPredictor
 
+    if isinstance(predictor, FastPredictor):
+        predictor = predictor.model
     if isinstance(predictor, MultiPathPP):
         return predictor.eval()
     name = str(predictor)
@@ -101,11 +125,15 @@ class Forecaster:
 
         from mpp_env.data.random_scenario import random_scenario
         from mpp_env.predictor.features import RoadCache, build_features, build_road_features
+        from mpp_env.predictor.fused import FastPredictor
+        from mpp_env.predictor.model import MultiPathPP
 
         self.torch = torch
         self.build_features = build_features
         self.build_road_features = build_road_features
-        self.model = model.eval()
+        # A MultiPathPP runs through its fused inference path (rebuilt when its weights change, e.g. in joint
+        # training); any other predictor module as it is.
+        self.model = FastPredictor(model.eval()) if isinstance(model, MultiPathPP) else model.eval()
         self.cfg = cfg
         self.model_horizon = int(model.cfg.horizon)
         if cfg.forecast_horizon is None:
@@ -266,7 +294,8 @@ class Forecaster:
             keys += [(b, int(self.episode[b]), int(a)) for a in ags]
             step_per_row += [step] * len(ags)
         fcfg = self.model.cfg.features
-        with torch.inference_mode():  # cheaper than no_grad; outputs leave as numpy, encodings stay inside
+        # inference_mode: cheaper than no_grad; outputs leave as numpy, encodings stay inside
+        with torch.inference_mode(), torch_threads(torch, PREDICTOR_THREADS):
             batch = self.build_features(views, agents, steps, fcfg, road=False, cache=self.road_cache)
             road = None
             state = self.model.state_embedding(batch)  # once: the road encoder's context and part of the embedding
