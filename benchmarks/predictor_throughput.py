@@ -31,6 +31,7 @@ from mpp_env.data.random_scenario import random_scenario  # noqa: E402
 from mpp_env.data.scenario import Scenario  # noqa: E402
 from mpp_env.predictor import MultiPathPP, PredictorConfig  # noqa: E402
 from mpp_env.predictor.features import RoadCache, build_features  # noqa: E402
+from mpp_env.predictor.fused import FastPredictor  # noqa: E402
 
 # The issue's "straightforward" network: width 64, 3-block MCGs everywhere, LSTM neighbours, no ensemble.
 REFERENCE_OVERRIDES = dict(width=64, lstm_width=64, history_blocks=3, neighbor_blocks=3, road_blocks=3,
@@ -67,9 +68,10 @@ def best_time(fn: Callable[[], object], repeats: int, min_seconds: float = 0.5) 
     return float(np.min(times))
 
 
-def measure(model: MultiPathPP, scenes: list[Scenario], agents: list[np.ndarray], repeats: int = 10
+def measure(model: MultiPathPP | FastPredictor, scenes: list[Scenario], agents: list[np.ndarray], repeats: int = 10
             ) -> dict[str, float]:
-    """Seconds per batch for features, model and both, with and without cached road encodings."""
+    """Seconds per batch for features, model and both, with and without cached road encodings (`model`: a
+    FastPredictor for the fused inference path, a bare MultiPathPP for its plain PyTorch modules)."""
     cfg = model.cfg
     cache = RoadCache()
     rows = sum(a.size for a in agents)
@@ -102,7 +104,7 @@ def breakdown(model: MultiPathPP, scenes: list[Scenario], agents: list[np.ndarra
             lambda: build_features(scenes, agents, None, cfg.features, road=False, cache=cache), repeats)
         t["features (road part)"] = best_time(
             lambda: build_features(scenes, agents, None, cfg.features, cache=cache), repeats) - t["features (no road)"]
-        fused = model.fused()  # the inference path forward takes (None for configs it does not cover)
+        fused = FastPredictor(model).fused()  # the env's inference path (None for configs it does not cover)
         if fused is not None:  # each encoder normalises its own inputs there
             state = fused.state(full)
             t["history encoder"] = best_time(lambda: fused.state(full), repeats)
@@ -130,7 +132,8 @@ def breakdown(model: MultiPathPP, scenes: list[Scenario], agents: list[np.ndarra
         t["trajectory"] = best_time(lambda: model.trajectory(params, speed, length), repeats)
         raw = model(full, aggregate=False)
         t["aggregation"] = best_time(lambda: model._mix(raw, True), repeats)
-        t["forward (all)"] = best_time(lambda: model(full), repeats)
+        fast = FastPredictor(model)
+        t["forward (all)"] = best_time(lambda: fast(full), repeats)
     return {k: v * 1e3 for k, v in t.items()}
 
 
@@ -144,7 +147,8 @@ def run(config: str = "small", threads: int = 2, shapes: tuple[tuple[int, int], 
     """
     torch.set_num_threads(threads)
     model = MultiPathPP.from_pretrained(checkpoint) if checkpoint else MultiPathPP(PredictorConfig.preset(config))
-    models = {model.cfg.name: model.eval()}
+    # The config under test through its fused inference path (what the env runs); the reference as plain PyTorch.
+    models: dict[str, MultiPathPP | FastPredictor] = {model.cfg.name: FastPredictor(model.eval())}
     if reference:
         models["reference"] = MultiPathPP(PredictorConfig.preset("small", **REFERENCE_OVERRIDES)).eval()
     scenes_fn = scenes_fn or highway_like_scenes

@@ -12,7 +12,7 @@ from mpp_env.data.random_scenario import random_scenario
 from mpp_env.predictor import MultiPathPP, PredictorConfig
 from mpp_env.predictor.decoder import kmeans_anchors
 from mpp_env.predictor.features import RoadCache, build_features, future_targets
-from mpp_env.predictor.fused import FusedPredictor
+from mpp_env.predictor.fused import FastPredictor, FusedPredictor
 
 FIELDS = ("embedding", "road_encoding", "raw_means", "raw_sigma_x", "raw_sigma_y", "raw_rho", "raw_log_probs",
           "raw_headings", "means", "sigma_x", "sigma_y", "rho", "log_probs", "headings")
@@ -44,9 +44,9 @@ def _model(name: str, **overrides) -> tuple[MultiPathPP, dict[str, torch.Tensor]
 
 
 def _module_path(model: MultiPathPP, batch: dict[str, torch.Tensor], **kwargs):
-    """The forward pass through the modules: with gradients on the fused path is never used."""
+    """The forward pass through the modules (the model itself, gradients on)."""
     with torch.enable_grad():
-        assert model.fused() is None
+        assert FastPredictor(model).fused() is None
         return model(batch, **kwargs).detach()
 
 
@@ -56,11 +56,14 @@ def test_fused_forward_matches_the_modules(name, one_torch_thread):
     model, batch = _model(name)
     assert FusedPredictor.supports(model.cfg)
     want = _module_path(model, batch)
+    fast = FastPredictor(model)
     with torch.inference_mode():
-        assert model.fused() is not None
-        got = model(batch)
-        cached = model(batch, road_encoding=want.road_encoding)
-        road = model.road_encodings(batch)
+        assert fast.fused() is not None
+        got = fast(batch)
+        cached = fast(batch, road_encoding=want.road_encoding)
+        road = fast.road_encodings(batch)
+        plain = model(batch)  # the model alone never takes the fused path: its modules, gradients off
+    torch.testing.assert_close(plain.means, want.means, atol=1e-5, rtol=1e-5)
     for field in FIELDS:
         a, b = getattr(got, field), getattr(want, field)
         if b is None:
@@ -73,14 +76,15 @@ def test_fused_forward_matches_the_modules(name, one_torch_thread):
 
 def test_fused_path_follows_weight_changes(one_torch_thread):
     model, batch = _model("small")
+    fast = FastPredictor(model)
     with torch.no_grad():
-        first = model.fused()
-        assert model.fused() is first  # cached while the weights stay
-        before = model(batch).embedding.clone()
+        first = fast.fused()
+        assert fast.fused() is first  # cached while the weights stay
+        before = fast(batch).embedding.clone()
         model.road_encoder.segment_in[0].weight.mul_(1.5)  # an in-place update (as an optimiser step)
         model.norm_road_std.mul_(2.0)
-        assert model.fused() is not first
-        after = model(batch).embedding
+        assert fast.fused() is not first
+        after = fast(batch).embedding
     assert not torch.allclose(before, after)
     torch.testing.assert_close(after, _module_path(model, batch).embedding, atol=1e-6, rtol=1e-6)
 
@@ -100,7 +104,7 @@ def test_unsupported_configs_use_the_modules(name, overrides):
     cfg = PredictorConfig.preset(name, **overrides)
     assert not FusedPredictor.supports(cfg)
     with torch.no_grad():
-        assert MultiPathPP(cfg).fused() is None
+        assert FastPredictor(MultiPathPP(cfg)).fused() is None
 
 
 def test_fully_masked_sets_pool_to_zero(one_torch_thread):
@@ -114,7 +118,7 @@ def test_fully_masked_sets_pool_to_zero(one_torch_thread):
     batch["road_mask"][5, 1:] = False
     want = _module_path(model, batch)
     with torch.inference_mode():
-        got = model(batch)
+        got = FastPredictor(model)(batch)
     torch.testing.assert_close(got.embedding, want.embedding, atol=1e-6, rtol=1e-6)
     torch.testing.assert_close(got.means, want.means, atol=1e-5, rtol=1e-5)
 
@@ -134,17 +138,21 @@ def test_road_features_alone_equal_those_of_build_features(one_torch_thread):
         assert torch.equal(road["road"], full["road"]) and torch.equal(road["road_mask"], full["road_mask"])
         with torch.inference_mode():
             sub = {k: full[k] for k in ("history", "history_diff", "history_valid")} | road
-            torch.testing.assert_close(model.road_encodings(sub), model(full).road_encoding, atol=0, rtol=0)
+            fast = FastPredictor(model)
+            torch.testing.assert_close(fast.road_encodings(sub), fast(full).road_encoding, atol=0, rtol=0)
 
 
 def test_fused_path_after_copies_and_dtype_changes(one_torch_thread):
     import copy
+    import pickle
 
     model, batch = _model("small")
+    fast = FastPredictor(model)
     with torch.no_grad():
-        model.fused()
-    twin = copy.deepcopy(model)
-    assert twin._fused_cache is None  # copies rebuild it from their own weights
+        fast.fused()
+    twin = copy.deepcopy(fast)
+    assert twin._fused is None and twin.model is not model  # copies rebuild it from their own weights
+    assert pickle.loads(pickle.dumps(fast))._fused is None
     before = model.weights_version()
     model.double()  # moved tensors: rebuilt in float64
     assert model.weights_version() != before
@@ -154,8 +162,22 @@ def test_fused_path_after_copies_and_dtype_changes(one_torch_thread):
     batch64 = {k: v.double() if v.is_floating_point() and k != "pose" else v for k, v in batch.items()}
     want = _module_path(model, batch64)
     with torch.inference_mode():
-        got = model(batch64)
-        assert model.fused().decoder[0][0].dtype == torch.float64
+        got = fast(batch64)
+        assert fast.fused().decoder[0][0].dtype == torch.float64
     torch.testing.assert_close(got.embedding, want.embedding, atol=1e-9, rtol=1e-9)
     with torch.inference_mode():
         torch.testing.assert_close(twin(batch).embedding, want.embedding.float(), atol=1e-5, rtol=1e-5)
+    assert fast.cfg is model.cfg and fast.road_encoder is model.road_encoder  # the model's other attributes
+
+
+def test_the_model_does_not_know_its_fast_path():
+    """One way: fused.py reads the model; model.py imports nothing of it."""
+    import ast
+    from pathlib import Path
+
+    import mpp_env.predictor.model as model_module
+
+    tree = ast.parse(Path(model_module.__file__).read_text())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    assert "mpp_env.predictor.fused" not in imported
+    assert not hasattr(MultiPathPP, "fused")

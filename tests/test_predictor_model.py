@@ -237,14 +237,17 @@ def test_inputs_are_clipped_to_their_training_range_in_both_paths():
     beyond["road"][..., 5] = stats["road_high"][5] + 40.0  # a 40 m longer road segment than any in training
     edge = {k: v.clone() for k, v in batch.items()}
     edge["road"][..., 5] = stats["road_high"][5]
-    for grad in (True, False):  # with gradients: the modules; without: the fused path (where it applies)
-        with torch.set_grad_enabled(grad):
-            ref, bus = model(batch).means, model(bigger).means
-            far, at_edge = model(beyond).means, model(edge).means
+    from mpp_env.predictor.fused import FastPredictor
+
+    fast = FastPredictor(model)
+    for forward in (model, fast):  # the modules; the fused path
+        with torch.no_grad():
+            ref, bus = forward(batch).means, forward(bigger).means
+            far, at_edge = forward(beyond).means, forward(edge).means
         torch.testing.assert_close(bus, ref, rtol=0, atol=0)
         torch.testing.assert_close(far, at_edge, rtol=0, atol=0)
     with torch.no_grad():
-        assert model.fused() is not None
+        assert fast.fused() is not None
 
 
 def test_checkpoints_without_input_ranges_load_unbounded(tmp_path):

@@ -26,6 +26,7 @@ from mpp_env.data.random_scenario import random_scenario
 from mpp_env.data.scenario import Scenario
 from mpp_env.predictor import MultiPathPP
 from mpp_env.predictor.features import RoadCache, build_features
+from mpp_env.predictor.fused import FastPredictor
 from mpp_env.predictor.model import CHECKPOINT_DIR
 
 PINNED = Path(__file__).resolve().parent / "predictor_pinned.npz"
@@ -89,7 +90,7 @@ def pinned_scenes() -> tuple[list[Scenario], list[np.ndarray], list[int]]:
 
 def compute(model: MultiPathPP) -> dict[str, np.ndarray]:
     """Feature tensors (every other row), raw modes (every 4th row) and forecasts (also with the road encodings
-    reused)."""
+    reused), through the inference path the env and the evaluation take (`FastPredictor`)."""
     scenes, agents, steps = pinned_scenes()
     cfg = model.cfg.features
     out: dict[str, np.ndarray] = {}
@@ -98,8 +99,9 @@ def compute(model: MultiPathPP) -> dict[str, np.ndarray]:
         no_road = build_features(scenes, agents, steps, cfg, road=False, cache=RoadCache())
         for key, value in full.items():  # every other row: the feature paths are covered, the file stays small
             out[f"features/{key}"] = value.numpy()[::2]
-        forecast = model(full)
-        cached = model(no_road, road_encoding=forecast.road_encoding)
+        fast = FastPredictor(model)
+        forecast = fast(full)
+        cached = fast(no_road, road_encoding=forecast.road_encoding)
         for name in OUTPUT_FIELDS:  # headings are None for the raw representation: then pinned as absent
             if getattr(forecast, name) is not None:
                 rows = slice(None, None, 4) if name.startswith("raw_") else slice(None)  # raw modes: every 4th row

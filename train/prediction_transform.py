@@ -28,6 +28,7 @@ from mpp_env.envs.observation import OBS_LIMIT, nearest_agents
 from mpp_env.envs.prediction import rotated_covariance_entries, simulated_scenario
 from mpp_env.predictor.config import FeatureConfig
 from mpp_env.predictor.features import RoadCache, build_features
+from mpp_env.predictor.fused import FastPredictor
 from mpp_env.predictor.model import MODEL_INPUTS
 from train.torchrl_env import MPPTorchEnv
 
@@ -112,6 +113,7 @@ class PredictionTransform(Transform):
     def __init__(self, model: Any, freeze: bool = False, horizon: int = 30):
         super().__init__(in_keys=[FEATURES], out_keys=[PREDICTION])
         self.model = model.eval()
+        self.fast = FastPredictor(self.model)  # the fused path with gradients off, the modules with them on
         self.freeze = bool(freeze)
         self.horizon = min(int(horizon), int(model.cfg.horizon))
         if self.freeze:
@@ -136,7 +138,7 @@ class PredictionTransform(Transform):
     def ego_embedding(self, feats: Any, batch: tuple[int, ...]) -> torch.Tensor:
         """The `embedding` observation [*batch, D]: the predictor's encoding of row 0 (the controlled agent)."""
         ego = {k: feats[k].select(len(batch), 0).reshape(-1, *feats[k].shape[len(batch) + 1:]) for k in MODEL_INPUTS}
-        embedding, _ = self.model.encode(ego)
+        embedding, _ = self.fast.encode(ego)
         return _finite(embedding.to(torch.float64).reshape(*batch, -1), feats[ROW_MASK].bool()[..., 0])
 
     def prediction(self, feats: Any, batch: tuple[int, ...]) -> dict[str, torch.Tensor]:
@@ -146,7 +148,7 @@ class PredictionTransform(Transform):
         flat = {k: feats[k].reshape(-1, *feats[k].shape[len(batch) + 1:]) for k in MODEL_INPUTS}
         was_training = self.model.training
         self.model.eval()  # the env's forecasts: aggregated modes
-        out = self.model(flat)
+        out = self.fast(flat)
         self.model.train(was_training)
         h = self.horizon
         pose = feats[ROW_POSE].reshape(-1, 3).to(torch.float64)

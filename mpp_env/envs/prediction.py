@@ -87,7 +87,10 @@ class PredictorUnavailableError(RuntimeError):
 def load_predictor(predictor: Any) -> Any:
     """A MultiPathPP model from `default`, a checkpoint path, or a model instance (returned as is)."""
     from mpp_env.predictor import MultiPathPP
+    from mpp_env.predictor.fused import FastPredictor
 
+    if isinstance(predictor, FastPredictor):
+        predictor = predictor.model
     if isinstance(predictor, MultiPathPP):
         return predictor.eval()
     name = str(predictor)
@@ -122,11 +125,15 @@ class Forecaster:
 
         from mpp_env.data.random_scenario import random_scenario
         from mpp_env.predictor.features import RoadCache, build_features, build_road_features
+        from mpp_env.predictor.fused import FastPredictor
+        from mpp_env.predictor.model import MultiPathPP
 
         self.torch = torch
         self.build_features = build_features
         self.build_road_features = build_road_features
-        self.model = model.eval()
+        # A MultiPathPP runs through its fused inference path (rebuilt when its weights change, e.g. in joint
+        # training); any other predictor module as it is.
+        self.model = FastPredictor(model.eval()) if isinstance(model, MultiPathPP) else model.eval()
         self.cfg = cfg
         self.model_horizon = int(model.cfg.horizon)
         if cfg.forecast_horizon is None:

@@ -26,6 +26,8 @@ from mpp_env.metrics.argoverse import av2_metrics
 from mpp_env.metrics.forecasting import forecasting_metrics, probabilities, top_k_modes
 from mpp_env.predictor.config import FeatureConfig
 from mpp_env.predictor.features import RoadCache, build_features, future_targets
+from mpp_env.predictor.fused import FastPredictor
+from mpp_env.predictor.model import MultiPathPP
 from mpp_env.predictor.output import PredictorOutput
 
 __all__ = ["Window", "evaluate", "feature_batches", "ground_truth", "prediction_windows", "predict_windows",
@@ -116,6 +118,8 @@ def predict_windows(
 
     Predictions longer than `horizon` are cut; shorter ones raise (the metrics need the full horizon).
     """
+    if isinstance(forward, MultiPathPP):  # its fused inference path
+        forward = FastPredictor(forward)
     cache = RoadCache()
     means, log_probs, headings = [], [], []
     for start in range(0, len(windows), batch_windows):

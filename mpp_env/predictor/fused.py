@@ -5,8 +5,12 @@ aggregation amplifies rounding differences ~5x, so reassociating sums is not an 
 not: the last CG block of a pooled-only MCG pools before gating (max_i g*e_i = g*max_i e_i for g >= 0, g*min_i e_i
 for g < 0, exactly, since rounding is monotone), masked set elements are replaced by a valid one (invisible to a
 max) instead of biasing every block, running-average factors that are powers of two move into the weights, the
-decoder skips its MCG's unused pooled output and context projection, normalisation runs in place. No autograd:
-`MultiPathPP` uses it only with gradients off and rebuilds it whenever a weight or buffer changes.
+decoder skips its MCG's unused pooled output and context projection, normalisation runs in place. No autograd.
+
+Built from outside the model, one way: `FusedPredictor.from_model(model)` reads a `MultiPathPP`'s weights, and
+`FastPredictor(model)` (what the env, the evaluation and the benchmarks call) serves the model's inference methods
+through it with gradients off, rebuilding it whenever a weight or buffer changes, and through the model's own
+modules otherwise (gradients on, or a config the fused form does not cover).
 """
 
 from __future__ import annotations
@@ -23,13 +27,7 @@ if TYPE_CHECKING:
     from mpp_env.predictor.layers import MCG
     from mpp_env.predictor.model import MultiPathPP
 
-__all__ = ["FusedPredictor", "weights_key"]
-
-
-def weights_key(tensors: list[torch.Tensor]) -> tuple[int, ...]:
-    """Changes whenever one of `tensors` (a model's parameters and buffers) is modified in place (moves and loads
-    replace the list itself: MultiPathPP drops it then)."""
-    return tuple([t._version for t in tensors])
+__all__ = ["FastPredictor", "FusedPredictor"]
 
 
 def _last_hidden(lstm: nn.LSTM, x: torch.Tensor) -> torch.Tensor:
@@ -97,6 +95,11 @@ class FusedPredictor:
         LayerNorm (the small preset and its MCG-depth, anchor, head and trajectory variants)."""
         return (cfg.set_function == "mcg" and cfg.pool == "max" and cfg.mlp_layers == 0 and not cfg.layer_norm
                 and cfg.neighbor_encoder == "mlp")
+
+    @classmethod
+    def from_model(cls, model: MultiPathPP) -> FusedPredictor:
+        """The fused form of the model's current weights (check `supports(model.cfg)` first)."""
+        return cls(model)
 
     @torch.no_grad()
     def __init__(self, model: MultiPathPP):
@@ -185,3 +188,71 @@ class FusedPredictor:
             outs.append(F.linear(F.linear(s_sum, w1, b1).relu_(), w2, b2))
         raw = torch.stack(outs, 1)  # [B, E, L, P + 1]: later stages are fastest on this layout
         return raw[..., :-1], raw[..., -1]
+
+
+class FastPredictor:
+    """A MultiPathPP's inference methods (`forward`, `state_embedding`, `road_encodings`, `encode`, `decode`) through
+    the fused form of its current weights where that applies, through its modules otherwise; the same outputs to
+    ~1e-6 (tests/test_predictor_fused.py). Any other attribute is the model's (`cfg`, `road_encoder`, ...)."""
+
+    def __init__(self, model: MultiPathPP):
+        self.model = model
+        self._fused: tuple[tuple, FusedPredictor] | None = None
+
+    def fused(self) -> FusedPredictor | None:
+        """The fused form of the current weights (rebuilt when `model.weights_version()` changes), or None where it
+        does not apply: gradients on (training needs the modules' graph) or a config it does not cover."""
+        if torch.is_grad_enabled() or not FusedPredictor.supports(self.model.cfg):
+            return None
+        version = self.model.weights_version()
+        if self._fused is None or self._fused[0] != version:
+            self._fused = (version, FusedPredictor.from_model(self.model))
+        return self._fused[1]
+
+    def __call__(self, batch: dict[str, torch.Tensor], road_encoding: torch.Tensor | None = None,
+                 aggregate: bool | None = None):
+        """MultiPathPP.forward."""
+        embedding, road = self.encode(batch, road_encoding)
+        return self.decode(embedding, batch["current_speed"], batch["agent_size"], aggregate, road)
+
+    forward = __call__
+
+    def state_embedding(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """MultiPathPP.state_embedding."""
+        fused = self.fused()
+        return fused.state(batch) if fused is not None else self.model.state_embedding(batch)
+
+    def road_encodings(self, batch: dict[str, torch.Tensor], state: torch.Tensor | None = None) -> torch.Tensor:
+        """MultiPathPP.road_encodings."""
+        fused = self.fused()
+        if fused is None:
+            return self.model.road_encodings(batch, state)
+        return fused.road_encoding(batch, fused.state(batch) if state is None else state)
+
+    def encode(self, batch: dict[str, torch.Tensor], road_encoding: torch.Tensor | None = None,
+               state: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """MultiPathPP.encode of a raw batch."""
+        fused = self.fused()
+        if fused is None:
+            return self.model.encode(batch, road_encoding, state=state)
+        return fused.encode(batch, road_encoding, state)
+
+    def decode(self, embedding: torch.Tensor, current_speed: torch.Tensor, agent_size: torch.Tensor,
+               aggregate: bool | None = None, road_encoding: torch.Tensor | None = None):
+        """MultiPathPP.decode."""
+        fused = self.fused()
+        if fused is None or not fused.decoder:
+            return self.model.decode(embedding, current_speed, agent_size, aggregate, road_encoding)
+        params, logits = fused.decode(embedding)
+        return self.model.outputs(embedding, params, logits, current_speed, agent_size, aggregate, road_encoding)
+
+    def __getattr__(self, name: str):
+        if name.startswith("__") or name in ("model", "_fused"):  # copy/pickle probes before __init__ ran
+            raise AttributeError(name)
+        return getattr(self.model, name)
+
+    def __getstate__(self) -> dict:
+        return {"model": self.model, "_fused": None}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)

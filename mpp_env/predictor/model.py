@@ -30,7 +30,6 @@ from mpp_env.predictor.features import (
     STATE_CATEGORICAL,
     STATE_DIM,
 )
-from mpp_env.predictor.fused import FusedPredictor, weights_key
 from mpp_env.predictor.loss import gaussian_nll, mixture_loss
 from mpp_env.predictor.output import PredictorOutput
 from mpp_env.predictor.trajectory import TrajectoryDecoder
@@ -81,45 +80,32 @@ class MultiPathPP(nn.Module):
             self.register_buffer(f"norm_{name}_low", torch.full((width,), -math.inf))
             self.register_buffer(f"norm_{name}_high", torch.full((width,), math.inf))
         self.register_buffer("normalization_fitted", torch.zeros((), dtype=torch.bool))
-        self._fused_cache: tuple[tuple, FusedPredictor] | None = None
         self._weights_tensors: list[torch.Tensor] | None = None
         self._weights_epoch = 0  # counts moves and loads (they replace tensors): part of weights_version
 
     def weights_version(self) -> tuple:
         """A key that changes whenever a parameter or buffer is modified in place, loaded or moved (followed by
-        the fused path and by the env's forecast caches). Parameters replaced by attribute assignment are not
-        tracked: load them with load_state_dict."""
+        the fast inference path and by the env's forecast caches). Parameters replaced by attribute assignment
+        are not tracked: load them with load_state_dict."""
         tensors = self.__dict__.get("_weights_tensors")  # absent on models unpickled from older versions
         if tensors is None:
             tensors = [t for m in self.modules() for d in (m._parameters, m._buffers) for t in d.values()
                        if t is not None]
             self._weights_tensors = tensors
-        return (id(self), self.__dict__.get("_weights_epoch", 0)) + weights_key(tensors)
+        return (id(self), self.__dict__.get("_weights_epoch", 0)) + tuple([t._version for t in tensors])
 
-    def fused(self) -> FusedPredictor | None:
-        """The fused inference path of the current weights (rebuilt whenever `weights_version` changes), or None
-        where it does not apply: with gradients on (training needs the modules' graph) or for configs it does
-        not cover."""
-        if torch.is_grad_enabled() or not FusedPredictor.supports(self.cfg):
-            return None
-        version = self.weights_version()
-        cache = self.__dict__.get("_fused_cache")
-        if cache is None or cache[0] != version:
-            self._fused_cache = cache = (version, FusedPredictor(self))
-        return cache[1]
-
-    def __getstate__(self) -> dict[str, Any]:  # pickles and deep copies rebuild the fused path on first use
+    def __getstate__(self) -> dict[str, Any]:  # pickles and deep copies list their own tensors on first use
         state = self.__dict__.copy()
-        state["_fused_cache"] = state["_weights_tensors"] = None
+        state["_weights_tensors"] = None
         return state
 
-    def _apply(self, fn, recurse=True):  # .to(), .double(), ...: the fused path is rebuilt from the new tensors
-        self._fused_cache = self._weights_tensors = None
+    def _apply(self, fn, recurse=True):  # .to(), .double(), ...: new tensors, a new weights_version
+        self._weights_tensors = None
         self._weights_epoch = self.__dict__.get("_weights_epoch", 0) + 1
         return super()._apply(fn, recurse)
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
-        self._fused_cache = self._weights_tensors = None
+        self._weights_tensors = None
         self._weights_epoch = self.__dict__.get("_weights_epoch", 0) + 1
         return super().load_state_dict(state_dict, strict=strict, assign=assign)
 
@@ -214,18 +200,12 @@ class MultiPathPP(nn.Module):
     def state_embedding(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """The history encoder's state embedding [B, S] of a raw `build_features` batch (the context of the road
         encoder: computed once, it can serve both `road_encodings` and `encode`)."""
-        fused = self.fused()
-        if fused is not None:
-            return fused.state(batch)
         nb = self.normalize(batch)
         return self.history_encoder(nb["history"], nb["history_diff"], nb["history_valid"])
 
     def road_encodings(self, batch: dict[str, torch.Tensor], state: torch.Tensor | None = None) -> torch.Tensor:
         """Road encodings [B, width] of a raw `build_features` batch (what `forward` returns as road_encoding),
         without the interaction encoder and decoder; `state` = `state_embedding(batch)` when already known."""
-        fused = self.fused()
-        if fused is not None:
-            return fused.road_encoding(batch, fused.state(batch) if state is None else state)
         nb = self.normalize(batch)
         if state is None:
             state = self.history_encoder(nb["history"], nb["history_diff"], nb["history_valid"])
@@ -235,9 +215,6 @@ class MultiPathPP(nn.Module):
                normalized: bool = False, state: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The agent embedding [B, D] (and the road part, reusable as `road_encoding`); `state` =
         `state_embedding(batch)` when already computed."""
-        fused = None if normalized else self.fused()
-        if fused is not None:
-            return fused.encode(batch, road_encoding, state)
         nb = batch if normalized else self.normalize(batch)
         if state is None:
             state = self.history_encoder(nb["history"], nb["history_diff"], nb["history_valid"])
@@ -265,9 +242,15 @@ class MultiPathPP(nn.Module):
                aggregate: bool | None = None, road_encoding: torch.Tensor | None = None) -> PredictorOutput:
         """Forecasts from agent embeddings [B, D] (rows of `encode`) given each row's current speed [B] and size
         [B, 2] (`forward` = `encode` + `decode`; rows that need only their embedding can skip this)."""
+        params, logits = self.decoder(embedding)
+        return self.outputs(embedding, params, logits, current_speed, agent_size, aggregate, road_encoding)
+
+    def outputs(self, embedding: torch.Tensor, params: torch.Tensor, logits: torch.Tensor,
+                current_speed: torch.Tensor, agent_size: torch.Tensor, aggregate: bool | None = None,
+                road_encoding: torch.Tensor | None = None) -> PredictorOutput:
+        """Forecasts from the decoder's per-mode parameters [B, E, L, P] and logits [B, E, L]: trajectories, their
+        probabilities, and the aggregation to M modes (the part of `decode` after the decoder)."""
         cfg = self.cfg
-        fused = self.fused()
-        params, logits = fused.decode(embedding) if fused is not None and fused.decoder else self.decoder(embedding)
         speed = current_speed.to(params.dtype)
         traj = self.trajectory(params, speed, agent_size[:, 0].to(params.dtype))
         if self.decoder.kmeans:
