@@ -97,8 +97,8 @@ class PredictorFeaturesEnv(MPPTorchEnv):
         return td
 
 
-def _finite(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """The env's observation `_finite` in torch: clipped to +-OBS_LIMIT, NaN and masked rows zero, float32."""
+def finite_observation(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """observation.finite_observation in torch: clipped to +-OBS_LIMIT, NaN and masked rows zero, float32."""
     keep = mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim)) & ~torch.isnan(x)
     return torch.where(keep, x.clamp(-OBS_LIMIT, OBS_LIMIT), torch.zeros((), dtype=x.dtype)).to(torch.float32)
 
@@ -139,7 +139,7 @@ class PredictionTransform(Transform):
         """The `embedding` observation [*batch, D]: the predictor's encoding of row 0 (the controlled agent)."""
         ego = {k: feats[k].select(len(batch), 0).reshape(-1, *feats[k].shape[len(batch) + 1:]) for k in MODEL_INPUTS}
         embedding, _ = self.fast.encode(ego)
-        return _finite(embedding.to(torch.float64).reshape(*batch, -1), feats[ROW_MASK].bool()[..., 0])
+        return finite_observation(embedding.to(torch.float64).reshape(*batch, -1), feats[ROW_MASK].bool()[..., 0])
 
     def prediction(self, feats: Any, batch: tuple[int, ...]) -> dict[str, torch.Tensor]:
         """The prediction observation dict [*batch, ...] of the features [*batch, R, ...]."""
@@ -171,10 +171,10 @@ class PredictionTransform(Transform):
         pmask = mask[..., 1:]
         embedding = rows(out.embedding.to(torch.float64))[..., 0, :]
         return {
-            "embedding": _finite(embedding, mask[..., 0]),
-            "means": _finite(rows(means)[..., 1:, :, :, :], pmask),
-            "covariances": _finite(rows(cov)[..., 1:, :, :, :], pmask),
-            "probs": _finite(rows(probs)[..., 1:, :], pmask),
+            "embedding": finite_observation(embedding, mask[..., 0]),
+            "means": finite_observation(rows(means)[..., 1:, :, :, :], pmask),
+            "covariances": finite_observation(rows(cov)[..., 1:, :, :, :], pmask),
+            "probs": finite_observation(rows(probs)[..., 1:, :], pmask),
             "mask": pmask.to(torch.int8),
         }
 

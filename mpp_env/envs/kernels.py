@@ -27,7 +27,7 @@ _PRUNE_MARGIN = 1e-3  # metres: far beyond rounding and the tie-break, so prunin
 
 @njit(cache=True, inline="always")
 def _finite32(x: float) -> np.float32:
-    """observation._finite of one value: clipped to +-OBS_LIMIT, NaN -> 0, as float32."""
+    """observation.finite_observation of one value: clipped to +-OBS_LIMIT, NaN -> 0, as float32."""
     if x != x:
         return np.float32(0.0)
     return np.float32(min(max(x, -OBS_LIMIT), OBS_LIMIT))

@@ -37,7 +37,7 @@ from mpp_env.envs.batch import SceneBatch
 from mpp_env.envs.config import EnvConfig
 from mpp_env.sim.arrays import gather
 
-OBS_LIMIT = 1.0e4
+OBS_LIMIT = kernels.OBS_LIMIT  # one bound for the numpy, numba (kernels._finite32) and torch paths
 OBSERVATION_VERSION = 2
 EGO_DIM = 10
 EGO_LOG_POSITION_DIM = 12  # with observation={"log_position": True}
@@ -83,8 +83,10 @@ def ego_dim(cfg: EnvConfig) -> int:
     return EGO_LOG_POSITION_DIM if cfg.part("log_position") else EGO_DIM
 
 
-def _finite(x: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
-    """float32 copy with NaN -> 0, values clipped to +-OBS_LIMIT (inf included), masked rows zero."""
+def finite_observation(x: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """float32 copy with NaN -> 0, values clipped to +-OBS_LIMIT (inf included), masked rows zero: the rule every
+    observation value passes (kernels._finite32 is it for one value inside the kernels, prediction_transform's
+    `finite_observation` in torch; tests/test_env_observation_rule.py holds the three together)."""
     x = np.minimum(np.maximum(x, -OBS_LIMIT), OBS_LIMIT)  # NaN stays NaN (then zeroed below)
     keep = ~np.isnan(x)
     if mask is not None:
@@ -179,7 +181,7 @@ def _traffic_lights(engine: SceneBatch, ox: np.ndarray, oy: np.ndarray, heading:
     pg = gather(np.broadcast_to(group[:, None], d.shape), pick, -1)
     feats = np.concatenate([np.stack([gather(lx, pick, -1), gather(ly, pick, -1), gather(dist, pick, -1)], -1),
                             _eye(4)[pg], np.ones(pick.shape + (1,))], -1)
-    feats = _finite(feats, ok)
+    feats = finite_observation(feats, ok)
     if zz < z:
         feats = np.pad(feats, ((0, 0), (0, 0), (0, z - zz), (0, 0)))
     return feats

@@ -374,7 +374,7 @@ class Forecaster:
     # ---- serving ------------------------------------------------------------------------
     def observe(self, engine: SceneBatch, idx: np.ndarray, mask: np.ndarray) -> dict[str, np.ndarray]:
         """The `prediction` observation [B,A,...] for the K agents `idx [B,A,K]` (mask [B,A,K])."""
-        from mpp_env.envs.observation import _finite
+        from mpp_env.envs.observation import finite_observation
 
         self._ensure_tables(engine)
         st = engine.state
@@ -422,16 +422,16 @@ class Forecaster:
 
         def served(rows: np.ndarray) -> np.ndarray:
             full = np.zeros(pmask.shape + rows.shape[2:], np.float32)
-            full[bi, ai] = _finite(rows, row_mask)
+            full[bi, ai] = finite_observation(rows, row_mask)
             return full
 
         emb = take(self.embedding, engine.ctrl)
         emb_ok = take(self.has[..., None], engine.ctrl)[..., 0] & engine.active
         return {
-            "embedding": _finite(emb, emb_ok),
+            "embedding": finite_observation(emb, emb_ok),
             "means": served(means),
             "covariances": served(np.stack([sx, sy, rho], -1)),
-            "probs": _finite(self.probs[bidx, idx], pmask),
+            "probs": finite_observation(self.probs[bidx, idx], pmask),
             "mask": pmask.astype(np.int8),
         }
 
