@@ -5,11 +5,18 @@ replay of the logged scenario; prints the episode metrics, writes a top-down pic
 Layering: `mpp_env` never imports `policies` or `train` at module import time (they build on it). The demo is
 the top of the stack, so `load_controller` imports `policies` lazily, inside the function, and falls back to the
 expert action (saying why) when the policy cannot be loaded.
+
+First run: most of a fresh clone's first demo is numba compiling the kernels into its cache. When any kernel's
+cache is missing, a helper process (`warm_env_kernels`) runs the same env without forecasts meanwhile, so that the
+env's kernels compile on the second core while this process imports torch, loads the policy and compiles the
+predictor's kernels; this process then loads them from the cache. Later runs find the cache and start no helper.
 """
 
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -164,6 +171,74 @@ def make_env(data: str = "default", use_prediction: bool = True) -> tuple[Any | 
     return env, ""
 
 
+# Modules whose numba kernels a demo episode compiles (their cache decides whether a helper warms them).
+KERNEL_MODULES = ("mpp_env.envs.kernels", "mpp_env.sim.dynamics", "mpp_env.sim.agents", "mpp_env.metrics.closed_loop",
+                  "mpp_env.predictor.road_kernels", "mpp_env.predictor.aggregation_kernel")
+
+
+def kernel_cache_missing() -> bool:
+    """Whether some kernel of KERNEL_MODULES has no numba cache index on disk yet (a first run)."""
+    import importlib
+
+    from numba.core.registry import CPUDispatcher
+
+    try:
+        for name in KERNEL_MODULES:
+            module = importlib.import_module(name)
+            for kernel in vars(module).values():
+                if isinstance(kernel, CPUDispatcher) and kernel.py_func.__module__ == name:
+                    if not os.path.exists(kernel._cache._cache_file._index_path):
+                        return True
+    except Exception:  # another numba layout: never start a helper on a guess
+        return False
+    return False
+
+
+def warm_env_kernels(data: str = "default", scenario_id: str | None = None, steps: int = 3) -> None:
+    """Compile into numba's cache the env kernels a demo episode uses: a few expert steps of the same env
+    without forecasts (no torch import; the kernels and their argument types are those of the episode)."""
+    import gymnasium
+
+    import mpp_env.envs  # noqa: F401  (registers MPPReplay-v0)
+
+    kwargs: dict[str, Any] = {} if data == "default" else {"data": data}
+    env = gymnasium.make(ENV_ID, predictor=None, observation={"prediction": False}, **kwargs)
+    obs, info = env.reset(seed=0, options={"scenario": scenario_id} if scenario_id else None)
+    act = expert_action(env)
+    for _ in range(steps):
+        obs, _, terminated, truncated, info = env.step(act(obs, info))
+        if terminated or truncated:
+            break
+    env.close()
+
+
+def start_kernel_warmup(data: str, scenario_id: str) -> subprocess.Popen | None:
+    """A quiet helper process running `warm_env_kernels` when the kernel cache is missing, else None."""
+    import mpp_env.envs  # noqa: F401  (imports the kernel modules here first: their cache-key check runs once)
+
+    if not kernel_cache_missing():
+        return None
+    root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
+    code = f"from mpp_env.demo import warm_env_kernels; warm_env_kernels({data!r}, {scenario_id!r})"
+    try:
+        return subprocess.Popen([sys.executable, "-c", code], env=env, stdin=subprocess.DEVNULL,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    except OSError:  # no process to spare: this process compiles everything itself
+        return None
+
+
+def stop_kernel_warmup(helper: subprocess.Popen | None) -> None:
+    """End the helper if it is still running (its finished kernels stay cached)."""
+    if helper is not None and helper.poll() is None:
+        helper.terminate()
+        try:
+            helper.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            helper.kill()
+            helper.wait()
+
+
 def _episode_metrics(info: dict[str, Any]) -> dict[str, Any] | None:
     for key in _METRIC_KEYS:
         value = info.get(key)
@@ -216,6 +291,42 @@ def _format_metrics(metrics: dict[str, Any]) -> str:
     return ", ".join(parts)
 
 
+def _run_env_part(result: dict[str, Any], frames: list[np.ndarray], timings: dict[str, float], data: str,
+                  scene: Scenario, controller: str) -> None:
+    """The env episode of run_demo: fills result, frames and timings['episode'] in place."""
+    t = time.perf_counter()
+    actor, described = load_controller(controller)
+    if actor is None and controller != "expert":
+        print(f"{described}: driving the logged expert action instead")
+    use_prediction = actor is None or bool(getattr(actor.policy_config, "use_prediction", True))
+    env, why = make_env(data) if use_prediction else make_env(data, use_prediction=False)
+    if env is None:
+        print(f"{why}: replaying the log instead")
+    else:
+        try:
+            act = with_expert_fallback(policy_action(actor), env) if actor is not None else None
+            episode = run_env_episode(env, scene.scenario_id, controller=act,
+                                      controller_name=described if actor is not None else "")
+            if act is not None and act.failed:  # type: ignore[attr-defined]
+                episode["controller"] = f"expert_action (the policy failed: {act.failed[0]})"  # type: ignore
+                episode["policy_error"] = act.failed[0]  # type: ignore[attr-defined]
+        except Exception as e:  # the demo still writes the replay; the error is shown
+            print(f"{ENV_ID} episode failed: {type(e).__name__}: {e}: replaying the log instead")
+            result["env_error"] = f"{type(e).__name__}: {e}"
+        else:
+            frames.extend(episode.pop("frames"))
+            result.update(mode=f"{ENV_ID} episode", episode=episode)
+            print(f"{ENV_ID}: {episode['steps']} steps, {episode['controller']}, reward "
+                  f"{episode['reward']:.3f}, forecasts in observation: {episode['prediction']}")
+            if episode["metrics"]:
+                print(f"episode metrics: {_format_metrics(episode['metrics'])}")
+            if not frames:
+                print(f"{ENV_ID} render() gave no frames: the video shows the log replay")
+        finally:
+            env.close()
+    timings["episode"] = time.perf_counter() - t
+
+
 def run_demo(
     out_dir: str | os.PathLike[str] = "mpp_demo",
     scenario: str | None = None,
@@ -242,37 +353,11 @@ def run_demo(
     result: dict[str, Any] = {"scenario_id": scene.scenario_id, "mode": "log replay"}
     frames: list[np.ndarray] = []
     if use_env:
-        t = time.perf_counter()
-        actor, described = load_controller(controller)
-        if actor is None and controller != "expert":
-            print(f"{described}: driving the logged expert action instead")
-        use_prediction = actor is None or bool(getattr(actor.policy_config, "use_prediction", True))
-        env, why = make_env(data) if use_prediction else make_env(data, use_prediction=False)
-        if env is None:
-            print(f"{why}: replaying the log instead")
-        else:
-            try:
-                act = with_expert_fallback(policy_action(actor), env) if actor is not None else None
-                episode = run_env_episode(env, scene.scenario_id, controller=act,
-                                          controller_name=described if actor is not None else "")
-                if act is not None and act.failed:  # type: ignore[attr-defined]
-                    episode["controller"] = f"expert_action (the policy failed: {act.failed[0]})"  # type: ignore
-                    episode["policy_error"] = act.failed[0]  # type: ignore[attr-defined]
-            except Exception as e:  # the demo still writes the replay; the error is shown
-                print(f"{ENV_ID} episode failed: {type(e).__name__}: {e}: replaying the log instead")
-                result["env_error"] = f"{type(e).__name__}: {e}"
-            else:
-                frames = episode.pop("frames")
-                result.update(mode=f"{ENV_ID} episode", episode=episode)
-                print(f"{ENV_ID}: {episode['steps']} steps, {episode['controller']}, reward "
-                      f"{episode['reward']:.3f}, forecasts in observation: {episode['prediction']}")
-                if episode["metrics"]:
-                    print(f"episode metrics: {_format_metrics(episode['metrics'])}")
-                if not frames:
-                    print(f"{ENV_ID} render() gave no frames: the video shows the log replay")
-            finally:
-                env.close()
-        timings["episode"] = time.perf_counter() - t
+        helper = start_kernel_warmup(data, scene.scenario_id)
+        try:
+            _run_env_part(result, frames, timings, data, scene, controller)
+        finally:
+            stop_kernel_warmup(helper)
 
     t = time.perf_counter()
     if not frames:
