@@ -38,7 +38,8 @@ from train.predictor import split_scenes  # noqa: E402
 
 ABLATIONS = (
     ("MCG blocks", "small-mcg1"), ("MCG blocks", "small-mcg5"),
-    ("set function", "small-maxpool"), ("set function", "small-deepset"), ("set function", "small-transformer"),
+    ("set function", "small-maxpool"), ("set function", "small-deepset"), ("set function", "small-deepset-mean"),
+    ("set function", "small-transformer"),
     ("anchors", "small"), ("anchors", "small-kmeans-anchors"), ("anchors", "small-kmeans-anchors-raw"),
     ("ensemble", "small-e1-l6"), ("ensemble", "small-e5-l6"), ("ensemble", "small-e1-l64"),
     ("ensemble", "small-e5-l64"),

@@ -110,3 +110,21 @@ def test_braking_stops_the_vehicle_and_never_reverses():
     x, _, _ = integrate_controls(accel, torch.zeros(1, 30), torch.tensor([2.0]), torch.tensor([4.5]), 0.1)
     assert (x.diff() >= -1e-6).all() and x.min() >= 0.0
     torch.testing.assert_close(x[0, -1], torch.tensor(0.5))  # v^2 / (2 a): 2 m/s stops in 0.5 m
+
+
+def test_deepset_mean_pooling_ignores_how_many_elements_there_are():
+    """`small-deepset-mean` averages phi over the valid elements: duplicating every element leaves its pooled output
+    unchanged, while the sum (`small-deepset`) changes; masked elements count in neither."""
+    from mpp_env.predictor.layers import DeepSet
+
+    torch.manual_seed(0)
+    s, c = torch.randn(3, 5, 8), torch.randn(3, 8)
+    mask = torch.tensor([[1, 1, 1, 0, 0], [1, 1, 1, 1, 1], [1, 0, 0, 0, 0]], dtype=torch.bool)
+    doubled, doubled_mask = torch.cat([s, s], 1), torch.cat([mask, mask], 1)
+    for pool, same in (("mean", True), ("max", False)):
+        torch.manual_seed(1)
+        layer = DeepSet(8, 8, pool=pool, layer_norm=False).eval()
+        with torch.no_grad():
+            once, twice = layer(s, mask, c)[1], layer(doubled, doubled_mask, c)[1]
+        assert torch.allclose(once, twice, atol=1e-6) is same, pool
+    assert PredictorConfig.preset("small-deepset-mean").pool == "mean"

@@ -189,6 +189,7 @@ PRESETS = {
     "small-mcg5": _ablation(history_blocks=5, neighbor_blocks=5, road_blocks=5, decoder_blocks=5),
     "small-maxpool": _ablation(set_function="maxpool"),
     "small-deepset": _ablation(set_function="deepset"),
+    "small-deepset-mean": _ablation(set_function="deepset", pool="mean"),  # is the element count DeepSet's edge?
     "small-transformer": _ablation(set_function="transformer"),
     "small-kmeans-anchors": _ablation(anchor_kind="kmeans"),
     # k-means anchors with per-step offsets, as MultiPath regresses them: compare with small-traj-raw (learned

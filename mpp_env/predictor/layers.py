@@ -158,11 +158,13 @@ class MaxPoolSet(nn.Module):
 class DeepSet(nn.Module):
     """Ablation: pooled = rho([sum_i phi(s_i), c]) (Zaheer et al.); element i's output = psi([phi(s_i), pooled]),
     so that, as in an MCG, every element output sees the context (the decoder's anchors read the scene
-    embedding through it; outputs of phi alone would ignore it)."""
+    embedding through it; outputs of phi alone would ignore it). `pool="mean"` averages over the valid elements
+    instead of summing (the sum keeps how many there are, the mean does not); any other value sums."""
 
     def __init__(self, dim: int, context_dim: int | None = None, num_blocks: int = 3, hidden: int = 1,
                  pool: str = "max", layer_norm: bool = True):
         super().__init__()
+        self.mean = pool == "mean"
         self.context_dim = context_dim or dim
         self.phi = MLP(dim, dim, max(num_blocks - 1, 0) + hidden, width=dim, final_act=True, layer_norm=layer_norm)
         self.rho = MLP(dim + self.context_dim, dim, hidden, width=dim, layer_norm=layer_norm)
@@ -176,7 +178,11 @@ class DeepSet(nn.Module):
         phi = self.phi(s)
         if mask is not None:
             phi = phi * mask.unsqueeze(-1)
-        pooled = self.rho(torch.cat([phi.sum(1), c], -1))
+        total = phi.sum(1)
+        if self.mean:
+            count = mask.sum(1, keepdim=True).clamp(min=1).to(phi.dtype) if mask is not None else phi.shape[1]
+            total = total / count
+        pooled = self.rho(torch.cat([total, c], -1))
         out = self.psi(torch.cat([phi, pooled.unsqueeze(1).expand(-1, phi.shape[1], -1)], -1))
         if mask is not None:
             out = out * mask.unsqueeze(-1)
