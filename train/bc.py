@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from train.common import format_metrics
+from train.common import SceneSettings, format_metrics
 
 
 def _check_cache_meta(cache: Path) -> None:
@@ -66,7 +66,7 @@ def load_pair_cache(cache: Path) -> TensorDict:
 
 
 @dataclass
-class Config:
+class Config(SceneSettings):
     """Behaviour cloning of the MPPReplay expert (inverse-dynamics actions)."""
 
     data: str = "default"  # store path or dataset name
@@ -77,13 +77,6 @@ class Config:
     minutes: float = 5.0  # training wall-clock budget (collection and evaluation not counted; unused with max_steps)
     kind: str = "set"  # policy encoder: set | mlp
     use_prediction: bool = True  # False: the prediction-blind twin (env built without `prediction`)
-    predictor: str = "default"  # predictor checkpoint for the env's forecasts ("none": no predictor)
-    forecast_every: int = 1  # the env forecasts every N steps (in between, forecasts advance one step)
-    terminate_on: str = "collision"  # comma-separated episode ends: collision, offroad, goal ("" = none)
-    holdout_fraction: float = 0.2  # the last fraction of the store's scenarios is held out
-    holdout_seeds_from: int = -1  # >= 0: hold out instead the scenes whose metadata seed is >= this
-    max_train_scenarios: int = 0  # 0 = all training scenarios
-    max_eval_scenarios: int = 48  # held-out scenarios per closed-loop evaluation (0 = all)
     num_envs: int = 16  # scenes replayed / evaluated together
     dart_passes: int = 1  # extra passes over the training scenes with noisy executed actions
     dart_noise: float = 0.15  # std of the executed-action noise in those passes

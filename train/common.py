@@ -34,6 +34,20 @@ class RunConfig:
 
 
 @dataclasses.dataclass
+class SceneSettings:
+    """The env and scene-split settings the single-agent trainers share (mixed into their Config)."""
+
+    predictor: str = "default"  # predictor checkpoint for the env's forecasts ("none": no predictor)
+    forecast_every: int = 1  # the env forecasts every N steps
+    terminate_on: str = "collision"  # comma-separated episode ends: collision, offroad, goal ("" = none)
+    holdout_fraction: float = 0.2  # the last fraction of the store's scenarios is held out
+    holdout_seeds_from: int = -1  # >= 0: hold out instead the scenes whose metadata seed is >= this
+    max_train_scenarios: int = 0  # 0 = all training scenarios
+    max_eval_scenarios: int = 48  # held-out scenarios per closed-loop evaluation (0 = all)
+    num_envs: int = 8  # scenes stepped together by the collector
+
+
+@dataclasses.dataclass
 class PPOSettings(RunConfig):
     """RunConfig + the clipped-PPO hyperparameters train.ppo, train.mappo and train.joint share."""
 

@@ -48,13 +48,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from train.common import PPOSettings, actor_critic_groups, format_metrics, ppo_loss
+from train.common import PPOSettings, SceneSettings, actor_critic_groups, format_metrics, ppo_loss
 
 PREDICTOR_METRICS = ("minADE6", "minFDE6", "miss_rate6", "loss")
 
 
 @dataclass
-class Config(PPOSettings):
+class Config(PPOSettings, SceneSettings):
     """PPO + lambda x predictor NLL, the predictor as a TorchRL Transform (or frozen) on the batched MPPReplay env."""
 
     out: str = "runs/joint"
@@ -70,12 +70,6 @@ class Config(PPOSettings):
     max_cache_samples: int = 20_000  # predictor training samples whose features are cached
     max_val_windows: int = 400  # held-out predictor windows evaluated
     forecast_every: int = 1  # kept for the eval env; the transform forecasts every step
-    terminate_on: str = "collision"  # comma-separated episode ends: collision, offroad, goal ("" = none)
-    holdout_fraction: float = 0.2  # the last fraction of the store's scenarios is held out
-    holdout_seeds_from: int = -1  # >= 0: hold out instead the scenes whose metadata seed is >= this
-    max_train_scenarios: int = 0  # 0 = all training scenarios
-    max_eval_scenarios: int = 48  # held-out scenarios per closed-loop evaluation (0 = all)
-    num_envs: int = 8  # scenes stepped together by the collector
     rollout_steps: int = 64  # steps per env per PPO iteration
     critic_warmup_iters: int = 2  # with --init: iterations fitting only the critic (and the predictor)
     eval_every: int = 10  # iterations between closed-loop evaluations

@@ -28,24 +28,16 @@ from typing import Any
 
 import torch
 
-from train.common import RunConfig, format_metrics
+from train.common import RunConfig, SceneSettings, format_metrics
 
 
 @dataclass
-class Config(RunConfig):
+class Config(RunConfig, SceneSettings):
     """SAC (TorchRL Collector + replay buffer + SACLoss) on the batched MPPReplay env."""
 
     out: str = "runs/sac"
     kind: str = "set"  # without --init: set | mlp
     use_prediction: bool = True  # without --init
-    predictor: str = "default"  # predictor checkpoint for the env's forecasts ("none": no predictor)
-    forecast_every: int = 1  # the env forecasts every N steps
-    terminate_on: str = "collision"  # comma-separated episode ends: collision, offroad, goal ("" = none)
-    holdout_fraction: float = 0.2  # the last fraction of the store's scenarios is held out
-    holdout_seeds_from: int = -1  # >= 0: hold out instead the scenes whose metadata seed is >= this
-    max_train_scenarios: int = 0  # 0 = all training scenarios
-    max_eval_scenarios: int = 48  # held-out scenarios per closed-loop evaluation (0 = all)
-    num_envs: int = 8  # scenes stepped together by the collector
     steps_per_iter: int = 8  # steps per env per iteration: frames_per_batch = num_envs x steps_per_iter
     updates_per_iter: int = 16  # gradient steps per iteration (update-to-data ratio = this / frames_per_batch)
     buffer_size: int = 20_000  # transitions (one with forecasts holds ~80 kB: observation and next observation)
