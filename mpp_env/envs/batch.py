@@ -15,6 +15,7 @@ from mpp_env.data.enums import IS_LANE, IS_ROAD_EDGE, ObjectType
 from mpp_env.data.scenario import Scenario, ScenarioError
 from mpp_env.envs import kernels
 from mpp_env.envs.config import EnvConfig
+from mpp_env.envs.reward import reward_terms, total_reward
 from mpp_env.envs.road import SceneMap, put_padded, scene_map
 from mpp_env.metrics import closed_loop as cl
 from mpp_env.sim import agents as sim_agents
@@ -30,7 +31,6 @@ _IMAGE_CACHE_BYTES = 256 * 2**20  # loaded-slot images (~0.3 MB each on the defa
 TIE_BREAK = kernels.TIE_BREAK  # metres per index: breaks exact distance ties deterministically
 _KINEMATIC_LIMITS = cl.KinematicLimits()
 _CURRENT_FIELDS = ("xy", "heading", "speed", "valid")
-_TERM_ORDER = ("progress", "collision", "offroad", "log_divergence", "comfort", "goal")
 EDGE_LANE_DISTANCE = 1.5  # closed_loop.offroad's: road edges crossed closer to a lane centre are legitimate
 
 
@@ -130,7 +130,7 @@ class SceneBatch:
         self.progress = np.zeros((b, a))
         self.goal_given = np.zeros((b, a), bool)
         self.metrics = cl.EpisodeMetrics((b, a))
-        self._reward_weights = np.array([cfg.reward_weights[k] for k in _TERM_ORDER], np.float64)[:, None, None]
+        self._reward_weights = cfg.reward_weights
         self.step_metrics: dict[str, np.ndarray] = {}
         c = cfg.road_candidates
         self.cand = np.zeros((b, a, c), np.int64)
@@ -569,13 +569,15 @@ class SceneBatch:
         active = self.active & scenes[:, None]
         prog = self._progress_at(np.arange(self.B))
         b, a = self.B, self.A
-        stacked, reward = np.empty((6, b, a)), np.empty((b, a))
-        values, flags = np.empty((6, b, a)), np.empty((4, b, a), bool)
+        values, flags = np.empty((6, b, a)), np.empty((5, b, a), bool)
         lim = _KINEMATIC_LIMITS
-        kernels.step_terms(xy, prev_xy, st.xy, st.heading, st.speed, self._csel, st.step, st.dt, c["log_xy"],
-                           c["log_valid"], self.goal_xy, self.goal_given, active, prog, self.progress, self.route_s0,
-                           collided, off, self._reward_weights[:, 0, 0], cfg.goal_radius, lim.max_accel * lim.slack,
-                           lim.max_curvature * lim.slack, lim.min_distance, stacked, reward, values, flags)
+        kernels.step_measures(xy, prev_xy, st.xy, st.heading, st.speed, self._csel, st.step, st.dt, c["log_xy"],
+                              c["log_valid"], self.goal_xy, self.goal_given, active, prog, self.progress,
+                              self.route_s0, collided, off, cfg.goal_radius, lim.max_accel * lim.slack,
+                              lim.max_curvature * lim.slack, lim.min_distance, values, flags)
+        terms = reward_terms(progress=values[5], collision=flags[0], offroad=flags[1], log_divergence=values[1],
+                             jerk=values[2], goal_first=flags[4], active=active)
+        reward = total_reward(terms, self._reward_weights)
         step_metrics = {
             "collision": flags[0], "offroad": flags[1], "goal_reached": flags[2], "progress": values[0],
             "log_divergence": values[1], "infeasible": flags[3], "jerk": values[2], "accel": values[3],
@@ -583,7 +585,6 @@ class SceneBatch:
         }
         self.metrics.update(step_metrics, active)
         self.step_metrics = step_metrics
-        terms = dict(zip(_TERM_ORDER, stacked))
         terminated = np.zeros_like(active)
         for name in cfg.terminate_on:
             terminated |= step_metrics["goal_reached" if name == "goal" else name]

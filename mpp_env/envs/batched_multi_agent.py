@@ -20,10 +20,11 @@ from gymnasium import spaces
 from gymnasium.vector.utils import batch_space
 
 from mpp_env.envs.batch import SceneBatch, choose_controlled
-from mpp_env.envs.config import REWARD_TERMS, EnvConfig, ScenarioSource, check_int_option
+from mpp_env.envs.config import EnvConfig, ScenarioSource, check_int_option
 from mpp_env.envs.observation import build_observation, observation_space
 from mpp_env.envs.prediction import make_forecaster
 from mpp_env.envs.rendering import render_scene
+from mpp_env.envs.reward import REWARD_TERMS
 
 # First observations kept (per scenario: its vehicles x ~9 KB without prediction, ~40 KB with): the default data's
 # 240 scenes fit.

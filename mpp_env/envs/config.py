@@ -12,23 +12,13 @@ import numpy as np
 
 from mpp_env.data.scenario import Scenario
 from mpp_env.data.store import ScenarioStore
+from mpp_env.envs.reward import DEFAULT_REWARD, REWARD_TERMS
 
 OBSERVATION_PARTS = ("ego", "agents", "road", "route", "traffic_lights", "prediction", "log_position")
 # Parts a user must ask for: `log_position` appends where the log puts the controlled vehicle NOW to `ego`, the
 # expert's timed plan (for imitation studies only: a policy that follows it never needs a forecast).
 OFF_BY_DEFAULT = ("log_position",)
-REWARD_TERMS = ("progress", "collision", "offroad", "log_divergence", "comfort", "goal")
-# Reward = sum of weight x term. Terms: progress (metres along the logged route this step),
-# collision / offroad (1 when it happens), log_divergence (metres from the logged position),
-# comfort (|jerk| in m/s^3, clipped at 50), goal (1 on the step the goal is first reached).
-DEFAULT_REWARD = {
-    "progress": 0.1,
-    "collision": -5.0,
-    "offroad": -2.0,
-    "log_divergence": -0.02,
-    "comfort": -0.002,
-    "goal": 5.0,
-}
+# The reward's terms and default weights live in reward.py (imported here for the option checks).
 TERMINATIONS = ("collision", "offroad", "goal")
 
 

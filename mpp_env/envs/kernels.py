@@ -511,29 +511,19 @@ def route_progress(xy: np.ndarray, route_xy: np.ndarray, route_s: np.ndarray, ro
     return out
 
 
-@njit(cache=True, inline="always")
-def _clip_or_zero(x: float, low: float, high: float, keep: bool) -> float:
-    """x clipped to [low, high]; 0 where not `keep` or NaN (the reward terms' rule)."""
-    if not keep or x != x:
-        return 0.0
-    return min(max(x, low), high)
-
-
 @njit(cache=True)
-def step_terms(xy: np.ndarray, prev_xy: np.ndarray, sim_xy: np.ndarray, sim_heading: np.ndarray,
-               sim_speed: np.ndarray, csel: np.ndarray, step: np.ndarray, dt: np.ndarray, log_xy: np.ndarray,
-               log_valid: np.ndarray, goal_xy: np.ndarray, goal_given: np.ndarray, active: np.ndarray,
-               prog: np.ndarray, progress: np.ndarray, route_s0: np.ndarray, collided: np.ndarray, off: np.ndarray,
-               weights: np.ndarray, goal_radius: float, accel_limit: float, curvature_limit: float,
-               min_distance: float, stacked: np.ndarray, reward: np.ndarray, metrics: np.ndarray,
-               flags: np.ndarray) -> None:
-    """The per-step closed-loop metrics, reward terms and reward of the controlled agents [B,A] (see
-    SceneBatch._evaluate): progress (updates `progress` and `goal_given` in place), log divergence,
-    kinematics (acceleration, curvature, jerk from the last three simulated steps), infeasibility, goal.
+def step_measures(xy: np.ndarray, prev_xy: np.ndarray, sim_xy: np.ndarray, sim_heading: np.ndarray,
+                  sim_speed: np.ndarray, csel: np.ndarray, step: np.ndarray, dt: np.ndarray, log_xy: np.ndarray,
+                  log_valid: np.ndarray, goal_xy: np.ndarray, goal_given: np.ndarray, active: np.ndarray,
+                  prog: np.ndarray, progress: np.ndarray, route_s0: np.ndarray, collided: np.ndarray, off: np.ndarray,
+                  goal_radius: float, accel_limit: float, curvature_limit: float, min_distance: float,
+                  metrics: np.ndarray, flags: np.ndarray) -> None:
+    """The per-step closed-loop measures of the controlled agents [B,A] (see SceneBatch._evaluate; reward.py makes
+    the reward of them): progress (updates `progress` and `goal_given` in place), log divergence, kinematics
+    (acceleration, curvature, jerk from the last three simulated steps), infeasibility, goal.
 
-    Writes stacked [6,B,A] (the terms in _TERM_ORDER), reward [B,A], metrics [6,B,A] = (progress,
-    log_divergence, jerk, accel, curvature, unused) and flags [4,B,A] = (collision, offroad, goal_reached,
-    infeasible)."""
+    Writes metrics [6,B,A] = (progress along the route, log_divergence, jerk, accel, curvature, progress gained
+    this step) and flags [5,B,A] = (collision, offroad, goal_reached, infeasible, goal first reached)."""
     t_count = sim_speed.shape[2]
     for b in range(xy.shape[0]):
         d_t = dt[b]
@@ -571,23 +561,17 @@ def step_terms(xy: np.ndarray, prev_xy: np.ndarray, sim_xy: np.ndarray, sim_head
                 goal_given[b, a] = True
             collision = collided[b, a] and act
             offroad = off[b, a] and act
-            terms = (_clip_or_zero(delta, -10.0, 10.0, act), 1.0 if collision else 0.0, 1.0 if offroad else 0.0,
-                     _clip_or_zero(divergence, 0.0, 100.0, act), _clip_or_zero(abs(jerk), -np.inf, 50.0, act),
-                     1.0 if goal_now else 0.0)
-            r = 0.0
-            for k in range(6):
-                stacked[k, b, a] = terms[k]
-                r = weights[k] * terms[k] if k == 0 else r + weights[k] * terms[k]
-            reward[b, a] = r
             metrics[0, b, a] = p - route_s0[b, a]
             metrics[1, b, a] = divergence
             metrics[2, b, a] = jerk
             metrics[3, b, a] = a2
             metrics[4, b, a] = curvature
+            metrics[5, b, a] = delta
             flags[0, b, a] = collision
             flags[1, b, a] = offroad
             flags[2, b, a] = at_goal and act
             flags[3, b, a] = infeasible
+            flags[4, b, a] = goal_now
 
 
 @njit(cache=True)

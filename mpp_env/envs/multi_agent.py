@@ -12,11 +12,12 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from mpp_env.envs.batch import SceneBatch, choose_controlled
-from mpp_env.envs.config import REWARD_TERMS, EnvConfig, ScenarioSource
+from mpp_env.envs.config import EnvConfig, ScenarioSource
 from mpp_env.envs.observation import build_observation, observation_space
 from mpp_env.envs.prediction import make_forecaster
 from mpp_env.envs.rendering import render_scene
 from mpp_env.envs.replay import unbatch
+from mpp_env.envs.reward import REWARD_TERMS
 
 
 class MPPParallelEnv(ParallelEnv):

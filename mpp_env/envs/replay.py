@@ -32,7 +32,7 @@ class MPPReplay(gym.Env):
       agent: `sdc`, a track index, or `random` (a tracks_to_predict vehicle drawn per reset).
       sim_agents: `log` (replay), `idm`, `constant_velocity` or `predictor` for the other agents.
       dynamics: `bicycle` (acceleration, curvature) or `delta` (dx, dy, dyaw); actions in [-1, 1].
-      reward: weights of the terms (see `mpp_env.envs.config.DEFAULT_REWARD`).
+      reward: weights of the terms (see `mpp_env.envs.reward`: terms, clips and default weights).
       observation: {part: bool} to switch parts off (`{"prediction": False}`: prediction-blind), or the opt-in
         `log_position` on (the logged position now in `ego`, for imitation studies; off by default).
       forecast_horizon: forecast steps kept (H; unset: the predictor's horizon, at most 30; longer than the

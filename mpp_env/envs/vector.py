@@ -13,10 +13,11 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from mpp_env.envs.batch import SceneBatch, choose_controlled
-from mpp_env.envs.config import REWARD_TERMS, EnvConfig, ScenarioSource, check_int_option
+from mpp_env.envs.config import EnvConfig, ScenarioSource, check_int_option
 from mpp_env.envs.observation import OBSERVATION_VERSION, build_observation, observation_space
 from mpp_env.envs.prediction import make_forecaster
 from mpp_env.envs.rendering import render_scene
+from mpp_env.envs.reward import REWARD_TERMS
 
 RESET_OBS_CACHE_SIZE = 512  # first observations kept (about 50 KB each with prediction)
 
