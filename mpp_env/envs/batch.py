@@ -31,7 +31,6 @@ _IMAGE_CACHE_BYTES = 256 * 2**20  # loaded-slot images (~0.3 MB each on the defa
 TIE_BREAK = kernels.TIE_BREAK  # metres per index: breaks exact distance ties deterministically
 _KINEMATIC_LIMITS = cl.KinematicLimits()
 _CURRENT_FIELDS = ("xy", "heading", "speed", "valid")
-EDGE_LANE_DISTANCE = 1.5  # closed_loop.offroad's: road edges crossed closer to a lane centre are legitimate
 
 
 def take(arr: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -565,7 +564,7 @@ class SceneBatch:
                                       self.now("valid"))
         d, _ = self.cand_distance()
         off, lane_dist = kernels.offroad(xy, prev_xy, d, self.cand_a, self.cand_b, self.cand_mask, self.active,
-                                         self.cand_lane, self.cand_edge, cfg.max_lane_distance, EDGE_LANE_DISTANCE)
+                                         self.cand_lane, self.cand_edge, cfg.max_lane_distance, cl.EDGE_LANE_DISTANCE)
         active = self.active & scenes[:, None]
         prog = self._progress_at(np.arange(self.B))
         b, a = self.B, self.A

@@ -13,6 +13,7 @@ import numpy as np
 from mpp_env.data.scenario import Scenario
 from mpp_env.data.store import ScenarioStore
 from mpp_env.envs.reward import DEFAULT_REWARD, REWARD_TERMS
+from mpp_env.metrics import closed_loop as cl
 
 OBSERVATION_PARTS = ("ego", "agents", "road", "route", "traffic_lights", "prediction", "log_position")
 # Parts a user must ask for: `log_position` appends where the log puts the controlled vehicle NOW to `ego`, the
@@ -59,7 +60,7 @@ class EnvConfig:
     route_spacing: float = 5.0
     terminate_on: Sequence[str] = ("collision", "offroad")
     goal_radius: float = 2.0
-    max_lane_distance: float = 3.0
+    max_lane_distance: float = cl.MAX_LANE_DISTANCE
     road_candidates: int = 256
     max_controlled: int = 32
     render_mode: str | None = None

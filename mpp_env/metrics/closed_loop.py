@@ -110,10 +110,16 @@ def collisions(
     return overlap.any(-1), overlap
 
 
+# Offroad: farther than this from every lane centre (m) ...
+MAX_LANE_DISTANCE = 3.0
+# ... or crossing a road edge farther than this from a lane centre (m; edges crossed closer are legitimate).
+EDGE_LANE_DISTANCE = 1.5
+
+
 def offroad(
     xy: np.ndarray, prev_xy: np.ndarray, lane_a: np.ndarray, lane_b: np.ndarray, lane_mask: np.ndarray,
-    edge_a: np.ndarray, edge_b: np.ndarray, edge_mask: np.ndarray, max_lane_distance: float = 3.0,
-    edge_lane_distance: float = 1.5,
+    edge_a: np.ndarray, edge_b: np.ndarray, edge_mask: np.ndarray, max_lane_distance: float = MAX_LANE_DISTANCE,
+    edge_lane_distance: float = EDGE_LANE_DISTANCE,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Offroad [B,A]: farther than `max_lane_distance` from every lane centre, or crossing a road edge
     while more than `edge_lane_distance` from a lane centre (edges drawn across lanes where roads
@@ -128,7 +134,8 @@ def offroad(
 
 
 def offroad_from(lane_distance: np.ndarray, lane_mask: np.ndarray, crossed_edge: np.ndarray,
-                 max_lane_distance: float = 3.0, edge_lane_distance: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+                 max_lane_distance: float = MAX_LANE_DISTANCE, edge_lane_distance: float = EDGE_LANE_DISTANCE
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """`offroad`'s verdict from distances to the nearby segments [B,A,C] (lanes where `lane_mask`) and whether
     the step crossed a road edge [B,A]: for callers that already hold those distances."""
     d = np.where(lane_mask, lane_distance, np.inf)
