@@ -9,7 +9,8 @@ expert action (saying why) when the policy cannot be loaded.
 First run: most of a fresh clone's first demo is numba compiling the kernels into its cache. When any kernel's
 cache is missing, a helper process (`warm_env_kernels`) runs the same env without forecasts meanwhile, so that the
 env's kernels compile on the second core while this process imports torch, loads the policy and compiles the
-predictor's kernels; this process then loads them from the cache. Later runs find the cache and start no helper.
+predictor's kernels; this process then waits for it and loads them from the cache. Later runs find the cache and
+start no helper.
 """
 
 from __future__ import annotations
@@ -228,6 +229,16 @@ def start_kernel_warmup(data: str, scenario_id: str) -> subprocess.Popen | None:
         return None
 
 
+def wait_for_kernel_warmup(helper: subprocess.Popen | None, timeout: float = 600.0) -> None:
+    """Wait (up to `timeout` s) for the helper to finish: compiling its kernels here too would only duplicate
+    the work (same wall time on an idle machine, more CPU taken from the helper on a loaded one)."""
+    if helper is not None:
+        try:
+            helper.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:  # stuck or starved: compile the rest here
+            pass
+
+
 def stop_kernel_warmup(helper: subprocess.Popen | None) -> None:
     """End the helper if it is still running (its finished kernels stay cached)."""
     if helper is not None and helper.poll() is None:
@@ -292,8 +303,9 @@ def _format_metrics(metrics: dict[str, Any]) -> str:
 
 
 def _run_env_part(result: dict[str, Any], frames: list[np.ndarray], timings: dict[str, float], data: str,
-                  scene: Scenario, controller: str) -> None:
-    """The env episode of run_demo: fills result, frames and timings['episode'] in place."""
+                  scene: Scenario, controller: str, helper: subprocess.Popen | None = None) -> None:
+    """The env episode of run_demo: fills result, frames and timings['episode'] in place. With a kernel warm-up
+    `helper`, the episode starts once it is done (the policy, the env and the predictor's kernels meanwhile)."""
     t = time.perf_counter()
     actor, described = load_controller(controller)
     if actor is None and controller != "expert":
@@ -303,6 +315,7 @@ def _run_env_part(result: dict[str, Any], frames: list[np.ndarray], timings: dic
     if env is None:
         print(f"{why}: replaying the log instead")
     else:
+        wait_for_kernel_warmup(helper)
         try:
             act = with_expert_fallback(policy_action(actor), env) if actor is not None else None
             episode = run_env_episode(env, scene.scenario_id, controller=act,
@@ -355,7 +368,7 @@ def run_demo(
     if use_env:
         helper = start_kernel_warmup(data, scene.scenario_id)
         try:
-            _run_env_part(result, frames, timings, data, scene, controller)
+            _run_env_part(result, frames, timings, data, scene, controller, helper)
         finally:
             stop_kernel_warmup(helper)
 

@@ -7,7 +7,10 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from mpp_env import demo
+from mpp_env.data.random_scenario import random_scenario
 
 
 def test_cache_check_sees_a_missing_index(monkeypatch) -> None:
@@ -80,3 +83,35 @@ def test_warm_workload_compiles_what_the_forecasting_episode_uses() -> None:
     new, warmed = (json.loads(line) for line in out.stdout.strip().splitlines()[-2:])
     assert new == {}
     assert len(warmed) >= 15  # the step's kernels really ran
+
+
+def test_wait_for_the_helper_returns_on_its_end_or_the_timeout() -> None:
+    demo.wait_for_kernel_warmup(None)  # no helper: no wait
+    done = subprocess.Popen([sys.executable, "-c", "pass"])
+    demo.wait_for_kernel_warmup(done, timeout=60)
+    assert done.poll() == 0
+    slow = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        demo.wait_for_kernel_warmup(slow, timeout=0.2)  # gives up without raising
+        assert slow.poll() is None
+    finally:
+        demo.stop_kernel_warmup(slow)
+    assert slow.poll() is not None
+
+
+@pytest.fixture()
+def small_store(tmp_path):
+    from mpp_env.data.store import write_store
+
+    return write_store(tmp_path / "store", [random_scenario(i, num_tracks=8, num_steps=15, num_map_points=600,
+                                                            num_polylines=30) for i in range(2)])
+
+
+def test_the_episode_waits_for_the_helper(small_store, tmp_path, monkeypatch) -> None:
+    """run_demo hands its helper to the episode, which waits for it before stepping."""
+    waited = []
+    monkeypatch.setattr(demo, "start_kernel_warmup", lambda data, scene: "helper")
+    monkeypatch.setattr(demo, "wait_for_kernel_warmup", lambda helper, timeout=600.0: waited.append(helper))
+    monkeypatch.setattr(demo, "stop_kernel_warmup", lambda helper: waited.append(("stopped", helper)))
+    demo.run_demo(tmp_path / "d", scenario="random-1", data=str(small_store.path), controller="expert", size=32)
+    assert waited == ["helper", ("stopped", "helper")]
