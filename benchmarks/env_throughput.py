@@ -178,7 +178,10 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(args.threads)
+    from mpp_env.envs import prediction
     from mpp_env.predictor import CHECKPOINT_DIR, MultiPathPP, PredictorConfig
+
+    prediction.PREDICTOR_THREADS = args.threads  # the env's predictor calls too (they default to 1)
 
     if args.predictor == "random" or (args.predictor == "default" and not (CHECKPOINT_DIR / "default.pt").exists()):
         torch.manual_seed(0)
