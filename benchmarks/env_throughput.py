@@ -11,8 +11,8 @@ predictor, forecasts every step, torch left at its default) in N rounds that alt
 env under each predictor thread setting (`mpp_env.envs.prediction.PREDICTOR_THREADS`: 1, 2, None = torch's
 default), so that the machine's load drifts out of the ratios.
 
-Targets (16 scenes batched, against highway-fast-v0's simulated s/s): no prediction >= 50x,
-prediction every step >= 2x, every 5 steps >= 6x. Peak memory is the process's max RSS so far.
+Targets (issue 16; 16 scenes batched, against highway-fast-v0's simulated s/s): no prediction >= 80x,
+prediction every step >= 3x, every 5 steps >= 10x. Peak memory is the process's max RSS so far.
 """
 
 from __future__ import annotations
@@ -223,7 +223,8 @@ def main() -> None:
     hw_steps_end, hw_sim_end = highway_fast(args.seconds)
     print(f"\nhighway-fast-v0 again at the end: {hw_sim_end:.1f} simulated s/s (the machine's load drifts; the "
           f"'x highway' column uses the first measurement, {hw_sim:.1f})")
-    print("targets at 16 scenes: off >= 50x, every step >= 2x, every 5 >= 6x highway-fast-v0's simulated s/s")
+    print("targets at 16 scenes (issue 16): off >= 80x, every step >= 3x, every 5 >= 10x highway-fast-v0's "
+          "simulated s/s")
 
 
 if __name__ == "__main__":
