@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from mpp_env import demo
+from mpp_env.cli import demo_job as demo
 from mpp_env.data.random_scenario import random_scenario
 
 
@@ -58,7 +58,7 @@ import json, sys
 import numpy as np
 from numba.core.registry import CPUDispatcher
 import importlib
-from mpp_env import demo
+from mpp_env.cli import demo_job as demo
 mods = [importlib.import_module(m) for m in demo.KERNEL_MODULES[:4]]  # the env's (not the predictor's)
 def sigs():
     return {f"{m.__name__}.{k}": sorted(map(str, d.signatures)) for m in mods for k, d in vars(m).items()

@@ -34,8 +34,8 @@ def finite(tree) -> bool:
 def test_highway_fast_observation_matches_mpp_replay(model):
     import highway_env  # noqa: F401
 
-    from mpp_env.envs.replay import MPPReplay
     from mpp_env.envs.live_highway import PredictionObservation
+    from mpp_env.envs.replay import MPPReplay
 
     env = PredictionObservation(gym.make("highway-fast-v0"), predictor=model, forecast_horizon=10)
     replay = MPPReplay(data=[__import__("mpp_env.data.random_scenario", fromlist=["x"]).random_scenario(0)],

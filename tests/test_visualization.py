@@ -274,7 +274,7 @@ def test_mpp_demo_cli_replay(small_store, tmp_path, capsys) -> None:
 
 
 def test_demo_falls_back_to_replay_when_the_env_cannot_be_made(small_store, tmp_path, monkeypatch) -> None:
-    from mpp_env import demo
+    from mpp_env.cli import demo_job as demo
 
     def broken_make(*args: object, **kwargs: object) -> None:
         raise gymnasium.error.NameNotFound("no MPPReplay here")
@@ -321,7 +321,7 @@ class FakeReplayEnv(gymnasium.Env):
 
 
 def test_demo_runs_an_env_episode_when_available(small_store, tmp_path, monkeypatch, capsys) -> None:
-    from mpp_env import demo
+    from mpp_env.cli import demo_job as demo
 
     fake = FakeReplayEnv()
     monkeypatch.setattr(demo, "make_env", lambda data: (fake, ""))
@@ -338,7 +338,7 @@ def test_demo_runs_an_env_episode_when_available(small_store, tmp_path, monkeypa
 
 
 def test_demo_drives_with_the_shipped_policy_on_the_real_env(small_store, tmp_path, capsys) -> None:
-    from mpp_env import demo
+    from mpp_env.cli import demo_job as demo
 
     result = demo.run_demo(tmp_path / "d", scenario="random-0", data=str(small_store.path), size=64)
     printed = capsys.readouterr().out
@@ -350,7 +350,7 @@ def test_demo_drives_with_the_shipped_policy_on_the_real_env(small_store, tmp_pa
 
 
 def test_demo_blind_policy_runs_without_forecasts(small_store, tmp_path) -> None:
-    from mpp_env import demo
+    from mpp_env.cli import demo_job as demo
 
     result = demo.run_demo(tmp_path / "d", scenario="random-0", data=str(small_store.path), controller="policy_blind")
     assert result["episode"]["controller"] == "policy_blind (set_blind.pt)" and not result["episode"]["prediction"]
@@ -359,7 +359,7 @@ def test_demo_blind_policy_runs_without_forecasts(small_store, tmp_path) -> None
 def test_demo_falls_back_to_the_expert_when_the_policy_cannot_be_loaded(
     small_store, tmp_path, monkeypatch, capsys
 ) -> None:
-    from mpp_env import demo
+    from mpp_env.cli import demo_job as demo
 
     monkeypatch.setitem(demo.CONTROLLERS, "policy", "missing.pt")
     actor, why = demo.load_controller("policy")
@@ -374,7 +374,7 @@ def test_demo_falls_back_to_the_expert_when_the_policy_cannot_be_loaded(
 
 
 def test_demo_falls_back_to_the_expert_when_the_policy_cannot_read_the_env(small_store, tmp_path, monkeypatch) -> None:
-    from mpp_env import demo
+    from mpp_env.cli import demo_job as demo
 
     fake = FakeReplayEnv()  # an observation layout the shipped policy was not built for
     monkeypatch.setattr(demo, "make_env", lambda data: (fake, ""))
@@ -397,7 +397,8 @@ def test_mpp_env_does_not_import_policies_at_import_time() -> None:
     import subprocess
     import sys
 
-    code = "import sys, mpp_env.demo, mpp_env.cli.demo; print('policies' in sys.modules, 'train' in sys.modules)"
+    code = ("import sys, mpp_env.cli.demo_job, mpp_env.cli.demo; "
+            "print('policies' in sys.modules, 'train' in sys.modules)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.split() == ["False", "False"]
 

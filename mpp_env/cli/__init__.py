@@ -1,5 +1,5 @@
-"""The `mpp` console command. Each module of this package that defines `register(subparsers)`
-adds one top-level subcommand (data, demo, predictor, render, ...); heavy imports stay lazy.
+"""The `mpp` console command. Each module named in COMMANDS defines `register(subparsers)` and adds that
+top-level subcommand; other modules here are the jobs behind them (demo_job.py); heavy imports stay lazy.
 
 Bad input never ends in a traceback: `main` turns the project's input errors (and OSError) into one
 line on stderr, `mpp <command>: <path>: <reason>`, and exit status 2; `--debug` or MPP_DEBUG=1 re-raises.
@@ -10,11 +10,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
-import pkgutil
 import sys
 
-# Order of the subcommands in `mpp --help`; modules not listed come after, alphabetically.
-_ORDER = ("demo", "data", "predictor", "render", "train", "bench")
+# The subcommands, one module each, in the order of `mpp --help`.
+COMMANDS = ("demo", "data", "predictor", "render", "train", "bench")
 
 EXIT_OK = 0
 EXIT_SOME_FAILED = 1
@@ -37,11 +36,6 @@ _INPUT_ERROR_CLASSES = (
 )
 
 
-def _subcommand_modules() -> list[str]:
-    names = [m.name for m in pkgutil.iter_modules(__path__) if not m.name.startswith("_")]
-    return sorted(names, key=lambda n: (_ORDER.index(n) if n in _ORDER else len(_ORDER), n))
-
-
 def _name_commands(parser: argparse.ArgumentParser) -> None:
     """Give every (sub)parser a default `mpp_command` = its prog ("mpp data convert"); the innermost wins."""
     parser.set_defaults(mpp_command=parser.prog)
@@ -60,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error (also MPP_DEBUG=1)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in _subcommand_modules():
+    for name in COMMANDS:
         importlib.import_module(f"mpp_env.cli.{name}").register(sub)
     _name_commands(parser)
     return parser

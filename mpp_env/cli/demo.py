@@ -1,4 +1,4 @@
-"""`mpp demo`: the main job on the embedded default data, no arguments needed (see mpp_env.demo)."""
+"""`mpp demo`: the main job on the embedded default data, no arguments needed (the job: cli/demo_job.py)."""
 
 from __future__ import annotations
 
@@ -28,8 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_demo_command(args: argparse.Namespace) -> int:
     import sys
 
+    from mpp_env.cli.demo_job import run_demo
     from mpp_env.data.store import StoreError
-    from mpp_env.demo import run_demo
 
     try:
         run_demo(args.out, scenario=args.scenario, data=args.data, use_env=not args.replay_only,

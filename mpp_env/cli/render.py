@@ -27,8 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_render(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from mpp_env.cli.demo_job import pick_scenario
     from mpp_env.data.store import ScenarioStore, StoreError
-    from mpp_env.demo import pick_scenario
     from mpp_env.visualization.render import log_replay_frames
     from mpp_env.visualization.video import (
         FFMPEG_EXTENSIONS,

@@ -1,6 +1,7 @@
-"""`mpp demo`: one episode of MPPReplay-v0 on a default scenario driven by the shipped prediction-aware
-policy (or its prediction-blind twin, or the logged expert action) when the environment can be made, else a
-replay of the logged scenario; prints the episode metrics, writes a top-down picture and a video, prints timings.
+"""The job behind `mpp demo` (cli/demo.py is its command line): one episode of MPPReplay-v0 on a default
+scenario driven by the shipped prediction-aware policy (or its prediction-blind twin, or the logged expert action)
+when the environment can be made, else a replay of the logged scenario; prints the episode metrics, writes a
+top-down picture and a video, prints timings.
 
 Layering: `mpp_env` never imports `policies` or `train` at module import time (they build on it). The demo is
 the top of the stack, so `load_controller` imports `policies` lazily, inside the function, and falls back to the
@@ -221,7 +222,7 @@ def start_kernel_warmup(data: str, scenario_id: str) -> subprocess.Popen | None:
         return None
     root = str(Path(__file__).resolve().parents[1])
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
-    code = f"from mpp_env.demo import warm_env_kernels; warm_env_kernels({data!r}, {scenario_id!r})"
+    code = f"from mpp_env.cli.demo_job import warm_env_kernels; warm_env_kernels({data!r}, {scenario_id!r})"
     try:
         return subprocess.Popen([sys.executable, "-c", code], env=env, stdin=subprocess.DEVNULL,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
