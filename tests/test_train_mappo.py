@@ -5,6 +5,7 @@ collector processes)."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 
 import numpy as np
@@ -21,15 +22,20 @@ from train.mappo import (
     GROUP,
     CollisionRate,
     Config,
+    HumanAnchor,
     SharedGroupActor,
     agent_samples,
     constant_velocity,
+    env_kwargs,
     evaluate_batched,
     evaluation_env,
     fill_values,
+    gaussian_kl,
     main,
     make_env,
     make_gae,
+    make_group_collector,
+    make_train_env,
     reward_weights,
     run,
 )
@@ -264,6 +270,72 @@ def test_mappo_collects_in_two_processes(tmp_path, one_torch_thread):
     assert result["frames"] == 2 * 2 * 4 and result["agent_frames"] >= 16
 
 
+def test_two_collector_processes_give_the_same_first_batch_for_the_same_seed(one_torch_thread):
+    from mpp_env.data.store import ScenarioStore
+
+    store = ScenarioStore("default")
+    ids = tuple(store.ids[:3])
+    env_options = {**BLIND, "max_controlled": 3, "terminate_on": ("collision",)}
+    probe = make_train_env(str(store.path), ids, 1, 0, "cpu", env_options)
+    torch.manual_seed(0)
+    actor, _ = make_actor_critic(probe.venv.single_observation_space, probe.venv.single_action_space, kind="mlp",
+                                 use_prediction=False, hidden=[16])
+
+    def collector(seed: int):
+        def env_fn(worker: int):
+            return functools.partial(make_train_env, str(store.path), ids, 2, seed + 1000 * worker, "cpu",
+                                     env_options)
+
+        cfg = Config(**TINY, seed=seed, collector_workers=2)
+        return make_group_collector(cfg, env_fn, SharedGroupActor(actor), frames_per_batch=2 * 2 * 4)
+
+    first, second = collector(5), collector(5)  # two runs, the same seed
+    try:
+        batches = iter(second)
+        a, b = next(iter(first)).clone(), next(batches).clone()
+        second.set_seed(6)  # what a run with seed 6 does once it has built its collector
+        c = next(batches).clone()
+    finally:
+        first.shutdown()
+        second.shutdown()
+    assert a.batch_size == (2, 2, 4)  # workers x scenes x steps
+    assert (a == b).all(), "the same seed collected different batches"
+    assert not torch.equal(a[GROUP, "action"], c[GROUP, "action"])
+
+
+def test_human_anchor_is_the_kl_to_the_initial_policy_and_trains_the_actor_only():
+    loc, scale = torch.tensor([[0.3, -0.2]]), torch.tensor([[0.5, 0.2]])
+    ref = torch.distributions.Normal(torch.zeros(1, 2), torch.tensor([[0.4, 0.3]]))
+    expected = torch.distributions.kl_divergence(torch.distributions.Normal(loc, scale), ref).sum(-1)
+    torch.testing.assert_close(gaussian_kl(loc, scale, ref.loc, ref.scale), expected)
+    actor, _ = tiny_actor_critic()
+    anchor = HumanAnchor(actor, coeff=2.0)
+    batch = TensorDict({"ego": torch.randn(32, 4)}, batch_size=[32])
+    assert float(anchor.loss(batch)) == 0.0  # the policy is still the one it started from
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    loss = anchor.loss(batch)
+    assert float(loss) > 0
+    loss.backward()
+    assert all(p.grad is not None for p in actor.parameters())
+    assert all(p.grad is None for p in anchor.reference.parameters())
+
+
+def test_mappo_from_a_checkpoint_adds_the_anchor_to_the_loss(tmp_path, one_torch_thread):
+    env = mpp_env.parallel_env(max_controlled=2, **BLIND)
+    torch.manual_seed(0)
+    actor, critic = make_actor_critic(env.observation_space("vehicle_0"), env.action_space("vehicle_0"), kind="mlp",
+                                      use_prediction=False, hidden=[32])
+    init = save_policy(tmp_path / "bc.pt", actor, critic)
+    cfg = Config(**TINY, out=str(tmp_path / "mappo"), init=str(init), max_iters=2, critic_warmup_iters=1,
+                 anchor_kl=0.5, eval_every=100)
+    run(cfg)
+    rows = [json.loads(line) for line in (tmp_path / "mappo" / "scalars.jsonl").read_text().splitlines()]
+    anchored = [r["train/loss_anchor"] for r in rows if "train/loss_anchor" in r]
+    assert len(anchored) == 1 and anchored[0] >= 0  # the critic-only warm-up iteration has none
+
+
 def test_collision_rate_pools_the_vehicles_finished_over_its_window():
     rate = CollisionRate(2)
     assert np.isnan(rate.update({"train/vehicles_collided": 3.0, "train/vehicles_finished": 3.0}))  # not full yet
@@ -273,6 +345,22 @@ def test_collision_rate_pools_the_vehicles_finished_over_its_window():
     assert rate.update({"train/vehicles_collided": 3.0, "train/vehicles_finished": 3.0}) == 1.0
     assert rate.update({"train/vehicles_collided": 1.0, "train/vehicles_finished": 9.0}) == 4 / 12
     assert rate.update({"train/vehicles_collided": 0.0, "train/vehicles_finished": 4.0}) == 1 / 13  # first one left
+
+
+def test_self_play_reward_defaults_make_colliding_and_leaving_the_road_end_at_a_cost():
+    kwargs = env_kwargs(Config(), use_prediction=False)
+    assert kwargs["terminate_on"] == ("collision", "offroad")
+    weights = {**mpp_env.envs.config.DEFAULT_REWARD, **kwargs["reward"]}
+    assert weights["collision"] <= -weights["goal"] < 0 and weights["offroad"] <= -weights["goal"]
+    assert weights["progress"] == 0 and weights["log_divergence"] == 0  # the goal is the one positive reward
+    # In the scene: vehicle 1 collides (its episode ends with the collision's cost), vehicle 0 drives to its goal.
+    env = make_env([staggered_scene()], seed=0, **{**kwargs, "max_controlled": 4})
+    rollout = env.rollout(60, policy=lambda td: td.set((GROUP, "action"), torch.zeros(1, 4, 2)),
+                          break_when_any_done=True)[0]
+    reward = rollout["next", GROUP, "reward"].squeeze(-1)
+    end = int(rollout["next", GROUP, "terminated"].squeeze(-1)[:, 1].nonzero()[0])
+    assert reward[end, 1] == pytest.approx(weights["collision"], abs=0.2)  # (plus the small comfort term)
+    assert float(reward[:, 0].sum()) == pytest.approx(weights["goal"], abs=0.2)
 
 
 def test_reward_overrides_reach_the_env():

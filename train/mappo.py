@@ -20,6 +20,11 @@ each vehicle's own observation. GAE runs on the group's per-agent reward/done/te
 `valid` key; ClipPPOLoss sees only the live agent-steps (`agent_samples`), so masked slots contribute nothing to
 the loss, its gradients or its advantage normalisation.
 
+Self-play defaults: GPUDrive/PufferDrive's reward (SELF_PLAY_REWARD: the goal the one positive term, a collision or
+leaving the road costing 1.5 goals and ending the vehicle's episode) and, from a checkpoint, the HR-PPO anchor
+(`anchor_kl` x KL to the initial policy). Collection in several processes is seeded from `seed` (the same seed, the
+same batches).
+
 Evaluation: every held-out scene in one batched env (deterministic actions, `evaluate_batched`), metrics averaged
 over vehicles; before training, every `eval_every` iterations and at the end; curves in TensorBoard and PNG.
 """
@@ -44,6 +49,16 @@ from tensordict.nn import TensorDictModuleBase
 from train.common import PPOSettings, actor_critic_groups, format_metrics, ppo_loss
 from train.torchrl_env import GROUP  # "vehicle"
 
+# Self-play reward, after GPUDrive / PufferDrive: the goal (the end of the vehicle's log, reached within goal_radius)
+# is the one positive reward; a collision and leaving the road each cost 1.5 goals (PufferDrive's drive.ini: goal 1.0,
+# vehicle and offroad collision 1.5) and end the vehicle's episode (GPUDrive's collision_behavior "remove"). No
+# per-metre progress reward (GPUDrive's sparse_on_goal_achieved) and no distance-to-log term (PufferDrive's
+# reward_ade = 0): with them self-play learnt to drive faster and leave the road more, not to collide less
+# (docs/BENCHMARKS.md, "Self-play scale"). With the env's own defaults (collision -5 ending the episode, offroad -2
+# per step not ending it) a vehicle drifting off the road earns more by colliding. Single-agent MPPReplay keeps
+# DEFAULT_REWARD; this is the trainer's default only.
+SELF_PLAY_REWARD = "goal=5,collision=-7.5,offroad=-7.5,progress=0,log_divergence=0"
+
 
 @dataclass
 class Config(PPOSettings):
@@ -55,8 +70,8 @@ class Config(PPOSettings):
     use_prediction: bool = True  # without --init
     predictor: str = "default"
     forecast_every: int = 1
-    terminate_on: str = "collision"  # comma-separated per-vehicle ends: collision, offroad, goal ("" = none)
-    reward: str = ""  # comma-separated reward weight overrides, e.g. "collision=-25" (mpp_env's DEFAULT_REWARD)
+    terminate_on: str = "collision,offroad"  # comma-separated per-vehicle ends: collision, offroad, goal ("" = none)
+    reward: str = SELF_PLAY_REWARD  # comma-separated weights over mpp_env's DEFAULT_REWARD ("" = the env's own)
     num_scenes: int = 16  # scenes stepped together per collector process
     max_controlled: int = 32  # vehicle slots per scene (the group's size); more vehicles are not controlled
     collector_kind: str = "auto"  # single | multi (auto: single for 1 worker, else multi)
@@ -71,6 +86,7 @@ class Config(PPOSettings):
     lr: float = 1e-4
     critic_warmup_iters: int = 2  # with --init: iterations fitting only the critic
     init_log_std: float = 0.0  # with --init, if < 0: the actor's log-std set to this (BC's own spread is wide)
+    anchor_kl: float = 0.5  # with --init: weight of KL(policy || the initial policy) in the loss (HumanAnchor)
     eval_every: int = 10  # iterations between evaluations
     width: int = 64
     num_blocks: int = 2
@@ -279,11 +295,26 @@ def evaluate_batched(env: Any, controller: Controller, scenario_ids: Sequence[st
 
 
 # ---- training ----------------------------------------------------------------------------------------------
+def make_group_collector(cfg: Config, env_fn: Callable[[int], Callable[[], Any]], policy: TensorDictModuleBase,
+                         frames_per_batch: int) -> Any:
+    """The collector of `cfg` (train.ppo's collector kinds) over `env_fn(worker)` envs: one process without a copy
+    of each batch, or `collector_workers` processes whose action sampling and scene draws are seeded from
+    `cfg.seed` (the same seed, the same batches)."""
+    from train.ppo import collector_kind, make_collector
+
+    if collector_kind(cfg) == "single":  # each batch is consumed before the next: no copy (~0.3 GB at 16 x 32)
+        from torchrl.collectors import Collector
+
+        return Collector(env_fn(0)(), policy, frames_per_batch=frames_per_batch, total_frames=-1, device=cfg.device,
+                         auto_register_policy_transforms=False, return_same_td=True)
+    return make_collector(cfg, env_fn, policy, frames_per_batch)
+
+
 def run(cfg: Config) -> dict[str, Any]:
     """Train for `cfg.minutes` (or `cfg.max_iters`); returns before/after held-out metrics (also out/metrics.json)."""
     from policies import load_policy, make_actor_critic, save_policy
     from train.common import open_run
-    from train.ppo import collector_kind, make_collector
+    from train.ppo import collector_kind
 
     out, logger, store, train_ids, eval_ids = open_run(cfg)
     kind = collector_kind(cfg)
@@ -334,17 +365,12 @@ def run(cfg: Config) -> dict[str, Any]:
 
     policy = SharedGroupActor(actor)
     frames_per_batch = workers * num_scenes * cfg.rollout_steps
-    if kind == "single":  # each batch is consumed before the next is collected: no copy of it (~0.3 GB at 16 x 32)
-        from torchrl.collectors import Collector
-
-        collector = Collector(env_fn(0)(), policy, frames_per_batch=frames_per_batch, total_frames=-1,
-                              device=cfg.device, auto_register_policy_transforms=False, return_same_td=True)
-    else:
-        collector = make_collector(cfg, env_fn, policy, frames_per_batch)
+    collector = make_group_collector(cfg, env_fn, policy, frames_per_batch)
     advantage = make_gae(cfg.gamma, cfg.gae_lambda)
     loss_module = ppo_loss(cfg, actor, critic)
     optim = torch.optim.Adam(actor_critic_groups(cfg, actor, critic))
     warmup = cfg.critic_warmup_iters if cfg.init else 0
+    anchor = HumanAnchor(actor, cfg.anchor_kl) if cfg.init and cfg.anchor_kl > 0 else None
     start, frames, agent_frames, it = time.time(), 0, 0, 0
     collect_total = 0.0
     # The training collision rate over about two episodes' worth of iterations (episodes are ~80 steps long).
@@ -361,7 +387,7 @@ def run(cfg: Config) -> dict[str, Any]:
             advantage(data)
         samples = agent_samples(data)
         agent_frames += samples.numel()
-        stats = ppo_update(loss_module, optim, samples, cfg, critic_only=it <= warmup)
+        stats = ppo_update(loss_module, optim, samples, cfg, critic_only=it <= warmup, anchor=anchor)
         collector.update_policy_weights_()
         elapsed = time.time() - start
         scalars = {f"train/{k}": v for k, v in stats.items()}
@@ -418,7 +444,7 @@ def plot_curves(out: Any) -> Any:
     rows = [json.loads(line) for line in (out / "scalars.jsonl").read_text().splitlines() if line.strip()]
     panels = [("train/collision_rate", "eval/collision", "collision rate per vehicle"),
               ("train/reward", None, "train reward / live vehicle-step"),
-              (None, "eval/progress_ratio", "progress ratio"),
+              (None, "eval/progress_ratio", "progress ratio (o) / goal rate (x), held out"),
               (None, "eval/offroad", "offroad rate per vehicle")]
     fig, axes = plt.subplots(1, 4, figsize=(15, 3.4))
     for ax, (train_key, eval_key, title) in zip(axes, panels):
@@ -426,6 +452,10 @@ def plot_curves(out: Any) -> Any:
             pts = [(r["time"] / 60, r[key]) for r in rows if key and key in r and np.isfinite(r[key])]
             if pts:
                 ax.plot(*zip(*pts), style, label=label, markersize=4)
+        goal = [(r["time"] / 60, r["eval/goal_reached"]) for r in rows if eval_key == "eval/progress_ratio"
+                and "eval/goal_reached" in r]
+        if goal:
+            ax.plot(*zip(*goal), "x--", label="goal rate, held out", markersize=4)
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("minutes")
         ax.legend(fontsize=7)
@@ -436,18 +466,54 @@ def plot_curves(out: Any) -> Any:
     return path
 
 
+def gaussian_kl(loc: torch.Tensor, scale: torch.Tensor, ref_loc: torch.Tensor, ref_scale: torch.Tensor
+                ) -> torch.Tensor:
+    """KL(N(loc, scale) || N(ref_loc, ref_scale)) summed over the last (action) dim: the KL of the two TanhNormal
+    policies too (tanh is invertible)."""
+    var, ref_var = scale.pow(2), ref_scale.pow(2)
+    return (torch.log(ref_scale / scale) + (var + (loc - ref_loc).pow(2)) / (2 * ref_var) - 0.5).sum(-1)
+
+
+class HumanAnchor:
+    """The human-regularised PPO term (HR-PPO, Cornelisse & Vinitsky 2024, GPUDrive's group): `coeff` x
+    KL(policy || frozen copy of the initial, behaviour-cloned policy) on every minibatch, so that self-play improves
+    collisions without drifting away from the logged driving it started from."""
+
+    def __init__(self, actor: TensorDictModuleBase, coeff: float, max_rows: int = 256):
+        import copy
+
+        self.coeff = coeff
+        self.max_rows = max_rows  # of each (shuffled) minibatch: an unbiased estimate at a quarter of the cost
+        self.actor = actor
+        self.reference = copy.deepcopy(actor).requires_grad_(False)
+
+    def loss(self, batch: TensorDictBase) -> torch.Tensor:
+        """coeff x mean KL over the batch's first `max_rows` agent-steps (gradients reach the actor only)."""
+        batch = batch[: self.max_rows]
+        with torch.no_grad():
+            ref = self.reference.get_dist_params(batch.select(*self.reference.in_keys).clone(False))
+        cur = self.actor.get_dist_params(batch.select(*self.actor.in_keys).clone(False))
+        return self.coeff * gaussian_kl(cur["loc"], cur["scale"], ref["loc"], ref["scale"]).mean()
+
+
 def ppo_update(loss_module: Any, optim: torch.optim.Optimizer, samples: TensorDict, cfg: Config,
-               critic_only: bool = False) -> dict[str, float]:
-    """`cfg.epochs` passes of clipped PPO over shuffled minibatches of live agent-steps; mean loss statistics."""
+               critic_only: bool = False, anchor: HumanAnchor | None = None) -> dict[str, float]:
+    """`cfg.epochs` passes of clipped PPO over shuffled minibatches of live agent-steps (plus the anchor's KL to the
+    initial policy, when given); mean loss statistics."""
     stats: dict[str, list[float]] = {}
     params = list(loss_module.parameters())
     for _ in range(cfg.epochs):
         perm = torch.randperm(samples.numel())
         for i in range(0, samples.numel(), cfg.minibatch_size):
-            losses = loss_module(samples[perm[i : i + cfg.minibatch_size]])
+            batch = samples[perm[i : i + cfg.minibatch_size]]
+            losses = loss_module(batch)
             loss = losses["loss_critic"]
             if not critic_only:
                 loss = loss + losses["loss_objective"] + losses.get("loss_entropy", torch.zeros(()))
+                if anchor is not None:
+                    anchor_loss = anchor.loss(batch)
+                    loss = loss + anchor_loss
+                    stats.setdefault("loss_anchor", []).append(float(anchor_loss.detach()))
             optim.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)

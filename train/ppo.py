@@ -111,10 +111,15 @@ def make_collector(cfg: Config, env_fn: Callable[[int], Callable[[], Any]], acto
     if kind == "multi":
         from torchrl.collectors import MultiSyncCollector
 
-        return MultiSyncCollector([env_fn(w) for w in range(cfg.collector_workers)], actor,
-                                  frames_per_batch=frames_per_batch, total_frames=-1, device=cfg.device,
-                                  cat_results="stack", num_threads=1, num_sub_threads=1,
-                                  auto_register_policy_transforms=False)
+        collector = MultiSyncCollector([env_fn(w) for w in range(cfg.collector_workers)], actor,
+                                       frames_per_batch=frames_per_batch, total_frames=-1, device=cfg.device,
+                                       cat_results="stack", num_threads=1, num_sub_threads=1,
+                                       auto_register_policy_transforms=False)
+        # Each worker process starts with its own torch/numpy RNG state, so its action sampling (and its env's
+        # draws) would differ run to run: seed them from the run's seed (worker i: the i-th seed of torchrl's
+        # chain, its env reset with it).
+        collector.set_seed(cfg.seed)
+        return collector
     try:
         from train.distributed import make_distributed_collector
     except ImportError as e:
