@@ -21,7 +21,7 @@ each vehicle's own observation. GAE runs on the group's per-agent reward/done/te
 the loss, its gradients or its advantage normalisation.
 
 Self-play defaults: GPUDrive/PufferDrive's reward (SELF_PLAY_REWARD: the goal the one positive term, a collision or
-leaving the road costing 1.5 goals and ending the vehicle's episode) and, from a checkpoint, the HR-PPO anchor
+leaving the road costing 10 goals and ending the vehicle's episode) and, from a checkpoint, the HR-PPO anchor
 (`anchor_kl` x KL to the initial policy). Collection in several processes is seeded from `seed` (the same seed, the
 same batches).
 
@@ -50,14 +50,15 @@ from train.common import PPOSettings, actor_critic_groups, format_metrics, ppo_l
 from train.torchrl_env import GROUP  # "vehicle"
 
 # Self-play reward, after GPUDrive / PufferDrive: the goal (the end of the vehicle's log, reached within goal_radius)
-# is the one positive reward; a collision and leaving the road each cost 1.5 goals (PufferDrive's drive.ini: goal 1.0,
-# vehicle and offroad collision 1.5) and end the vehicle's episode (GPUDrive's collision_behavior "remove"). No
-# per-metre progress reward (GPUDrive's sparse_on_goal_achieved) and no distance-to-log term (PufferDrive's
-# reward_ade = 0): with them self-play learnt to drive faster and leave the road more, not to collide less
-# (docs/BENCHMARKS.md, "Self-play scale"). With the env's own defaults (collision -5 ending the episode, offroad -2
-# per step not ending it) a vehicle drifting off the road earns more by colliding. Single-agent MPPReplay keeps
-# DEFAULT_REWARD; this is the trainer's default only.
-SELF_PLAY_REWARD = "goal=5,collision=-7.5,offroad=-7.5,progress=0,log_divergence=0"
+# is the one positive reward; a collision and leaving the road each end the vehicle's episode (GPUDrive's
+# collision_behavior "remove") at a cost; no per-metre progress reward (GPUDrive's sparse_on_goal_achieved) and no
+# distance-to-log term (PufferDrive's reward_ade = 0): with them self-play learnt to drive faster and leave the road
+# more, not to collide less. The cost is 10 goals, not PufferDrive's 1.5 (drive.ini: goal 1.0, vehicle and offroad
+# collision 1.5): in 15 minutes from the BC policy 1.5 goals left the held-out collision rate where it was, 10 goals
+# brought it down a little (docs/BENCHMARKS.md, "Self-play scale", runs D and F). With the env's own defaults
+# (collision -5 ending the episode, offroad -2 per step not ending it) a vehicle drifting off the road earns more by
+# colliding. Single-agent MPPReplay keeps DEFAULT_REWARD; this is the trainer's default only.
+SELF_PLAY_REWARD = "goal=5,collision=-50,offroad=-50,progress=0,log_divergence=0"
 
 
 @dataclass
