@@ -73,7 +73,7 @@ def test_training_cache_features_equal_inference_features_to_float32():
     feats = cache.batch(torch.arange(cache.size), torch.device("cpu"))[0]
     direct = build_features([scenes[w.scene] for w in windows], [w.agents for w in windows],
                             [w.step for w in windows], cfg.features, cache=RoadCache())
-    for key in FeatureCache.KEEP:
+    for key in cache.input_keys:
         assert feats[key].dtype == direct[key].dtype, key
         torch.testing.assert_close(feats[key], direct[key], rtol=0, atol=0, msg=key)
 
