@@ -299,6 +299,9 @@ def test_two_collector_processes_give_the_same_first_batch_for_the_same_seed(one
         first.shutdown()
         second.shutdown()
     assert a.batch_size == (2, 2, 4)  # workers x scenes x steps
+    # ("collector", "traj_ids") numbers trajectories from a counter the workers share, in the order they reach it:
+    # bookkeeping, not data; everything else (observations, actions, log-probs, rewards, dones) must repeat.
+    a, b = a.exclude("collector"), b.exclude("collector")
     assert (a == b).all(), "the same seed collected different batches"
     assert not torch.equal(a[GROUP, "action"], c[GROUP, "action"])
 
