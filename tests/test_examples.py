@@ -68,7 +68,7 @@ def test_bring_your_own_data_commands_parse(argv: list[str]) -> None:
     if argv[0] == "train":  # `mpp train T ARGS` forwards ARGS to train.T's own parser
         import importlib
 
-        from train.common import parse_config
+        from train.config import parse_config
 
         parse_config(importlib.import_module(f"train.{argv[1]}").Config, argv[2:])
     else:

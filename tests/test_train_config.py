@@ -69,7 +69,8 @@ def test_help_comes_from_comments_metadata_and_the_subclass(capsys):
 
 
 @pytest.mark.parametrize("module,name", [("train.predictor", "Args"), ("train.bc", "Config"), ("train.sac", "Config"),
-                                         ("train.joint", "Config"), ("train.distributed", "Config")])
+                                         ("train.joint", "Config"), ("train.distributed", "Config"),
+                                         ("train.ppo", "Config"), ("train.mappo", "Config")])
 def test_every_trainer_flag_has_help(module, name):
     cls = getattr(importlib.import_module(module), name)
     missing = [f for f, text in field_help(cls).items() if not text]

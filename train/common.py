@@ -16,7 +16,6 @@ import torch
 from tensordict import TensorDict
 
 from mpp_env.data.splits import split_ids
-from train.config import parse_config  # noqa: F401  (re-exported for train.ppo and train.mappo)
 
 
 @dataclasses.dataclass

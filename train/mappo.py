@@ -69,18 +69,18 @@ class Config(PPOSettings):
     init: str = ""  # a single-agent policy checkpoint (train.bc / train.ppo) to start from
     kind: str = "set"  # without --init: set | mlp
     use_prediction: bool = True  # without --init
-    predictor: str = "default"
-    forecast_every: int = 1
+    predictor: str = "default"  # predictor checkpoint for the env's forecasts ("none": no predictor)
+    forecast_every: int = 1  # the env forecasts every N steps
     terminate_on: str = "collision,offroad"  # comma-separated per-vehicle ends: collision, offroad, goal ("" = none)
     reward: str = SELF_PLAY_REWARD  # comma-separated weights over mpp_env's DEFAULT_REWARD ("" = the env's own)
     num_scenes: int = 16  # scenes stepped together per collector process
     max_controlled: int = 32  # vehicle slots per scene (the group's size); more vehicles are not controlled
     collector_kind: str = "auto"  # single | multi (auto: single for 1 worker, else multi)
     collector_workers: int = 1  # collection processes, num_scenes scenes each
-    holdout_fraction: float = 0.2
+    holdout_fraction: float = 0.2  # the last fraction of the store's scenarios is held out
     holdout_seeds_from: int = -1  # >= 0: hold out instead the scenes whose metadata seed is >= this
-    max_train_scenarios: int = 0
-    max_eval_scenarios: int = 12
+    max_train_scenarios: int = 0  # 0 = all training scenarios
+    max_eval_scenarios: int = 12  # held-out scenarios per evaluation (0 = all)
     eval_steps: int = 0  # steps per evaluation episode (0 = to the end of the log)
     rollout_steps: int = 32  # steps per scene per iteration: frames_per_batch = workers x num_scenes x this
     minibatch_size: int = 1024  # live agent-steps per gradient step
@@ -89,8 +89,8 @@ class Config(PPOSettings):
     init_log_std: float = 0.0  # with --init, if < 0: the actor's log-std set to this (BC's own spread is wide)
     anchor_kl: float = 0.5  # with --init: weight of KL(policy || the initial policy) in the loss (HumanAnchor)
     eval_every: int = 10  # iterations between evaluations
-    width: int = 64
-    num_blocks: int = 2
+    width: int = 64  # policy encoder width (without --init)
+    num_blocks: int = 2  # policy encoder blocks (without --init)
 
 
 def env_kwargs(cfg: Config, use_prediction: bool) -> dict[str, Any]:
@@ -526,7 +526,7 @@ def ppo_update(loss_module: Any, optim: torch.optim.Optimizer, samples: TensorDi
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from train.common import parse_config
+    from train.config import parse_config
 
     run(parse_config(Config, argv, prog="python -m train.mappo"))
     return 0

@@ -30,42 +30,34 @@ from typing import Any
 
 import torch
 
-from train.common import PPOSettings, actor_critic_groups, format_metrics, ppo_loss
+from train.common import PPOSettings, SceneSettings, actor_critic_groups, format_metrics, ppo_loss
 
 
 @dataclass
-class Config(PPOSettings):
+class Config(PPOSettings, SceneSettings):
     """PPO (TorchRL Collector + GAE + ClipPPOLoss) on the batched MPPReplay env."""
 
     out: str = "runs/ppo"
     minutes: float = 15.0  # wall-clock budget of the training loop
     kind: str = "set"  # without --init: set | mlp
     use_prediction: bool = True  # without --init
-    predictor: str = "default"
-    forecast_every: int = 1
-    terminate_on: str = "collision"  # comma-separated episode ends: collision, offroad, goal ("" = none)
-    holdout_fraction: float = 0.2
-    holdout_seeds_from: int = -1  # >= 0: hold out instead the scenes whose metadata seed is >= this
     val_fraction: float = 0.1  # of the training scenes, the last ones validate (when val_seeds_from < 0)
     val_seeds_from: int = -1  # >= 0: validate instead on the training scenes whose seed is >= this
-    max_train_scenarios: int = 0
-    max_eval_scenarios: int = 48  # test scenes (0 = all held out)
     max_val_scenarios: int = 24  # (0 = all; never more than max_eval_scenarios)
     eval_per_scene: int = 4  # episodes per held-out scene: the sdc, then other logged vehicles
     eval_seed: int = 0  # draws those vehicles (the same episodes before and after)
-    eval_envs: int = 16
+    eval_envs: int = 16  # scenes evaluated together
     test_final: bool = True  # also test the last weights (besides the best validated ones)
     select_on: str = "return"  # validation metric (higher is better) that picks policy_best.pt
     collision_guard: bool = True  # only checkpoints whose validation collision rate is <= the initial one's
     collector_kind: str = "auto"  # single | multi | distributed (auto: single for 1 worker, else multi)
     collector_workers: int = 1  # collection processes (multi / distributed), num_envs scenes each
-    num_envs: int = 8
     rollout_steps: int = 64  # steps per env per iteration: frames_per_batch = num_envs x rollout_steps
     target_kl: float = 0.02  # stop an iteration's epochs once the mean approximate KL exceeds this (0 = off)
     critic_warmup_iters: int = 5  # with --init: iterations fitting only the critic
     eval_every: int = 5  # iterations between closed-loop evaluations
-    width: int = 64
-    num_blocks: int = 2
+    width: int = 64  # policy encoder width (without --init)
+    num_blocks: int = 2  # policy encoder blocks (without --init)
 
 
 def env_kwargs(cfg: Config, use_prediction: bool) -> dict[str, Any]:
@@ -376,7 +368,7 @@ def plot_curves(out: Path) -> Path | None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from train.common import parse_config
+    from train.config import parse_config
 
     run(parse_config(Config, argv, prog="python -m train.ppo"))
     return 0
