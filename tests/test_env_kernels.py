@@ -158,14 +158,14 @@ def _refresh_all(engine: SceneBatch, counts: np.ndarray) -> tuple[np.ndarray, ..
 
     e = engine
     xy, _, _ = e.ctrl_pose()
-    outs = [np.zeros_like(x) for x in (e.cand, e.cand_mask, e.cand_center, e.cand_a, e.cand_b, e.cand_type,
-                                       e.cand_lane, e.cand_edge)]
-    reach = np.full_like(e.cand_reach, -1.0)
-    fields = tuple(np.zeros_like(f) for f in e._seg_fields)
-    p = min(e.cfg.max_road_segments, e.map_seg.shape[2])
-    kernels.refresh_candidates(xy, e.ctrl_mask, np.ones_like(e.ctrl_mask), e.map_seg, e.seg_mask, e.seg_a, e.seg_b,
-                               e.seg_type, IS_LANE, IS_ROAD_EDGE, p, outs[0], outs[1], outs[2], reach, *outs[3:],
-                               fields, e.seg_box, counts)
+    c = e.candidates
+    outs = [np.zeros_like(x) for x in (c.index, c.mask, c.center, c.a, c.b, c.type, c.lane, c.edge)]
+    reach = np.full_like(e.candidates.reach, -1.0)
+    fields = tuple(np.zeros_like(f) for f in e.candidates.segment_fields)
+    p = min(e.cfg.max_road_segments, e.map.table.shape[2])
+    kernels.refresh_candidates(xy, e.ctrl_mask, np.ones_like(e.ctrl_mask), e.map.table, e.map.mask, e.map.a, e.map.b,
+                               e.map.type, IS_LANE, IS_ROAD_EDGE, p, outs[0], outs[1], outs[2], reach, *outs[3:],
+                               fields, e.map.block_box, counts)
     return (*outs, reach, *fields)
 
 
@@ -174,10 +174,10 @@ def test_pruned_candidate_search_equals_the_full_search():
     scenes = [random_scenario(s, num_tracks=12, num_map_points=3000 + 500 * s) for s in range(4)]
     engine = SceneBatch(cfg, 4, 2)
     engine.load(list(range(4)), scenes, [np.array([0, 1])] * 4)
-    assert engine.seg_box.shape[1] == -(-engine.map_seg.shape[2] // kernels.SEGMENT_BLOCK)
+    assert engine.map.block_box.shape[1] == -(-engine.map.table.shape[2] // kernels.SEGMENT_BLOCK)
     for _ in range(5):  # the loaded positions, then random ones across and beyond each map
-        pruned = _refresh_all(engine, engine.seg_block_count)
-        full = _refresh_all(engine, np.zeros_like(engine.seg_block_count))  # no block counts: nothing pruned
+        pruned = _refresh_all(engine, engine.map.block_count)
+        full = _refresh_all(engine, np.zeros_like(engine.map.block_count))  # no block counts: nothing pruned
         for got, want in zip(pruned, full):
             np.testing.assert_array_equal(got, want)
         engine._now["ctrl_pose"] = (RNG.uniform(-150, 150, (4, 2, 2)),) + engine._now["ctrl_pose"][1:]

@@ -6,7 +6,7 @@ forecasts; the Gymnasium, vector and PettingZoo envs only translate its `[B, A, 
 
 from __future__ import annotations
 
-from dataclasses import fields
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -101,6 +101,70 @@ def _grow(arr: np.ndarray, tail: tuple[int, ...]) -> np.ndarray:
     return np.pad(arr, [(0, 0)] + [(0, want - have) for want, have in zip(tail, arr.shape[1:])])
 
 
+@dataclass
+class RoadCandidates:
+    """Per controlled agent, the map segments near it [B,A,C] (C = road_candidates): what the candidate search
+    found, kept until the agent moves farther than `reach` from where the search ran."""
+
+    index: np.ndarray  # [B,A,C] int64 map segment index (index order)
+    mask: np.ndarray  # [B,A,C] bool, True where a segment fills the slot
+    center: np.ndarray  # [B,A,2] where the search ran
+    reach: np.ndarray  # [B,A] the candidates stay the C nearest within this distance of `center` (-1: none yet)
+    a: np.ndarray  # [B,A,C,2] segment start points
+    b: np.ndarray  # [B,A,C,2] segment end points
+    type: np.ndarray  # [B,A,C] int64 polyline type
+    lane: np.ndarray  # [B,A,C] bool, a lane centre
+    edge: np.ndarray  # [B,A,C] bool, a road edge
+    distance: np.ndarray  # [B,A,C] the agent's current distance to each candidate
+    fraction: np.ndarray  # [B,A,C] where along each candidate its closest point lies, in [0, 1]
+    segments: cl.Segments  # the candidates prepared for distance queries (each field [B,A,C], contiguous)
+
+    @staticmethod
+    def empty(b: int, a: int, c: int) -> RoadCandidates:
+        segments = cl.Segments(*(np.zeros((b, a, c)) for _ in range(4)), np.full((b, a, c), 1e-12))
+        return RoadCandidates(np.zeros((b, a, c), np.int64), np.zeros((b, a, c), bool), np.zeros((b, a, 2)),
+                              np.full((b, a), -1.0), np.zeros((b, a, c, 2)), np.zeros((b, a, c, 2)),
+                              np.zeros((b, a, c), np.int64), np.zeros((b, a, c), bool), np.zeros((b, a, c), bool),
+                              np.zeros((b, a, c)), np.zeros((b, a, c)), segments)
+
+    @property
+    def segment_fields(self) -> tuple[np.ndarray, ...]:
+        """(ax, ay, abx, aby, ab2) of `segments`, the kernels' flat form."""
+        sg = self.segments
+        return sg.ax, sg.ay, sg.abx, sg.aby, sg.ab2
+
+
+@dataclass
+class MapSegments:
+    """Every scene's map as segments [B,S], zero-padded along S (grown on demand when a larger map loads)."""
+
+    a: np.ndarray  # [B,S,2] start points
+    b: np.ndarray  # [B,S,2] end points
+    type: np.ndarray  # [B,S] int64 polyline type
+    mask: np.ndarray  # [B,S] bool, True for real segments
+    table: np.ndarray  # [B,5,S] ax, ay, abx, aby, ab2 packed for the candidate search (padding: zero-length)
+    block_box: np.ndarray  # [B,K,4] bounding box of each block of kernels.SEGMENT_BLOCK consecutive segments
+    block_count: np.ndarray  # [B,K] int64 real segments per block
+
+    @staticmethod
+    def empty(b: int) -> MapSegments:
+        return MapSegments(np.zeros((b, 1, 2)), np.zeros((b, 1, 2)), np.zeros((b, 1), np.int64),
+                           np.zeros((b, 1), bool), np.ones((b, 5, 1)), np.zeros((b, 1, 4)), np.zeros((b, 1), np.int64))
+
+
+@dataclass
+class Signals:
+    """Every scene's traffic signals [B,G], zero-padded along G."""
+
+    xy: np.ndarray  # [B,G,2] stop points
+    group: np.ndarray  # [B,T,G] int64 signal state per log step
+    valid: np.ndarray  # [B,T,G] bool
+
+    @staticmethod
+    def empty(b: int) -> Signals:
+        return Signals(np.zeros((b, 1, 2)), np.zeros((b, 1, 1), np.int64), np.zeros((b, 1, 1), bool))
+
+
 class SceneBatch:
     """B scene slots with A controlled-agent slots each; `load` a scenario into a slot, `step` all at once."""
 
@@ -131,38 +195,12 @@ class SceneBatch:
         self.metrics = cl.EpisodeMetrics((b, a))
         self._reward_weights = cfg.reward_weights
         self.step_metrics: dict[str, np.ndarray] = {}
-        c = cfg.road_candidates
-        self.cand = np.zeros((b, a, c), np.int64)
-        self.cand_mask = np.zeros((b, a, c), bool)
-        self.cand_center = np.zeros((b, a, 2))
-        self.cand_reach = np.full((b, a), -1.0)
-        # The candidates' end points and types, gathered when the candidates change (not per step).
-        self.cand_a = np.zeros((b, a, c, 2))
-        self.cand_b = np.zeros((b, a, c, 2))
-        self.cand_type = np.zeros((b, a, c), np.int64)
-        self.cand_lane = np.zeros((b, a, c), bool)
-        self.cand_edge = np.zeros((b, a, c), bool)
+        self.candidates = RoadCandidates.empty(b, a, cfg.road_candidates)
         self._arange_a = np.arange(a)[None]
         self.bsel1 = np.arange(b)  # [B] scene index
         self.bidx3 = np.arange(b)[:, None, None]  # [B,1,1] scene index beside [B,A,K] agent indices
-        # The candidates prepared for distance queries (cl.Segments' fields, each [B,A,C] contiguous) and the
-        # current distance / closest point's fraction to each of them.
-        self._seg = cl.Segments(*(np.zeros((b, a, c)) for _ in range(4)), np.full((b, a, c), 1e-12))
-        self._seg_fields = (self._seg.ax, self._seg.ay, self._seg.abx, self._seg.aby, self._seg.ab2)
-        self.cand_dist = np.zeros((b, a, c))
-        self.cand_frac = np.zeros((b, a, c))
-        # Map and signal arrays, padded along their segment / signal axes; grown on demand.
-        self.seg_a = np.zeros((b, 1, 2))
-        self.seg_b = np.zeros((b, 1, 2))
-        self.seg_type = np.zeros((b, 1), np.int64)
-        self.seg_mask = np.zeros((b, 1), bool)
-        self.map_seg = np.ones((b, 5, 1))
-        # Bounding boxes and segment counts of blocks of kernels.SEGMENT_BLOCK map segments (the candidate search's).
-        self.seg_box = np.zeros((b, 1, 4))
-        self.seg_block_count = np.zeros((b, 1), np.int64)
-        self.sig_xy = np.zeros((b, 1, 2))
-        self.sig_group = np.zeros((b, 1, 1), np.int64)
-        self.sig_valid = np.zeros((b, 1, 1), bool)
+        self.map = MapSegments.empty(b)
+        self.signals = Signals.empty(b)
         self.paths: sim_agents.LoggedPaths | None = None
         self.idm_s = self.idm_speed = None
         self._now: dict[str, np.ndarray] = {}
@@ -306,10 +344,10 @@ class SceneBatch:
         first-step candidates, route start): a loaded slot's rows of these are its whole episode start."""
         st = self.state
         p = self.paths
+        m, sg = self.map, self.signals
         return [*(getattr(st, f.name) for f in fields(SimState)), p.xy, p.s, p.count, p.desired_speed, self.idm_s,
-                self.idm_speed, self.seg_a, self.seg_b, self.seg_type, self.seg_mask, self.map_seg, self.seg_box,
-                self.seg_block_count, self.sig_xy,
-                self.sig_group, self.sig_valid, self.ctrl, self.ctrl_mask, self.active, self.goal_xy,
+                self.idm_speed, m.a, m.b, m.type, m.mask, m.table, m.block_box, m.block_count, sg.xy, sg.group,
+                sg.valid, self.ctrl, self.ctrl_mask, self.active, self.goal_xy,
                 self._route_total, self.goal_given, *self._c.values(), *self._start_arrays(), self.route_len,
                 self.progress]
 
@@ -347,8 +385,9 @@ class SceneBatch:
 
     def _start_arrays(self) -> tuple[np.ndarray, ...]:
         """The [B,...] arrays a cached episode start restores: candidates (with their gathered segments), route s0."""
-        return (self.cand, self.cand_mask, self.cand_center, self.cand_reach, self.route_s0, self.cand_a, self.cand_b,
-                self.cand_type, self.cand_lane, self.cand_edge, *self._seg_fields)
+        c = self.candidates
+        return (c.index, c.mask, c.center, c.reach, self.route_s0, c.a, c.b, c.type, c.lane, c.edge,
+                *c.segment_fields)
 
     def _load_paths(self, slots: list[int], paths: list[tuple[np.ndarray, ...]]) -> None:
         """Logged paths (for routes and IDM) and IDM state of the loaded slots, kept at the state's padding."""
@@ -379,17 +418,17 @@ class SceneBatch:
         st = self.state
         self.scenarios[b] = sc
         m = self._scene_map(sc)
-        self.seg_a = put_padded(self.seg_a, b, m.seg_a)
-        self.seg_b = put_padded(self.seg_b, b, m.seg_b)
-        self.seg_type = put_padded(self.seg_type, b, m.seg_type)
-        self.seg_mask = put_padded(self.seg_mask, b, np.ones(len(m.seg_type), bool))
+        self.map.a = put_padded(self.map.a, b, m.seg_a)
+        self.map.b = put_padded(self.map.b, b, m.seg_b)
+        self.map.type = put_padded(self.map.type, b, m.seg_type)
+        self.map.mask = put_padded(self.map.mask, b, np.ones(len(m.seg_type), bool))
         # The map's segments prepared for the candidate search (padding: a zero-length segment at the origin).
         # [B,5,S]: ax, ay, abx, aby, ab2 (cl.Segments' fields) packed, so that a refresh copies one row block.
-        self.map_seg = put_padded(self.map_seg, b, m.prepared, (1,))
-        np.maximum(self.map_seg[:, 4], 1e-12, out=self.map_seg[:, 4])  # padding (also grown into other rows)
-        self.sig_xy = put_padded(self.sig_xy, b, m.signal_xy)
-        self.sig_group = put_padded(self.sig_group, b, m.signal_group, (0, 1))
-        self.sig_valid = put_padded(self.sig_valid, b, m.signal_valid, (0, 1))
+        self.map.table = put_padded(self.map.table, b, m.prepared, (1,))
+        np.maximum(self.map.table[:, 4], 1e-12, out=self.map.table[:, 4])  # padding (also grown into other rows)
+        self.signals.xy = put_padded(self.signals.xy, b, m.signal_xy)
+        self.signals.group = put_padded(self.signals.group, b, m.signal_group, (0, 1))
+        self.signals.valid = put_padded(self.signals.valid, b, m.signal_valid, (0, 1))
         self.ctrl[b] = -1
         self.ctrl[b, : len(ctrl)] = ctrl
         self.ctrl_mask[b] = self.ctrl[b] >= 0
@@ -405,13 +444,13 @@ class SceneBatch:
 
     def _load_blocks(self, rows: np.ndarray) -> None:
         """The segment blocks' bounding boxes of the maps of `rows` (of every row when the map padding changed)."""
-        nb = -(-self.map_seg.shape[2] // kernels.SEGMENT_BLOCK)
-        if self.seg_box.shape[1] != nb:
-            self.seg_box = np.zeros((self.B, nb, 4))
-            self.seg_block_count = np.zeros((self.B, nb), np.int64)
+        nb = -(-self.map.table.shape[2] // kernels.SEGMENT_BLOCK)
+        if self.map.block_box.shape[1] != nb:
+            self.map.block_box = np.zeros((self.B, nb, 4))
+            self.map.block_count = np.zeros((self.B, nb), np.int64)
             rows = np.arange(self.B)
-        kernels.segment_blocks(self.map_seg, self.seg_mask, np.asarray(rows, np.int64), self.seg_box,
-                               self.seg_block_count)
+        kernels.segment_blocks(self.map.table, self.map.mask, np.asarray(rows, np.int64), self.map.block_box,
+                               self.map.block_count)
 
     def _load_controlled(self, rows: np.ndarray) -> None:
         """The per-episode constants of the controlled agents of `rows` (all rows when the padding changed)."""
@@ -474,8 +513,9 @@ class SceneBatch:
         hit = self._now.get("cand_distance")
         if hit is None:
             xy, _, _ = self.ctrl_pose()
-            kernels.candidate_distance(xy, self._seg_fields, self.cand_dist, self.cand_frac)
-            hit = self._now["cand_distance"] = (self.cand_dist, self.cand_frac)
+            c = self.candidates
+            kernels.candidate_distance(xy, c.segment_fields, c.distance, c.fraction)
+            hit = self._now["cand_distance"] = (c.distance, c.fraction)
         return hit
 
     def _refresh_candidates(self, force_rows: np.ndarray | None = None) -> None:
@@ -485,13 +525,12 @@ class SceneBatch:
         force = np.zeros((self.B, self.A), bool)
         if force_rows is not None:
             force[force_rows] = True
-        p = min(self.cfg.max_road_segments, self.map_seg.shape[2])
+        p = min(self.cfg.max_road_segments, self.map.table.shape[2])
         # Agents done in a multi-agent episode (not `active`) keep their candidates until their slot is reloaded.
-        if kernels.refresh_candidates(xy, self.active, force, self.map_seg, self.seg_mask, self.seg_a, self.seg_b,
-                                      self.seg_type, IS_LANE, IS_ROAD_EDGE, p, self.cand, self.cand_mask,
-                                      self.cand_center, self.cand_reach, self.cand_a, self.cand_b, self.cand_type,
-                                      self.cand_lane, self.cand_edge, self._seg_fields, self.seg_box,
-                                      self.seg_block_count):
+        m, c = self.map, self.candidates
+        if kernels.refresh_candidates(xy, self.active, force, m.table, m.mask, m.a, m.b, m.type, IS_LANE, IS_ROAD_EDGE,
+                                      p, c.index, c.mask, c.center, c.reach, c.a, c.b, c.type, c.lane, c.edge,
+                                      c.segment_fields, m.block_box, m.block_count):
             self._now.pop("candidates", None)
             self._now.pop("cand_distance", None)
 
@@ -499,8 +538,8 @@ class SceneBatch:
         """Candidate segments of each controlled agent: a, b [B,A,C,2], type [B,A,C], mask [B,A,C]."""
         hit = self._now.get("candidates")
         if hit is None:
-            hit = self._now["candidates"] = (self.cand_a, self.cand_b, self.cand_type,
-                                             self.cand_mask & self.active[..., None])
+            hit = self._now["candidates"] = (self.candidates.a, self.candidates.b, self.candidates.type,
+                                             self.candidates.mask & self.active[..., None])
         return hit
 
     # ---- stepping -----------------------------------------------------------------------
@@ -563,8 +602,9 @@ class SceneBatch:
         collided = kernels.collisions(xy, heading, c["size"], self.ctrl, self.now("xy"), self.now("heading"), st.size,
                                       self.now("valid"))
         d, _ = self.cand_distance()
-        off, lane_dist = kernels.offroad(xy, prev_xy, d, self.cand_a, self.cand_b, self.cand_mask, self.active,
-                                         self.cand_lane, self.cand_edge, cfg.max_lane_distance, cl.EDGE_LANE_DISTANCE)
+        cands = self.candidates
+        off, lane_dist = kernels.offroad(xy, prev_xy, d, cands.a, cands.b, cands.mask, self.active, cands.lane,
+                                         cands.edge, cfg.max_lane_distance, cl.EDGE_LANE_DISTANCE)
         active = self.active & scenes[:, None]
         prog = self._progress_at(np.arange(self.B))
         b, a = self.B, self.A

@@ -143,10 +143,11 @@ def build_observation(engine: SceneBatch, with_prediction: bool) -> dict[str, An
     if cfg.part("road"):
         _, _, types, cmask = engine.candidate_segments()
         d, t = engine.cand_distance()
-        feats = np.empty(engine.cand.shape[:2] + (cfg.max_road_segments, ROAD_DIM), np.float32)
+        cands = engine.candidates
+        feats = np.empty(cands.index.shape[:2] + (cfg.max_road_segments, ROAD_DIM), np.float32)
         rmask = np.empty(feats.shape[:3], np.int8)
-        kernels.road_rows(xy, heading, engine.cand_a, engine.cand_b, types, cmask, d, t, engine.cand,
-                          NUM_POLYLINE_TYPES, feats, rmask)
+        kernels.road_rows(xy, heading, cands.a, cands.b, types, cmask, d, t, cands.index, NUM_POLYLINE_TYPES, feats,
+                          rmask)
         obs["road"] = feats
         obs["road_mask"] = rmask
     if cfg.part("route"):
@@ -163,14 +164,14 @@ def build_observation(engine: SceneBatch, with_prediction: bool) -> dict[str, An
 
 def _traffic_lights(engine: SceneBatch, ox: np.ndarray, oy: np.ndarray, heading: np.ndarray) -> np.ndarray:
     st, z = engine.state, engine.cfg.max_traffic_lights
-    t = np.minimum(st.step, engine.sig_valid.shape[1] - 1)
+    t = np.minimum(st.step, engine.signals.valid.shape[1] - 1)
     bidx = engine.bsel1
-    valid = engine.sig_valid[bidx, t]  # [B,S]
+    valid = engine.signals.valid[bidx, t]  # [B,S]
     if not valid.any():  # no signal anywhere now (most scenes have none): every slot is masked
         return np.zeros((engine.B, engine.A, z, TRAFFIC_LIGHT_DIM), np.float32)
-    group = engine.sig_group[bidx, t]
+    group = engine.signals.group[bidx, t]
     c, s = np.cos(heading), np.sin(heading)
-    sx, sy = engine.sig_xy[:, None, :, 0], engine.sig_xy[:, None, :, 1]  # [B,1,S]
+    sx, sy = engine.signals.xy[:, None, :, 0], engine.signals.xy[:, None, :, 1]  # [B,1,S]
     lx, ly = _in_frame(sx, sy, ox[..., None], oy[..., None], c[..., None], s[..., None])  # [B,A,S]
     dist = np.sqrt(lx * lx + ly * ly)
     d = np.where(valid[:, None], dist, np.inf)
