@@ -133,6 +133,11 @@ class RoadCandidates:
         sg = self.segments
         return sg.ax, sg.ay, sg.abx, sg.aby, sg.ab2
 
+    def kernel_arrays(self) -> kernels.CandidateArrays:
+        """The arrays as the kernels take them (the same arrays: kernels write them in place)."""
+        return kernels.CandidateArrays(self.index, self.mask, self.center, self.reach, self.a, self.b, self.type,
+                                       self.lane, self.edge, self.segment_fields)
+
 
 @dataclass
 class MapSegments:
@@ -145,6 +150,10 @@ class MapSegments:
     table: np.ndarray  # [B,5,S] ax, ay, abx, aby, ab2 packed for the candidate search (padding: zero-length)
     block_box: np.ndarray  # [B,K,4] bounding box of each block of kernels.SEGMENT_BLOCK consecutive segments
     block_count: np.ndarray  # [B,K] int64 real segments per block
+
+    def kernel_arrays(self) -> kernels.MapArrays:
+        """The arrays as the kernels take them."""
+        return kernels.MapArrays(self.table, self.mask, self.a, self.b, self.type, self.block_box, self.block_count)
 
     @staticmethod
     def empty(b: int) -> MapSegments:
@@ -527,10 +536,8 @@ class SceneBatch:
             force[force_rows] = True
         p = min(self.cfg.max_road_segments, self.map.table.shape[2])
         # Agents done in a multi-agent episode (not `active`) keep their candidates until their slot is reloaded.
-        m, c = self.map, self.candidates
-        if kernels.refresh_candidates(xy, self.active, force, m.table, m.mask, m.a, m.b, m.type, IS_LANE, IS_ROAD_EDGE,
-                                      p, c.index, c.mask, c.center, c.reach, c.a, c.b, c.type, c.lane, c.edge,
-                                      c.segment_fields, m.block_box, m.block_count):
+        if kernels.refresh_candidates(xy, self.active, force, self.map.kernel_arrays(), IS_LANE, IS_ROAD_EDGE, p,
+                                      self.candidates.kernel_arrays()):
             self._now.pop("candidates", None)
             self._now.pop("cand_distance", None)
 

@@ -11,6 +11,7 @@ tests/test_env_equivalence.py pins them. Compiled once per machine (`cache=True`
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -256,21 +257,45 @@ def _search_radius(x: float, y: float, boxes: np.ndarray, counts: np.ndarray, ne
         last = value
 
 
+class MapArrays(NamedTuple):
+    """batch.MapSegments' arrays, as the kernels take them (numba reads a NamedTuple of arrays, not a dataclass)."""
+
+    table: np.ndarray
+    mask: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+    type: np.ndarray
+    block_box: np.ndarray
+    block_count: np.ndarray
+
+
+class CandidateArrays(NamedTuple):
+    """batch.RoadCandidates' arrays (its `segments` as the five distance-table fields), as the kernels take them."""
+
+    index: np.ndarray
+    mask: np.ndarray
+    center: np.ndarray
+    reach: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+    type: np.ndarray
+    lane: np.ndarray
+    edge: np.ndarray
+    fields: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
 @njit(cache=True)
-def refresh_candidates(xy: np.ndarray, ctrl_mask: np.ndarray, force: np.ndarray, map_seg: np.ndarray,
-                       seg_mask: np.ndarray, seg_a: np.ndarray, seg_b: np.ndarray, seg_type: np.ndarray,
-                       is_lane: np.ndarray, is_edge: np.ndarray, p: int, cand: np.ndarray, cand_mask: np.ndarray,
-                       cand_center: np.ndarray, cand_reach: np.ndarray, cand_a: np.ndarray, cand_b: np.ndarray,
-                       cand_type: np.ndarray, cand_lane: np.ndarray, cand_edge: np.ndarray,
-                       fields: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
-                       boxes: np.ndarray, counts: np.ndarray) -> int:
+def refresh_candidates(xy: np.ndarray, ctrl_mask: np.ndarray, force: np.ndarray, road: MapArrays,
+                       is_lane: np.ndarray, is_edge: np.ndarray, p: int, out: CandidateArrays) -> int:
     """Recompute the C nearest-segment candidates (index order) of the agents that moved beyond the distance
     that keeps the P closest exact (half the gap between the P-th and the last candidate's distance), or
-    `force`d; returns how many were refreshed. All outputs [B,A,...] are written in place.
+    `force`d; returns how many were refreshed. `out`'s arrays [B,A,...] are written in place.
 
-    Only the blocks of segments (boxes, counts: segment_blocks) that may lie within a radius holding C + 1
-    segments are measured; the others' keys are left out (their segments are all farther than the C + 1 nearest,
-    so the C nearest, the C-th distance and everything derived from them are unchanged)."""
+    Only the blocks of segments (road.block_box, road.block_count: segment_blocks) that may lie within a radius
+    holding C + 1 segments are measured; the others' keys are left out (their segments are all farther than the
+    C + 1 nearest, so the C nearest, the C-th distance and everything derived from them are unchanged)."""
+    map_seg, seg_mask, seg_a, seg_b, seg_type, boxes, counts = road
+    cand, cand_mask, cand_center, cand_reach, cand_a, cand_b, cand_type, cand_lane, cand_edge, fields = out
     c_count = cand.shape[2]
     s_count = map_seg.shape[2]
     keys = np.empty(s_count)
