@@ -617,10 +617,13 @@ class SceneBatch:
         b, a = self.B, self.A
         values, flags = np.empty((6, b, a)), np.empty((5, b, a), bool)
         lim = _KINEMATIC_LIMITS
-        kernels.step_measures(xy, prev_xy, st.xy, st.heading, st.speed, self._csel, st.step, st.dt, c["log_xy"],
-                              c["log_valid"], self.goal_xy, self.goal_given, active, prog, self.progress,
-                              self.route_s0, collided, off, cfg.goal_radius, lim.max_accel * lim.slack,
-                              lim.max_curvature * lim.slack, lim.min_distance, values, flags)
+        kernels.step_measures(
+            kernels.StepInputs(xy, prev_xy, active, prog, collided, off),
+            kernels.SimTracks(st.xy, st.heading, st.speed, st.step, st.dt), self._csel,
+            kernels.Episode(c["log_xy"], c["log_valid"], self.goal_xy, self.goal_given, self.progress, self.route_s0),
+            kernels.MeasureLimits(float(cfg.goal_radius), float(lim.max_accel * lim.slack),
+                                  float(lim.max_curvature * lim.slack), float(lim.min_distance)),
+            values, flags)
         terms = reward_terms(progress=values[5], collision=flags[0], offroad=flags[1], log_divergence=values[1],
                              jerk=values[2], goal_first=flags[4], active=active)
         reward = total_reward(terms, self._reward_weights)

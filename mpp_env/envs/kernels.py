@@ -536,19 +536,63 @@ def route_progress(xy: np.ndarray, route_xy: np.ndarray, route_s: np.ndarray, ro
     return out
 
 
+class StepInputs(NamedTuple):
+    """What the engine knows of the controlled agents [B,A] after a step, for step_measures."""
+
+    xy: np.ndarray  # [B,A,2] position now
+    prev_xy: np.ndarray  # [B,A,2] position before the step
+    active: np.ndarray  # [B,A] bool, in play
+    route_position: np.ndarray  # [B,A] arc length along the logged route now
+    collided: np.ndarray  # [B,A] bool
+    offroad: np.ndarray  # [B,A] bool
+
+
+class SimTracks(NamedTuple):
+    """Every agent's simulated track [B,N,T] and each scene's step and dt [B] (SimState's fields)."""
+
+    xy: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    step: np.ndarray
+    dt: np.ndarray
+
+
+class Episode(NamedTuple):
+    """The controlled agents' episode arrays [B,A,...]: their log, goal and route progress (the last two updated
+    in place by step_measures)."""
+
+    log_xy: np.ndarray  # [B,A,T,2]
+    log_valid: np.ndarray  # [B,A,T]
+    goal_xy: np.ndarray  # [B,A,2]
+    goal_given: np.ndarray  # [B,A] bool: the goal reward was given
+    progress: np.ndarray  # [B,A] route position at the last step
+    route_s0: np.ndarray  # [B,A] route position at the episode start
+
+
+class MeasureLimits(NamedTuple):
+    """Thresholds of step_measures: goal radius (m), acceleration (m/s^2), curvature (1/m) and the step length
+    (m) below which curvature is not judged."""
+
+    goal_radius: float
+    accel: float
+    curvature: float
+    min_distance: float
+
+
 @njit(cache=True)
-def step_measures(xy: np.ndarray, prev_xy: np.ndarray, sim_xy: np.ndarray, sim_heading: np.ndarray,
-                  sim_speed: np.ndarray, csel: np.ndarray, step: np.ndarray, dt: np.ndarray, log_xy: np.ndarray,
-                  log_valid: np.ndarray, goal_xy: np.ndarray, goal_given: np.ndarray, active: np.ndarray,
-                  prog: np.ndarray, progress: np.ndarray, route_s0: np.ndarray, collided: np.ndarray, off: np.ndarray,
-                  goal_radius: float, accel_limit: float, curvature_limit: float, min_distance: float,
+def step_measures(now: StepInputs, sim: SimTracks, csel: np.ndarray, episode: Episode, limits: MeasureLimits,
                   metrics: np.ndarray, flags: np.ndarray) -> None:
-    """The per-step closed-loop measures of the controlled agents [B,A] (see SceneBatch._evaluate; reward.py makes
-    the reward of them): progress (updates `progress` and `goal_given` in place), log divergence, kinematics
-    (acceleration, curvature, jerk from the last three simulated steps), infeasibility, goal.
+    """The per-step closed-loop measures of the controlled agents [B,A] (`csel`: their track index, 0 for empty
+    slots; see SceneBatch._evaluate; reward.py makes the reward of them): progress (updates `episode.progress` and
+    `episode.goal_given` in place), log divergence, kinematics (acceleration, curvature, jerk from the last three
+    simulated steps), infeasibility, goal.
 
     Writes metrics [6,B,A] = (progress along the route, log_divergence, jerk, accel, curvature, progress gained
     this step) and flags [5,B,A] = (collision, offroad, goal_reached, infeasible, goal first reached)."""
+    xy, prev_xy, active, prog, collided, off = now
+    sim_xy, sim_heading, sim_speed, step, dt = sim
+    log_xy, log_valid, goal_xy, goal_given, progress, route_s0 = episode
+    goal_radius, accel_limit, curvature_limit, min_distance = limits
     t_count = sim_speed.shape[2]
     for b in range(xy.shape[0]):
         d_t = dt[b]
