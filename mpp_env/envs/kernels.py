@@ -643,14 +643,36 @@ def step_measures(now: StepInputs, sim: SimTracks, csel: np.ndarray, episode: Ep
             flags[4, b, a] = goal_now
 
 
+class ControlledPose(NamedTuple):
+    """The controlled agents' pose now [B,A] (SceneBatch.ctrl_pose)."""
+
+    xy: np.ndarray  # [B,A,2]
+    heading: np.ndarray
+    speed: np.ndarray
+
+
+class SimHistory(NamedTuple):
+    """Every agent's simulated speed, heading and validity [B,N,T], and each scene's clock [B]."""
+
+    speed: np.ndarray
+    heading: np.ndarray
+    valid: np.ndarray
+    step: np.ndarray
+    start_step: np.ndarray
+    last_step: np.ndarray
+    dt: np.ndarray
+
+
 @njit(cache=True)
-def ego_rows(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, sim_speed: np.ndarray, sim_heading: np.ndarray,
-             sim_valid: np.ndarray, csel: np.ndarray, step: np.ndarray, start_step: np.ndarray, last_step: np.ndarray,
-             dt: np.ndarray, kinematics_from_history: bool, size: np.ndarray, goal_xy: np.ndarray, log_xy: np.ndarray,
-             log_valid: np.ndarray, progress: np.ndarray, route_s0: np.ndarray, route_len: np.ndarray,
-             lane: np.ndarray, active: np.ndarray, out: np.ndarray) -> None:
+def ego_rows(pose: ControlledPose, sim: SimHistory, csel: np.ndarray, kinematics_from_history: bool,
+             size: np.ndarray, episode: Episode, route_len: np.ndarray, lane: np.ndarray, active: np.ndarray,
+             out: np.ndarray) -> None:
     """The `ego` observation rows [B,A,10] (see observation.py's docstring), zero where not `active`; rows of
-    width 12 also get the logged position now (the opt-in `log_position` part)."""
+    width 12 also get the logged position now (the opt-in `log_position` part). `csel`: the controlled agents'
+    track index; `size` [B,A,2]; `route_len` [B,A]; `lane` [B,A] distance to the nearest lane centre."""
+    xy, heading, speed = pose
+    sim_speed, sim_heading, sim_valid, step, start_step, last_step, dt = sim
+    log_xy, log_valid, goal_xy, _, progress, route_s0 = episode
     t_count = sim_speed.shape[2]
     with_log = out.shape[2] > 10
     for b in range(xy.shape[0]):

@@ -130,10 +130,12 @@ def build_observation(engine: SceneBatch, with_prediction: bool) -> dict[str, An
         c = engine.ctrl_constant
         lane = engine.step_metrics.get("lane_distance")
         obs["ego"] = np.empty(active.shape + (ego_dim(cfg),), np.float32)
-        kernels.ego_rows(xy, heading, speed, st.speed, st.heading, st.valid, engine._csel, st.step, st.start_step,
-                         st.last_step, st.dt, bool(engine.kinematics_from_history), c("size"), engine.goal_xy,
-                         c("log_xy"), c("log_valid"), engine.progress, engine.route_s0, engine.route_len,
-                         np.zeros_like(speed) if lane is None else lane, active, obs["ego"])
+        history = kernels.SimHistory(st.speed, st.heading, st.valid, st.step, st.start_step, st.last_step, st.dt)
+        kernels.ego_rows(kernels.ControlledPose(xy, heading, speed), history, engine._csel,
+                         bool(engine.kinematics_from_history), c("size"),
+                         kernels.Episode(c("log_xy"), c("log_valid"), engine.goal_xy, engine.goal_given,
+                                         engine.progress, engine.route_s0),
+                         engine.route_len, np.zeros_like(speed) if lane is None else lane, active, obs["ego"])
     if cfg.part("agents"):
         feats = np.empty(idx.shape + (AGENT_DIM,), np.float32)
         kernels.agent_rows(xy, heading, idx, mask, engine.now("xy"), engine.now("heading"), engine.now("speed"),
