@@ -589,13 +589,14 @@ class SceneBatch:
         cx, ch, cs = self.ctrl_pose()
         new = self.dynamics.step(AgentPose(cx[..., 0], cx[..., 1], ch, cs), actions)
         new_xy = np.stack([new.x, new.y], -1)
-        ctrl = (self.ctrl, self.ctrl_mask, self.active, new_xy, new.heading, new.speed)
+        moves = kernels.ControlledMoves(self.ctrl, self.ctrl_mask, self.active, new_xy, new.heading, new.speed)
+        sim = kernels.Tracks(st.xy, st.heading, st.speed, st.valid)
         if self.cfg.sim_agents == "log":
-            kernels.advance_log(st.xy, st.heading, st.speed, st.valid, st.log_xy, st.log_heading, st.log_speed,
-                                st.log_valid, st.agent_mask, st.step, st.last_step, scenes, *ctrl)
+            log = kernels.Tracks(st.log_xy, st.log_heading, st.log_speed, st.log_valid)
+            kernels.advance_log(sim, log, st.agent_mask, st.step, st.last_step, scenes, moves)
         else:
-            kernels.advance_to(st.xy, st.heading, st.speed, st.valid, *self._sim_agents_next(), st.agent_mask, st.step,
-                               st.last_step, scenes, *ctrl)
+            kernels.advance_to(sim, kernels.Tracks(*self._sim_agents_next()), st.agent_mask, st.step, st.last_step,
+                               scenes, moves)
         prev_xy = cx
         self.tick += 1
         self._now = {}

@@ -760,10 +760,31 @@ def current(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, valid: np.nd
     return o_xy, o_h, o_s, o_v, c_xy, c_h, c_s
 
 
+class Tracks(NamedTuple):
+    """Agents' positions, headings, speeds and validity: [B,N,T] tracks (the state's, the log's), or [B,N] states of
+    one step (the sim agents' next)."""
+
+    xy: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    valid: np.ndarray
+
+
+class ControlledMoves(NamedTuple):
+    """The controlled agents' next states [B,A] (ctrl: their track index where ctrl_mask; valid where active)."""
+
+    ctrl: np.ndarray
+    ctrl_mask: np.ndarray
+    active: np.ndarray
+    xy: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+
+
 @njit(cache=True)
-def _write_controlled(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, valid: np.ndarray,
-                      agent_mask: np.ndarray, b: int, t: int, ctrl: np.ndarray, ctrl_mask: np.ndarray,
-                      active: np.ndarray, new_xy: np.ndarray, new_heading: np.ndarray, new_speed: np.ndarray) -> None:
+def _write_controlled(sim: Tracks, agent_mask: np.ndarray, b: int, t: int, moves: ControlledMoves) -> None:
+    xy, heading, speed, valid = sim
+    ctrl, ctrl_mask, active, new_xy, new_heading, new_speed = moves
     for a in range(ctrl.shape[1]):
         if ctrl_mask[b, a]:
             i = ctrl[b, a]
@@ -773,12 +794,12 @@ def _write_controlled(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, va
 
 
 @njit(cache=True)
-def advance_log(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, valid: np.ndarray, log_xy: np.ndarray,
-                log_heading: np.ndarray, log_speed: np.ndarray, log_valid: np.ndarray, agent_mask: np.ndarray,
-                step: np.ndarray, last_step: np.ndarray, scenes: np.ndarray, ctrl: np.ndarray, ctrl_mask: np.ndarray,
-                active: np.ndarray, new_xy: np.ndarray, new_heading: np.ndarray, new_speed: np.ndarray) -> None:
-    """sim.state.advance of the `scenes` not done, every agent replaying its log but the controlled ones
-    (ctrl [B,A] where ctrl_mask), which move to new_xy/new_heading/new_speed (valid where `active`)."""
+def advance_log(sim: Tracks, log: Tracks, agent_mask: np.ndarray, step: np.ndarray, last_step: np.ndarray,
+                scenes: np.ndarray, moves: ControlledMoves) -> None:
+    """sim.state.advance of the `scenes` not done: the state's tracks `sim` [B,N,T] get step + 1, every agent
+    replaying its `log` but the controlled ones, which take `moves`."""
+    xy, heading, speed, valid = sim
+    log_xy, log_heading, log_speed, log_valid = log
     for b in range(step.shape[0]):
         if not scenes[b] or step[b] >= last_step[b]:
             continue
@@ -787,17 +808,17 @@ def advance_log(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, valid: n
             xy[b, i, t, 0], xy[b, i, t, 1] = log_xy[b, i, t, 0], log_xy[b, i, t, 1]
             heading[b, i, t], speed[b, i, t] = log_heading[b, i, t], log_speed[b, i, t]
             valid[b, i, t] = log_valid[b, i, t] and agent_mask[b, i]
-        _write_controlled(xy, heading, speed, valid, agent_mask, b, t, ctrl, ctrl_mask, active, new_xy, new_heading,
-                          new_speed)
+        _write_controlled(sim, agent_mask, b, t, moves)
         step[b] = t
 
 
 @njit(cache=True)
-def advance_to(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, valid: np.ndarray, next_xy: np.ndarray,
-               next_heading: np.ndarray, next_speed: np.ndarray, next_valid: np.ndarray, agent_mask: np.ndarray,
-               step: np.ndarray, last_step: np.ndarray, scenes: np.ndarray, ctrl: np.ndarray, ctrl_mask: np.ndarray,
-               active: np.ndarray, new_xy: np.ndarray, new_heading: np.ndarray, new_speed: np.ndarray) -> None:
-    """advance_log with the other agents' next state given ([B,N,...]: the sim agents' and the log's)."""
+def advance_to(sim: Tracks, following: Tracks, agent_mask: np.ndarray, step: np.ndarray, last_step: np.ndarray,
+               scenes: np.ndarray, moves: ControlledMoves) -> None:
+    """advance_log with the other agents' next states given (`following` [B,N,...]: the sim agents' and the
+    log's)."""
+    xy, heading, speed, valid = sim
+    next_xy, next_heading, next_speed, next_valid = following
     for b in range(step.shape[0]):
         if not scenes[b] or step[b] >= last_step[b]:
             continue
@@ -806,10 +827,8 @@ def advance_to(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, valid: np
             xy[b, i, t, 0], xy[b, i, t, 1] = next_xy[b, i, 0], next_xy[b, i, 1]
             heading[b, i, t], speed[b, i, t] = next_heading[b, i], next_speed[b, i]
             valid[b, i, t] = next_valid[b, i] and agent_mask[b, i]
-        _write_controlled(xy, heading, speed, valid, agent_mask, b, t, ctrl, ctrl_mask, active, new_xy, new_heading,
-                          new_speed)
+        _write_controlled(sim, agent_mask, b, t, moves)
         step[b] = t
-
 
 
 # These kernels inline / call jitted helpers from mpp_env.sim.agents and mpp_env.sim.arrays: re-key their cache.
