@@ -16,6 +16,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from mpp_env.predictor.road_kernels import quickselect
 from mpp_env.sim.agents import path_position_into
 from mpp_env.sim.arrays import float_mod, key_cache_on_sources
 
@@ -35,31 +36,6 @@ def _finite32(x: float) -> np.float32:
 
 
 @njit(cache=True)
-def _kth(buf: np.ndarray, n: int, k: int) -> float:
-    """The k-th smallest (0-based) of buf[:n] (no NaN), by quickselect; reorders buf[:n]."""
-    lo, hi = 0, n - 1
-    while lo < hi:
-        pivot = buf[(lo + hi) // 2]
-        i, j = lo, hi
-        while i <= j:
-            while buf[i] < pivot:
-                i += 1
-            while buf[j] > pivot:
-                j -= 1
-            if i <= j:
-                buf[i], buf[j] = buf[j], buf[i]
-                i += 1
-                j -= 1
-        if k <= j:
-            hi = j
-        elif k >= i:
-            lo = i
-        else:
-            return buf[k]
-    return buf[k]
-
-
-@njit(cache=True)
 def _smallest(keys: np.ndarray, count: int, scratch: np.ndarray, out: np.ndarray) -> int:
     """Write the indices of the `count` smallest finite keys into out, ascending by key (ties: lower index
     first); returns how many (fewer when fewer are finite). scratch: at least len(keys) floats."""
@@ -69,7 +45,7 @@ def _smallest(keys: np.ndarray, count: int, scratch: np.ndarray, out: np.ndarray
         if np.isfinite(keys[i]):
             scratch[m] = keys[i]
             m += 1
-    thr = _kth(scratch, m, count - 1) if m > count else np.inf
+    thr = quickselect(scratch, m, count - 1) if m > count else np.inf
     r = 0
     for i in range(n):  # the selected keys (scratch) and indices (out): those below the threshold ...
         v = keys[i]
@@ -336,7 +312,7 @@ def refresh_candidates(xy: np.ndarray, ctrl_mask: np.ndarray, force: np.ndarray,
                     if np.isfinite(keys[i]):
                         scratch[m] = keys[i]
                         m += 1
-                thr = _kth(scratch, m, c_count - 1) if m > c_count else np.inf
+                thr = quickselect(scratch, m, c_count - 1) if m > c_count else np.inf
                 m = 0
                 for i in live[:n_live]:  # below the threshold, then at it (up to C)
                     if keys[i] < thr:
@@ -360,7 +336,7 @@ def refresh_candidates(xy: np.ndarray, ctrl_mask: np.ndarray, force: np.ndarray,
                 if all_real:
                     for j in range(c_count):
                         scratch[j] = keys[cand[b, a, j]]
-                    r_p = _kth(scratch, c_count, p - 1) if p <= c_count else np.inf
+                    r_p = quickselect(scratch, c_count, p - 1) if p <= c_count else np.inf
                     r_c = thr
                     gap = r_c - (r_p if np.isfinite(r_p) else r_c)
                     if not np.isfinite(gap):
@@ -832,4 +808,4 @@ def advance_to(sim: Tracks, following: Tracks, agent_mask: np.ndarray, step: np.
 
 
 # These kernels inline / call jitted helpers from mpp_env.sim.agents and mpp_env.sim.arrays: re-key their cache.
-key_cache_on_sources(globals(), "mpp_env.sim.agents", "mpp_env.sim.arrays")
+key_cache_on_sources(globals(), "mpp_env.sim.agents", "mpp_env.sim.arrays", "mpp_env.predictor.road_kernels")

@@ -92,29 +92,37 @@ def _point_keys(px, py, cx, cy, nx, ny, base, starts, order, table, k):  # pragm
 
 
 @njit(cache=True)
-def _smallest_sorted(keys, k):  # pragma: no cover - compiled
-    """The k smallest of keys (len >= k), ascending: np.sort(np.partition(keys, k - 1)[:k]) without numba's
-    generic partition and sort, whose compilation took ~13 of the demo's first-run seconds. Reorders keys."""
-    n = keys.shape[0]
-    lo, hi, kth = 0, n - 1 if n > k else 0, k - 1
-    while lo < hi:  # quickselect (Hoare): afterwards keys[:k] holds the k smallest
-        pivot = keys[(lo + hi) // 2]
+def quickselect(buf, n, k):  # pragma: no cover - compiled
+    """Reorder buf[:n] in place (Hoare quickselect) so that buf[:k + 1] holds its k + 1 smallest and buf[k] the
+    (0-based) k-th smallest, which it returns; no NaN. Also the env kernels' (envs/kernels.py) selection."""
+    lo, hi = 0, n - 1
+    while lo < hi:
+        pivot = buf[(lo + hi) // 2]
         i, j = lo, hi
         while i <= j:
-            while keys[i] < pivot:
+            while buf[i] < pivot:
                 i += 1
-            while keys[j] > pivot:
+            while buf[j] > pivot:
                 j -= 1
             if i <= j:
-                keys[i], keys[j] = keys[j], keys[i]
+                buf[i], buf[j] = buf[j], buf[i]
                 i += 1
                 j -= 1
-        if kth <= j:
+        if k <= j:
             hi = j
-        elif kth >= i:
+        elif k >= i:
             lo = i
         else:
             break
+    return buf[k]
+
+
+@njit(cache=True)
+def _smallest_sorted(keys, k):  # pragma: no cover - compiled
+    """The k smallest of keys (len >= k), ascending: np.sort(np.partition(keys, k - 1)[:k]) without numba's
+    generic partition and sort, whose compilation took ~13 of the demo's first-run seconds. Reorders keys."""
+    if keys.shape[0] > k:
+        quickselect(keys, keys.shape[0], k - 1)  # afterwards keys[:k] holds the k smallest
     for j in range(1, k):  # insertion sort of the k
         v = keys[j]
         q = j
