@@ -96,3 +96,22 @@ def test_two_process_ddp_on_cpu(tiny_store, tmp_path):
     summary = json.loads([line for line in proc.stdout.splitlines() if line.startswith("{")][-1])
     assert summary["world_size"] == 2 and summary["steps"] == 3
     assert MultiPathPP.from_pretrained(out).cfg.name == "small"
+
+
+def test_training_records_input_ranges_and_init_widens_them_to_the_new_data(tiny_store, tmp_path):
+    """A fresh run clips to the range of its whole training cache; fine-tuning with --init on a store whose vehicles
+    are longer widens the ranges, so the new sizes reach the network instead of being clipped to the old ones."""
+    base = tmp_path / "base.pt"
+    train(Args(data=[str(tiny_store)], out=str(base), config="small", max_steps=1, batch_size=16, eval_every=0,
+               checkpoint_every=0, quiet=True, threads=1, val_fraction=0.0))
+    first = MultiPathPP.from_pretrained(base)
+    length = first.norm_history_high[6].item()
+    assert np.isfinite(length) and first.norm_history_low[6].item() <= length
+    buses = tmp_path / "buses"
+    write_store(buses, [sc.replace(size=sc.size * np.float32(3.0)) for sc in tiny_scenes(3)])
+    tuned = tmp_path / "tuned.pt"
+    train(Args(data=[str(buses)], out=str(tuned), init=str(base), max_steps=1, batch_size=16, eval_every=0,
+               checkpoint_every=0, quiet=True, threads=1, val_fraction=0.0))
+    second = MultiPathPP.from_pretrained(tuned)
+    assert second.norm_history_high[6].item() > 2.0 * length  # widened to the buses
+    assert second.norm_history_low[6].item() == pytest.approx(first.norm_history_low[6].item())  # kept the old low

@@ -334,6 +334,10 @@ def train(args: Args) -> dict[str, Any]:
             fut = cache.data["targets"][full] if full.sum() >= cfg.num_anchors else cache.data["targets"]
             model.set_anchor_trajectories(torch.from_numpy(kmeans_anchors(fut[:20000].numpy(), cfg.num_anchors,
                                                                           seed=args.seed)))
+    # Input ranges over every cached sample (the normalisation saw at most 8,192); with --init widened to the new
+    # data's, so fine-tuning on another store learns the values the checkpoint never saw instead of clipping them.
+    model.fit_input_ranges((cache.batch(torch.arange(i, min(i + 4096, cache.size)), torch.device("cpu"))[0]
+                            for i in range(0, cache.size, 4096)), widen=bool(args.init))
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     step, elapsed_before = 0, 0.0

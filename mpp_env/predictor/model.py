@@ -171,14 +171,19 @@ class MultiPathPP(nn.Module):
         return stats
 
     @torch.no_grad()
-    def fit_input_ranges(self, batches: Iterable[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
-        """Only the training ranges (low/high) from the batches, keeping the fitted means and stds: for a checkpoint
-        trained before the ranges existed, given (a sample of) its training data."""
+    def fit_input_ranges(self, batches: Iterable[dict[str, torch.Tensor]], widen: bool = False
+                         ) -> dict[str, torch.Tensor]:
+        """Only the training ranges (low/high) from the batches, keeping the fitted means and stds: the whole
+        training set's range (fit_normalization sees a sample), or a checkpoint trained before ranges existed.
+        `widen`: the union with the ranges already held (fine-tuning on new data, whose values must reach the
+        network)."""
         moments = self._column_moments(batches)
         for name, values in moments.items():
             if values[0] > 0:
-                getattr(self, f"norm_{name}_low").copy_(values[3].float())
-                getattr(self, f"norm_{name}_high").copy_(values[4].float())
+                low, high = getattr(self, f"norm_{name}_low"), getattr(self, f"norm_{name}_high")
+                new_low, new_high = values[3].to(low.dtype), values[4].to(high.dtype)
+                low.copy_(torch.minimum(low, new_low) if widen else new_low)
+                high.copy_(torch.maximum(high, new_high) if widen else new_high)
         return self.normalization
 
     def normalize(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
