@@ -16,7 +16,7 @@ from mpp_env.data.random_scenario import random_scenario
 from mpp_env.data.store import write_store
 from mpp_env.predictor import MultiPathPP
 from mpp_env.predictor.evaluate import prediction_windows
-from train.predictor import Args, budget_fraction, lr_at, split_scenes, train
+from train.predictor import MIN_DEFAULT_STEPS, Args, budget_fraction, lr_at, split_scenes, step_budget, train
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -115,3 +115,14 @@ def test_training_records_input_ranges_and_init_widens_them_to_the_new_data(tiny
     second = MultiPathPP.from_pretrained(tuned)
     assert second.norm_history_high[6].item() > 2.0 * length  # widened to the buses
     assert second.norm_history_low[6].item() == pytest.approx(first.norm_history_low[6].item())  # kept the old low
+
+
+def test_the_plain_command_trains_a_small_store_for_at_least_the_default_steps():
+    """No budget flag: 10 epochs, at least MIN_DEFAULT_STEPS steps (a 600-sample store's 10 epochs are ~90 steps);
+    a budget the user gives is kept as given."""
+    assert step_budget(Args(), steps_per_epoch=9) == MIN_DEFAULT_STEPS
+    assert step_budget(Args(), steps_per_epoch=10_000) == 100_000  # a large store: 10 epochs
+    assert step_budget(Args(epochs=2), steps_per_epoch=9) == 18
+    assert step_budget(Args(max_steps=50), steps_per_epoch=9) == 50
+    assert step_budget(Args(max_steps=50, epochs=2), steps_per_epoch=9) == 18
+    assert step_budget(Args(max_minutes=8.0), steps_per_epoch=9) is None  # time alone

@@ -50,7 +50,7 @@ class Args:
     config: str = "small"  # predictor preset: small, paper or a small-<ablation> (PredictorConfig.presets())
     max_steps: int | None = None  # stop after this many optimizer steps
     max_minutes: float | None = None  # stop after this much wall-clock time
-    epochs: float | None = None  # stop after this many epochs (10 when no step or time budget is given)
+    epochs: float | None = None  # stop after this many epochs (no budget flag at all: 10 epochs, at least 2,000 steps)
     batch_size: int = 64  # global batch, split across processes (paper: 64)
     lr: float = 1e-3  # peak Adam learning rate of the schedule (paper: 2e-4)
     lr_halve_epochs: float | None = field(default=None, metadata={
@@ -216,6 +216,21 @@ def subsample_windows(windows: list[Window], max_samples: int, rng: np.random.Ge
 MIN_LR_FRACTION = 0.01  # the cosine schedule ends at this fraction of the peak learning rate
 
 
+DEFAULT_EPOCHS = 10  # the budget when none is given ...
+MIN_DEFAULT_STEPS = 2_000  # ... but at least this many steps: 10 epochs of a 600-sample store are ~90 steps
+
+
+def step_budget(args: Args, steps_per_epoch: int) -> int | None:
+    """The step budget: --max-steps and/or --epochs as given (the smaller); with no budget flag at all (nor
+    --max-minutes), DEFAULT_EPOCHS epochs but at least MIN_DEFAULT_STEPS steps, so the plain command trains a small
+    store (2 GPUDrive scenes, 42 samples: minFDE6 6.64 m after 10 steps, 1.98 m after 1,000) as well as a large one."""
+    if args.max_steps is None and args.epochs is None and args.max_minutes is None:
+        return max(int(math.ceil(DEFAULT_EPOCHS * steps_per_epoch)), MIN_DEFAULT_STEPS)
+    if args.epochs is None:
+        return args.max_steps
+    return min(args.max_steps or 10**12, int(math.ceil(args.epochs * steps_per_epoch)))
+
+
 def budget_fraction(step: int, seconds: float, max_steps: int | None, max_minutes: float | None) -> float:
     """How much of the training budget is spent, in [0, 1]: steps or time, whichever runs out first."""
     parts = [step / max_steps if max_steps else 0.0, seconds / (60.0 * max_minutes) if max_minutes else 0.0]
@@ -362,12 +377,8 @@ def train(args: Args) -> dict[str, Any]:
                         + "\n```", step)
 
     local_batch = max(1, args.batch_size // d.world)
-    epochs = args.epochs if args.epochs is not None else (10.0 if args.max_steps is None and args.max_minutes is None
-                                                          else None)
     steps_per_epoch = max(1, total_samples // args.batch_size)
-    max_steps = args.max_steps
-    if epochs is not None:
-        max_steps = min(max_steps or 10**12, int(math.ceil(epochs * steps_per_epoch)))
+    max_steps = step_budget(args, steps_per_epoch)
     log(describe_schedule(args, max_steps, steps_per_epoch))
     progress = None
     if d.main and not args.quiet:
