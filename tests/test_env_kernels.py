@@ -59,11 +59,14 @@ def test_collisions_and_offroad_match_closed_loop():
     want_d, want_t = cl.distance_to_segments(xy[:, :, None], seg)
     np.testing.assert_array_equal(dist, want_d)
     np.testing.assert_array_equal(frac, want_t)
+    none = np.zeros((b, a, c), np.int64)
+    cands = kernels.CandidateArrays(none, mask, np.zeros((b, a, 2)), np.zeros((b, a)), seg_a, seg_b, none, lane,
+                                    edge, fields)
     m = mask & ctrl_mask[..., None]
     crossed = (cl.segments_intersect(prev[:, :, None], xy[:, :, None], seg_a, seg_b) & m & edge).any(-1)
     for max_lane in (1.0, 3.0, 8.0):
         want_off, want_lane = cl.offroad_from(want_d, m & lane, crossed, max_lane, 1.5)
-        off, lane_d = kernels.offroad(xy, prev, dist, seg_a, seg_b, mask, ctrl_mask, lane, edge, max_lane, 1.5)
+        off, lane_d = kernels.offroad(xy, prev, dist, cands, ctrl_mask, max_lane, 1.5)
         np.testing.assert_array_equal(off, want_off)
         np.testing.assert_array_equal(lane_d, want_lane)
 

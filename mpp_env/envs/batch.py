@@ -611,8 +611,8 @@ class SceneBatch:
                                       self.now("valid"))
         d, _ = self.cand_distance()
         cands = self.candidates
-        off, lane_dist = kernels.offroad(xy, prev_xy, d, cands.a, cands.b, cands.mask, self.active, cands.lane,
-                                         cands.edge, cfg.max_lane_distance, cl.EDGE_LANE_DISTANCE)
+        off, lane_dist = kernels.offroad(xy, prev_xy, d, cands.kernel_arrays(), self.active, cfg.max_lane_distance,
+                                         cl.EDGE_LANE_DISTANCE)
         active = self.active & scenes[:, None]
         prog = self._progress_at(np.arange(self.B))
         b, a = self.B, self.A

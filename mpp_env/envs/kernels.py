@@ -101,11 +101,32 @@ def nearest_agents(xy: np.ndarray, ctrl: np.ndarray, active: np.ndarray, others:
     return idx, mask
 
 
+class ControlledPose(NamedTuple):
+    """The controlled agents' pose now [B,A] (SceneBatch.ctrl_pose)."""
+
+    xy: np.ndarray  # [B,A,2]
+    heading: np.ndarray
+    speed: np.ndarray
+
+
+class AgentsNow(NamedTuple):
+    """Every agent of each scene at its current step [B,N,...] (SceneBatch.now) with its constants, for agent_rows."""
+
+    xy: np.ndarray  # [B,N,2]
+    heading: np.ndarray  # [B,N]
+    speed: np.ndarray  # [B,N]
+    size: np.ndarray  # [B,N,2] length, width
+    object_type: np.ndarray  # [B,N] int ObjectType
+    controlled: np.ndarray  # [B,N] bool, driven by the policy
+
+
 @njit(cache=True)
-def agent_rows(xy: np.ndarray, heading: np.ndarray, idx: np.ndarray, mask: np.ndarray, all_xy: np.ndarray,
-               all_heading: np.ndarray, all_speed: np.ndarray, all_size: np.ndarray, object_type: np.ndarray,
-               controlled: np.ndarray, num_types: int, out: np.ndarray) -> None:
-    """The `agents` observation rows [B,A,K,9+num_types+1] of the agents idx/mask, in each controlled frame."""
+def agent_rows(pose: ControlledPose, idx: np.ndarray, mask: np.ndarray, agents: AgentsNow, num_types: int,
+               out: np.ndarray) -> None:
+    """The `agents` observation rows [B,A,K,9+num_types+1] of the agents idx/mask [B,A,K], in each controlled
+    frame."""
+    xy, heading = pose.xy, pose.heading
+    all_xy, all_heading, all_speed, all_size, object_type, controlled = agents
     out[:] = 0.0
     for b in range(idx.shape[0]):
         for a in range(idx.shape[1]):
@@ -134,12 +155,41 @@ def agent_rows(xy: np.ndarray, heading: np.ndarray, idx: np.ndarray, mask: np.nd
                 row[9 + num_types] = 1.0 if controlled[b, o] else 0.0
 
 
+class MapArrays(NamedTuple):
+    """batch.MapSegments' arrays, as the kernels take them (numba reads a NamedTuple of arrays, not a dataclass)."""
+
+    table: np.ndarray
+    mask: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+    type: np.ndarray
+    block_box: np.ndarray
+    block_count: np.ndarray
+
+
+class CandidateArrays(NamedTuple):
+    """batch.RoadCandidates' arrays (its `segments` as the five distance-table fields), as the kernels take them."""
+
+    index: np.ndarray
+    mask: np.ndarray
+    center: np.ndarray
+    reach: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+    type: np.ndarray
+    lane: np.ndarray
+    edge: np.ndarray
+    fields: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
 @njit(cache=True)
-def road_rows(xy: np.ndarray, heading: np.ndarray, cand_a: np.ndarray, cand_b: np.ndarray, cand_type: np.ndarray,
-              cmask: np.ndarray, dist: np.ndarray, frac: np.ndarray, cand: np.ndarray, num_types: int,
-              out: np.ndarray, out_mask: np.ndarray) -> None:
+def road_rows(pose: ControlledPose, cands: CandidateArrays, active: np.ndarray, dist: np.ndarray, frac: np.ndarray,
+              num_types: int, out: np.ndarray, out_mask: np.ndarray) -> None:
     """The `road` observation rows [B,A,P,7+num_types] (and mask [B,A,P]): the P closest candidate segments
-    (distance `dist`, closest point's fraction `frac` [B,A,C]), nearest first, in each controlled frame."""
+    (distance `dist`, closest point's fraction `frac` [B,A,C]), nearest first, in each controlled frame; none
+    for agents not `active`."""
+    xy, heading = pose.xy, pose.heading
+    cand, cand_a, cand_b, cand_type, cand_mask = cands.index, cands.a, cands.b, cands.type, cands.mask
     out[:] = 0.0
     out_mask[:] = 0
     p = out.shape[2]
@@ -150,7 +200,8 @@ def road_rows(xy: np.ndarray, heading: np.ndarray, cand_a: np.ndarray, cand_b: n
     for b in range(cand.shape[0]):
         for a in range(cand.shape[1]):
             for i in range(c_count):
-                keys[i] = dist[b, a, i] + TIE_BREAK * cand[b, a, i] if cmask[b, a, i] else np.inf
+                live = cand_mask[b, a, i] and active[b, a]
+                keys[i] = dist[b, a, i] + TIE_BREAK * cand[b, a, i] if live else np.inf
             picked = _smallest(keys, p, scratch, pick)
             if picked == 0:
                 continue
@@ -231,33 +282,6 @@ def _search_radius(x: float, y: float, boxes: np.ndarray, counts: np.ndarray, ne
         if held >= need:
             return value
         last = value
-
-
-class MapArrays(NamedTuple):
-    """batch.MapSegments' arrays, as the kernels take them (numba reads a NamedTuple of arrays, not a dataclass)."""
-
-    table: np.ndarray
-    mask: np.ndarray
-    a: np.ndarray
-    b: np.ndarray
-    type: np.ndarray
-    block_box: np.ndarray
-    block_count: np.ndarray
-
-
-class CandidateArrays(NamedTuple):
-    """batch.RoadCandidates' arrays (its `segments` as the five distance-table fields), as the kernels take them."""
-
-    index: np.ndarray
-    mask: np.ndarray
-    center: np.ndarray
-    reach: np.ndarray
-    a: np.ndarray
-    b: np.ndarray
-    type: np.ndarray
-    lane: np.ndarray
-    edge: np.ndarray
-    fields: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 @njit(cache=True)
@@ -386,11 +410,11 @@ def candidate_distance(xy: np.ndarray, fields: tuple[np.ndarray, np.ndarray, np.
 
 
 @njit(cache=True)
-def offroad(xy: np.ndarray, prev_xy: np.ndarray, dist: np.ndarray, cand_a: np.ndarray, cand_b: np.ndarray,
-            cand_mask: np.ndarray, ctrl_mask: np.ndarray, cand_lane: np.ndarray, cand_edge: np.ndarray,
+def offroad(xy: np.ndarray, prev_xy: np.ndarray, dist: np.ndarray, cands: CandidateArrays, ctrl_mask: np.ndarray,
             max_lane_distance: float, edge_lane_distance: float) -> tuple[np.ndarray, np.ndarray]:
     """closed_loop.offroad on the candidate segments (distances `dist` [B,A,C]) of the step prev_xy -> xy:
     (offroad [B,A], distance to the nearest lane centre [B,A], 0 where no lane is near)."""
+    cand_a, cand_b, cand_mask, cand_lane, cand_edge = cands.a, cands.b, cands.mask, cands.lane, cands.edge
     b_count, a_count, c_count = cand_mask.shape
     off = np.zeros((b_count, a_count), np.bool_)
     lane_out = np.zeros((b_count, a_count))
@@ -617,14 +641,6 @@ def step_measures(now: StepInputs, sim: SimTracks, csel: np.ndarray, episode: Ep
             flags[2, b, a] = at_goal and act
             flags[3, b, a] = infeasible
             flags[4, b, a] = goal_now
-
-
-class ControlledPose(NamedTuple):
-    """The controlled agents' pose now [B,A] (SceneBatch.ctrl_pose)."""
-
-    xy: np.ndarray  # [B,A,2]
-    heading: np.ndarray
-    speed: np.ndarray
 
 
 class SimHistory(NamedTuple):

@@ -121,6 +121,7 @@ def build_observation(engine: SceneBatch, with_prediction: bool) -> dict[str, An
     """The observation dict of every controlled agent: arrays [B,A,...] (see the module docstring)."""
     cfg, st = engine.cfg, engine.state
     xy, heading, speed = engine.ctrl_pose()
+    pose = kernels.ControlledPose(xy, heading, speed)
     active = engine.active
     obs: dict[str, Any] = {}
     need_agents = cfg.part("agents") or with_prediction
@@ -131,25 +132,24 @@ def build_observation(engine: SceneBatch, with_prediction: bool) -> dict[str, An
         lane = engine.step_metrics.get("lane_distance")
         obs["ego"] = np.empty(active.shape + (ego_dim(cfg),), np.float32)
         history = kernels.SimHistory(st.speed, st.heading, st.valid, st.step, st.start_step, st.last_step, st.dt)
-        kernels.ego_rows(kernels.ControlledPose(xy, heading, speed), history, engine._csel,
+        kernels.ego_rows(pose, history, engine._csel,
                          bool(engine.kinematics_from_history), c("size"),
                          kernels.Episode(c("log_xy"), c("log_valid"), engine.goal_xy, engine.goal_given,
                                          engine.progress, engine.route_s0),
                          engine.route_len, np.zeros_like(speed) if lane is None else lane, active, obs["ego"])
     if cfg.part("agents"):
         feats = np.empty(idx.shape + (AGENT_DIM,), np.float32)
-        kernels.agent_rows(xy, heading, idx, mask, engine.now("xy"), engine.now("heading"), engine.now("speed"),
-                           st.size, st.object_type, st.controlled, len(ObjectType), feats)
+        agents = kernels.AgentsNow(engine.now("xy"), engine.now("heading"), engine.now("speed"), st.size,
+                                   st.object_type, st.controlled)
+        kernels.agent_rows(pose, idx, mask, agents, len(ObjectType), feats)
         obs["agents"] = feats
         obs["agents_mask"] = mask.astype(np.int8)
     if cfg.part("road"):
-        _, _, types, cmask = engine.candidate_segments()
         d, t = engine.cand_distance()
         cands = engine.candidates
         feats = np.empty(cands.index.shape[:2] + (cfg.max_road_segments, ROAD_DIM), np.float32)
         rmask = np.empty(feats.shape[:3], np.int8)
-        kernels.road_rows(xy, heading, cands.a, cands.b, types, cmask, d, t, cands.index, NUM_POLYLINE_TYPES, feats,
-                          rmask)
+        kernels.road_rows(pose, cands.kernel_arrays(), active, d, t, NUM_POLYLINE_TYPES, feats, rmask)
         obs["road"] = feats
         obs["road_mask"] = rmask
     if cfg.part("route"):

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -50,6 +51,34 @@ def pose_from_log(xy: np.ndarray, heading: np.ndarray, velocity: np.ndarray) -> 
                      heading.astype(np.float64), speed.astype(np.float64))
 
 
+class FlatPoses(NamedTuple):
+    """x, y, heading, speed of M agents as flat [M] float64 arrays: the bicycle kernels' pose argument."""
+
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+
+
+class FlatTargets(NamedTuple):
+    """Per agent [M]: the logged point to reach (x, y) in `steps` steps and the point to aim at (pure pursuit)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    steps: np.ndarray  # int64
+    aim_x: np.ndarray
+    aim_y: np.ndarray
+
+
+class BicycleLimits(NamedTuple):
+    """BicycleModel's step and limits as the kernels take them."""
+
+    dt: float
+    max_accel: float
+    max_curvature: float
+    max_speed: float
+
+
 @dataclass(frozen=True)
 class BicycleModel:
     """Kinematic bicycle: action (acceleration, curvature) in [-1, 1] x (max_accel, max_curvature).
@@ -65,14 +94,18 @@ class BicycleModel:
 
     action_names = ("acceleration", "curvature")
 
+    @property
+    def limits(self) -> BicycleLimits:
+        return BicycleLimits(float(self.dt), float(self.max_accel), float(self.max_curvature), float(self.max_speed))
+
     def step(self, pose: AgentPose, action: np.ndarray) -> AgentPose:
         """The next state after `action` [..., 2] in [-1, 1] (clipped)."""
         action = np.asarray(action, np.float64)
         fields = np.broadcast_arrays(pose.x, pose.y, pose.heading, pose.speed, action[..., 0], action[..., 1])
         shape = fields[0].shape
         out = np.empty((4,) + shape)
-        _bicycle_step(*(np.ravel(f) for f in fields), self.dt, self.dt**2, self.max_accel, self.max_curvature,
-                      self.max_speed, out.reshape(4, -1))
+        x, y, heading, speed, accel, curvature = (np.ravel(f) for f in fields)
+        _bicycle_step(FlatPoses(x, y, heading, speed), accel, curvature, self.limits, out.reshape(4, -1))
         return AgentPose(out[0], out[1], out[2], out[3])
 
     def inverse(self, pose: AgentPose, next_pose: AgentPose) -> np.ndarray:
@@ -97,8 +130,9 @@ class BicycleModel:
             pose.x, pose.y, pose.heading, pose.speed, target2[..., 0], target2[..., 1], np.asarray(steps2, np.int64),
             aim[..., 0], aim[..., 1])
         out = np.empty((x.size, 2))
-        _bicycle_track_all(*(np.ravel(v) for v in (x, y, heading, speed, t2x, t2y, n, aim_x, aim_y)), self.dt,
-                           self.max_accel, self.max_curvature, out)
+        x, y, heading, speed, t2x, t2y, n, aim_x, aim_y = (np.ravel(v) for v in (x, y, heading, speed, t2x, t2y, n,
+                                                                                 aim_x, aim_y))
+        _bicycle_track_all(FlatPoses(x, y, heading, speed), FlatTargets(t2x, t2y, n, aim_x, aim_y), self.limits, out)
         out = out.reshape(x.shape + (2,))
         del target1  # the two-step law only needs the farther target
         return out
@@ -219,16 +253,19 @@ def expert_action(
     flat = [_flat(v, lead, extra) for v, extra in ((pose.x, 0), (pose.y, 0), (pose.heading, 0), (pose.speed, 0),
                                                     (xy, 2), (first_at_or_after, 1), (last_valid, 0), (step, 0))]
     out = np.empty((flat[0].shape[0], 2))
-    _bicycle_expert(*flat, model.dt, model.max_accel, model.max_curvature, min_lookahead,
-                    max(max_lookahead_steps, 2), out)
+    x, y, heading, speed, log_xy, first, last, steps = flat
+    _bicycle_expert(FlatPoses(x, y, heading, speed), log_xy, (first, last), steps, model.limits,
+                    (float(min_lookahead), max(max_lookahead_steps, 2)), out)
     return out.reshape(lead + (2,))
 
 
 @njit(cache=True)
-def _bicycle_step(x: np.ndarray, y: np.ndarray, heading: np.ndarray, speed: np.ndarray, action0: np.ndarray,
-                  action1: np.ndarray, dt: float, dt2: float, max_accel: float, max_curvature: float,
-                  max_speed: float, out: np.ndarray) -> None:
+def _bicycle_step(pose: FlatPoses, action0: np.ndarray, action1: np.ndarray, limits: BicycleLimits,
+                  out: np.ndarray) -> None:
     """BicycleModel.step of M agents (flat [M] arrays) into out [4,M] = x, y, heading, speed."""
+    x, y, heading, speed = pose
+    dt, max_accel, max_curvature, max_speed = limits
+    dt2 = dt * dt
     for m in range(x.shape[0]):
         v = speed[m]
         accel = clip_float(action0[m], -1.0, 1.0) * max_accel
@@ -253,10 +290,13 @@ def _flat(v: np.ndarray, lead: tuple[int, ...], extra: int) -> np.ndarray:
 
 
 @njit(cache=True)
-def _bicycle_track(x: float, y: float, heading: float, speed: float, t2x: float, t2y: float, steps2: int,
-                   aim_x: float, aim_y: float, dt: float, max_accel: float, max_curvature: float
-                   ) -> tuple[float, float]:
-    """BicycleModel.track of one agent: (acceleration, curvature) normalised and clipped to [-1, 1]."""
+def _bicycle_track(x: float, y: float, heading: float, speed: float, target: tuple[float, float, int],
+                   aim: tuple[float, float], limits: BicycleLimits) -> tuple[float, float]:
+    """BicycleModel.track of one agent toward `target` (x, y, steps ahead) aiming at `aim` (x, y): (acceleration,
+    curvature) normalised and clipped to [-1, 1]."""
+    t2x, t2y, steps2 = target
+    aim_x, aim_y = aim
+    dt, max_accel, max_curvature, _ = limits
     ax, ay = aim_x - x, aim_y - y
     aim_dist = math.hypot(ax, ay)
     dx, dy = t2x - x, t2y - y
@@ -278,23 +318,25 @@ def _bicycle_track(x: float, y: float, heading: float, speed: float, t2x: float,
 
 
 @njit(cache=True)
-def _bicycle_track_all(x: np.ndarray, y: np.ndarray, heading: np.ndarray, speed: np.ndarray, t2x: np.ndarray,
-                       t2y: np.ndarray, steps2: np.ndarray, aim_x: np.ndarray, aim_y: np.ndarray, dt: float,
-                       max_accel: float, max_curvature: float, out: np.ndarray) -> None:
+def _bicycle_track_all(pose: FlatPoses, targets: FlatTargets, limits: BicycleLimits, out: np.ndarray) -> None:
     """_bicycle_track of M agents (flat [M] arrays) into out [M,2]."""
+    x, y, heading, speed = pose
+    t2x, t2y, steps2, aim_x, aim_y = targets
     for m in range(x.shape[0]):
-        out[m, 0], out[m, 1] = _bicycle_track(x[m], y[m], heading[m], speed[m], t2x[m], t2y[m], steps2[m], aim_x[m],
-                                              aim_y[m], dt, max_accel, max_curvature)
+        out[m, 0], out[m, 1] = _bicycle_track(x[m], y[m], heading[m], speed[m], (t2x[m], t2y[m], steps2[m]),
+                                              (aim_x[m], aim_y[m]), limits)
 
 
 @njit(cache=True)
-def _bicycle_expert(x: np.ndarray, y: np.ndarray, heading: np.ndarray, speed: np.ndarray, xy: np.ndarray,
-                    first_at_or_after: np.ndarray, last_valid: np.ndarray, step: np.ndarray, dt: float,
-                    max_accel: float, max_curvature: float, min_lookahead: float, lookahead_steps: int,
-                    out: np.ndarray) -> None:
+def _bicycle_expert(pose: FlatPoses, xy: np.ndarray, index: tuple[np.ndarray, np.ndarray], step: np.ndarray,
+                    limits: BicycleLimits, lookahead: tuple[float, int], out: np.ndarray) -> None:
     """expert_action's bicycle loop over M agents (flat [M] poses, logs [M,T,...]): the next valid logged
     steps 1..lookahead_steps ahead (the last valid one past the log's end, then the two-step target past that),
-    the first of them at least min_lookahead away as the aim, then BicycleModel.track."""
+    the first of them at least min_lookahead away as the aim, then BicycleModel.track. `index`: valid_index's
+    (first_at_or_after [M,T], last_valid [M]); `lookahead`: (min_lookahead metres, lookahead_steps)."""
+    x, y, heading, speed = pose
+    first_at_or_after, last_valid = index
+    min_lookahead, lookahead_steps = lookahead
     t = xy.shape[1]
     for m in range(x.shape[0]):
         j2 = first_at_or_after[m, min(step[m] + 2, t - 1)]
@@ -308,9 +350,9 @@ def _bicycle_expert(x: np.ndarray, y: np.ndarray, heading: np.ndarray, speed: np
             pick = j
             if math.hypot(xy[m, j, 0] - x[m], xy[m, j, 1] - y[m]) >= min_lookahead:
                 break
-        out[m, 0], out[m, 1] = _bicycle_track(x[m], y[m], heading[m], speed[m], xy[m, j2, 0], xy[m, j2, 1],
-                                              max(j2 - step[m], 1), xy[m, pick, 0], xy[m, pick, 1], dt, max_accel,
-                                              max_curvature)
+        out[m, 0], out[m, 1] = _bicycle_track(x[m], y[m], heading[m], speed[m],
+                                              (xy[m, j2, 0], xy[m, j2, 1], max(j2 - step[m], 1)),
+                                              (xy[m, pick, 0], xy[m, pick, 1]), limits)
 
 
 def expert_actions(
