@@ -373,3 +373,16 @@ def test_reward_overrides_reach_the_env():
         reward_weights("collision")
     env = make_env([staggered_scene()], seed=0, max_controlled=4, reward=reward_weights("collision=-25"), **BLIND)
     assert env.venv.cfg.reward_weights["collision"] == -25.0
+
+
+def test_config_takes_the_scene_and_split_fields_from_the_shared_settings():
+    from train.common import SceneSettings, SceneSplitSettings
+
+    assert issubclass(Config, SceneSplitSettings) and not issubclass(Config, SceneSettings)  # num_scenes, no num_envs
+    shared = {f.name for f in dataclasses.fields(SceneSplitSettings)}
+    own = set(Config.__annotations__)  # fields mappo declares itself: only the defaults it changes
+    assert shared & own == {"terminate_on", "max_eval_scenarios"}
+    cfg = Config()
+    assert (cfg.predictor, cfg.forecast_every, cfg.holdout_fraction, cfg.holdout_seeds_from,
+            cfg.max_train_scenarios) == ("default", 1, 0.2, -1, 0)
+    assert (cfg.terminate_on, cfg.max_eval_scenarios) == ("collision,offroad", 12)  # self-play's own defaults

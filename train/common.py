@@ -33,8 +33,8 @@ class RunConfig:
 
 
 @dataclasses.dataclass
-class SceneSettings:
-    """The env and scene-split settings the single-agent trainers share (mixed into their Config)."""
+class SceneSplitSettings:
+    """The env and scene-split settings every trainer shares, train.mappo's too (mixed into their Config)."""
 
     predictor: str = "default"  # predictor checkpoint for the env's forecasts ("none": no predictor)
     forecast_every: int = 1  # the env forecasts every N steps
@@ -43,6 +43,13 @@ class SceneSettings:
     holdout_seeds_from: int = -1  # >= 0: hold out instead the scenes whose metadata seed is >= this
     max_train_scenarios: int = 0  # 0 = all training scenarios
     max_eval_scenarios: int = 48  # held-out scenarios per closed-loop evaluation (0 = all)
+
+
+@dataclasses.dataclass
+class SceneSettings(SceneSplitSettings):
+    """SceneSplitSettings + the scene count of the single-agent trainers' collector (train.mappo has its own,
+    `num_scenes`, per collector process)."""
+
     num_envs: int = 8  # scenes stepped together by the collector
 
 

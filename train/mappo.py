@@ -46,7 +46,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from train.common import PPOSettings, actor_critic_groups, format_metrics, ppo_loss
+from train.common import PPOSettings, SceneSplitSettings, actor_critic_groups, format_metrics, ppo_loss
 from train.torchrl_env import GROUP  # "vehicle"
 
 # Self-play reward, after GPUDrive / PufferDrive: the goal (the end of the vehicle's log, reached within goal_radius)
@@ -62,24 +62,19 @@ SELF_PLAY_REWARD = "goal=5,collision=-50,offroad=-50,progress=0,log_divergence=0
 
 
 @dataclass
-class Config(PPOSettings):
+class Config(PPOSettings, SceneSplitSettings):
     """MAPPO (batched multi-agent TorchRL env + Collector + GAE + ClipPPOLoss, shared parameters), self-play."""
 
     out: str = "runs/mappo"
     init: str = ""  # a single-agent policy checkpoint (train.bc / train.ppo) to start from
     kind: str = "set"  # without --init: set | mlp
     use_prediction: bool = True  # without --init
-    predictor: str = "default"  # predictor checkpoint for the env's forecasts ("none": no predictor)
-    forecast_every: int = 1  # the env forecasts every N steps
     terminate_on: str = "collision,offroad"  # comma-separated per-vehicle ends: collision, offroad, goal ("" = none)
     reward: str = SELF_PLAY_REWARD  # comma-separated weights over mpp_env's DEFAULT_REWARD ("" = the env's own)
     num_scenes: int = 16  # scenes stepped together per collector process
     max_controlled: int = 32  # vehicle slots per scene (the group's size); more vehicles are not controlled
     collector_kind: str = "auto"  # single | multi (auto: single for 1 worker, else multi)
     collector_workers: int = 1  # collection processes, num_scenes scenes each
-    holdout_fraction: float = 0.2  # the last fraction of the store's scenarios is held out
-    holdout_seeds_from: int = -1  # >= 0: hold out instead the scenes whose metadata seed is >= this
-    max_train_scenarios: int = 0  # 0 = all training scenarios
     max_eval_scenarios: int = 12  # held-out scenarios per evaluation (0 = all)
     eval_steps: int = 0  # steps per evaluation episode (0 = to the end of the log)
     rollout_steps: int = 32  # steps per scene per iteration: frames_per_batch = workers x num_scenes x this
