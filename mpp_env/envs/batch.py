@@ -174,6 +174,43 @@ class Signals:
         return Signals(np.zeros((b, 1, 2)), np.zeros((b, 1, 1), np.int64), np.zeros((b, 1, 1), bool))
 
 
+@dataclass
+class ControlledLog:
+    """The controlled agents' per-episode constants [B,A,...] (their log, size, valid-step index, logged path),
+    written per loaded slot: the hot paths index these instead of gathering from the state every step."""
+
+    size: np.ndarray  # [B,A,2] length, width
+    log_xy: np.ndarray  # [B,A,T,2] logged positions
+    log_heading: np.ndarray  # [B,A,T]
+    log_valid: np.ndarray  # [B,A,T] bool
+    next_valid: np.ndarray  # [B,A,T] int64 first valid logged step at or after each step (T where none)
+    last_valid: np.ndarray  # [B,A] int64 last valid logged step
+    path_xy: np.ndarray  # [B,A,T,2] the logged path (sim.agents.logged_paths: the route)
+    path_s: np.ndarray  # [B,A,T] arc length along it
+    path_count: np.ndarray  # [B,A] int64 points on the path
+
+    @staticmethod
+    def empty(b: int, a: int, t: int) -> ControlledLog:
+        return ControlledLog(np.zeros((b, a, 2)), np.zeros((b, a, t, 2)), np.zeros((b, a, t)),
+                             np.zeros((b, a, t), bool), np.zeros((b, a, t), np.int64), np.zeros((b, a), np.int64),
+                             np.zeros((b, a, t, 2)), np.zeros((b, a, t)), np.zeros((b, a), np.int64))
+
+    def arrays(self) -> list[np.ndarray]:
+        return [getattr(self, f.name) for f in fields(self)]
+
+
+@dataclass
+class IdmState:
+    """The IDM sim agents' state [B,N]: where each agent is along its logged path, and its speed."""
+
+    path_position: np.ndarray  # [B,N] arc length along the agent's logged path (sim.agents.LoggedPaths.s)
+    speed: np.ndarray  # [B,N] m/s
+
+    @staticmethod
+    def empty(b: int, n: int) -> IdmState:
+        return IdmState(np.zeros((b, n)), np.zeros((b, n)))
+
+
 class SceneBatch:
     """B scene slots with A controlled-agent slots each; `load` a scenario into a slot, `step` all at once."""
 
@@ -192,32 +229,29 @@ class SceneBatch:
         self._images: dict[tuple, tuple[tuple, list[np.ndarray], int]] = {}
         self._image_bytes = 0
         b, a = num_scenes, num_controlled
+        # The controlled agents [B,A]: slot a of scene b drives track ctrl[b, a] (-1: an empty slot).
         self.ctrl = np.full((b, a), -1, np.int64)
-        self.ctrl_mask = np.zeros((b, a), bool)
-        self.active = np.zeros((b, a), bool)
-        self.goal_xy = np.zeros((b, a, 2))
-        self.route_s0 = np.zeros((b, a))
-        self.route_len = np.ones((b, a))
-        self._route_total = np.zeros((b, a))
-        self.progress = np.zeros((b, a))
-        self.goal_given = np.zeros((b, a), bool)
+        self.ctrl_mask = np.zeros((b, a), bool)  # the slot holds an agent (ctrl >= 0)
+        self.active = np.zeros((b, a), bool)  # ... still in play (a multi-agent episode ends agents one by one)
+        self.goal_xy = np.zeros((b, a, 2))  # the last valid logged position
+        self.route_s0 = np.zeros((b, a))  # arc length along the logged route at the episode start
+        self.route_len = np.ones((b, a))  # the route's length from there to its end (>= 1 mm)
+        self.progress = np.zeros((b, a))  # arc length reached so far
+        self.goal_given = np.zeros((b, a), bool)  # the goal reward was given this episode
         self.metrics = cl.EpisodeMetrics((b, a))
         self._reward_weights = cfg.reward_weights
         self.step_metrics: dict[str, np.ndarray] = {}
         self.candidates = RoadCandidates.empty(b, a, cfg.road_candidates)
-        self._arange_a = np.arange(a)[None]
-        self.bsel1 = np.arange(b)  # [B] scene index
-        self.bidx3 = np.arange(b)[:, None, None]  # [B,1,1] scene index beside [B,A,K] agent indices
+        self.scene_index = np.arange(b)  # [B] 0..B-1, beside per-scene indices
+        self._scene_of_slot = self.scene_index[:, None]  # [B,1] beside [B,A] indices
+        self._slot_index = np.arange(a)[None]  # [1,A] 0..A-1
         self.map = MapSegments.empty(b)
         self.signals = Signals.empty(b)
         self.paths: sim_agents.LoggedPaths | None = None
-        self.idm_s = self.idm_speed = None
+        self.idm: IdmState | None = None  # with sim_agents="idm"; [B,N] at the state's padding
         self._now: dict[str, np.ndarray] = {}
-        # Per-episode constants of the controlled agents (their log, size, route, valid-step index), kept
-        # [B,A,...] and refreshed per loaded slot: the hot paths index these instead of gathering per step.
-        self._bsel = np.arange(b)[:, None]  # [B,1] scene index beside ctrl's [B,A]
-        self._csel = np.zeros((b, a), np.int64)  # ctrl with empty slots reading agent 0 (as `take` does)
-        self._c: dict[str, np.ndarray] = {}
+        self.ctrl_track = np.zeros((b, a), np.int64)  # ctrl with empty slots reading agent 0 (as `take` does)
+        self.ctrl_log: ControlledLog | None = None  # sized at the first load
         self.controlled_paths: sim_agents.LoggedPaths | None = None  # [B,A,T] logged paths of the controlled agents
         self.route_total: np.ndarray | None = None  # [B,A,1] their arc length
         self.tick = 0  # steps since every slot was last loaded: the clock batched forecast refreshes follow
@@ -240,7 +274,7 @@ class SceneBatch:
         """Cache the current xy, heading, speed, valid of every agent and the controlled agents' pose (one pass)."""
         st = self.state
         xy, heading, speed, valid, cxy, ch, cs = kernels.current(st.xy, st.heading, st.speed, st.valid, st.step,
-                                                                 self._csel)
+                                                                 self.ctrl_track)
         self._now.update(xy=xy, heading=heading, speed=speed, valid=valid, ctrl_pose=(cxy, ch, cs))
 
     # ---- loading ------------------------------------------------------------------------
@@ -327,7 +361,9 @@ class SceneBatch:
             else:
                 for arr, value in zip(self._start_arrays(), start):
                     arr[b] = value
-        self.route_len[rows] = np.maximum(self._route_total[rows] - self.route_s0[rows], 1e-3)
+        c = self.ctrl_log
+        route_total = gather(c.path_s[rows], np.maximum(c.path_count[rows] - 1, 0)[..., None], -1)[..., 0]
+        self.route_len[rows] = np.maximum(route_total - self.route_s0[rows], 1e-3)
         self.progress[rows] = self.route_s0[rows]
         if cacheable:
             self._keep_images(rows, keys)
@@ -339,11 +375,11 @@ class SceneBatch:
         rows = np.asarray(slots)
         for value in self.step_metrics.values():  # a new episode has no step metrics yet (others keep theirs)
             value[rows] = 0
-        self._csel = np.maximum(self.ctrl, 0)
-        c = self._c
-        self.controlled_paths = sim_agents.LoggedPaths(c["path_xy"], c["path_s"], c["path_count"],
+        self.ctrl_track = np.maximum(self.ctrl, 0)
+        c = self.ctrl_log
+        self.controlled_paths = sim_agents.LoggedPaths(c.path_xy, c.path_s, c.path_count,
                                                        take(self.paths.desired_speed, self.ctrl))
-        self.route_total = gather(c["path_s"], np.maximum(c["path_count"] - 1, 0)[..., None], -1)
+        self.route_total = gather(c.path_s, np.maximum(c.path_count - 1, 0)[..., None], -1)
         self.metrics.reset(rows, self.route_len)
         if self.predictor is not None:
             self.predictor.reset_slots(self, slots, cacheable, new_episode)
@@ -354,11 +390,10 @@ class SceneBatch:
         st = self.state
         p = self.paths
         m, sg = self.map, self.signals
-        return [*(getattr(st, f.name) for f in fields(SimState)), p.xy, p.s, p.count, p.desired_speed, self.idm_s,
-                self.idm_speed, m.a, m.b, m.type, m.mask, m.table, m.block_box, m.block_count, sg.xy, sg.group,
-                sg.valid, self.ctrl, self.ctrl_mask, self.active, self.goal_xy,
-                self._route_total, self.goal_given, *self._c.values(), *self._start_arrays(), self.route_len,
-                self.progress]
+        return [*(getattr(st, f.name) for f in fields(SimState)), p.xy, p.s, p.count, p.desired_speed,
+                self.idm.path_position, self.idm.speed, *(getattr(m, f.name) for f in fields(MapSegments)),
+                sg.xy, sg.group, sg.valid, self.ctrl, self.ctrl_mask, self.active, self.goal_xy, self.goal_given,
+                *self.ctrl_log.arrays(), *self._start_arrays(), self.route_len, self.progress]
 
     def _keep_images(self, rows: np.ndarray, keys: list[tuple]) -> None:
         """Remember the just-loaded rows of every slot array (at the current padding) per prepared key."""
@@ -405,14 +440,14 @@ class SceneBatch:
         if self.paths is None:
             self.paths = sim_agents.LoggedPaths(np.zeros((self.B, n, t, 2)), np.zeros((self.B, n, t)),
                                                 np.zeros((self.B, n), np.int64), np.zeros((self.B, n)))
-            self.idm_s, self.idm_speed = np.zeros((self.B, n)), np.zeros((self.B, n))
+            self.idm = IdmState.empty(self.B, n)
         elif self.paths.s.shape[1:] != (n, t):
             p = self.paths
             self.paths = sim_agents.LoggedPaths(_grow(p.xy, (n, t, 2)), _grow(p.s, (n, t)), _grow(p.count, (n,)),
                                                 _grow(p.desired_speed, (n,)))
-            self.idm_s, self.idm_speed = _grow(self.idm_s, (n,)), _grow(self.idm_speed, (n,))
-        targets = (self.paths.xy, self.paths.s, self.paths.count, self.paths.desired_speed, self.idm_s,
-                   self.idm_speed)
+            self.idm = IdmState(_grow(self.idm.path_position, (n,)), _grow(self.idm.speed, (n,)))
+        targets = (self.paths.xy, self.paths.s, self.paths.count, self.paths.desired_speed, self.idm.path_position,
+                   self.idm.speed)
         for b, values in zip(slots, paths):
             for arr, val in zip(targets, values):
                 arr[b] = 0
@@ -446,9 +481,6 @@ class SceneBatch:
         valid = take(st.log_valid[b : b + 1], idx)[0]  # [A,T]
         last = np.where(valid.any(-1), st.num_steps - 1 - np.argmax(valid[:, ::-1], -1), 0)
         self.goal_xy[b] = take(st.log_xy[b : b + 1], idx)[0][np.arange(self.A), last]
-        s_total = gather(take(self.paths.s[b : b + 1], idx)[0],
-                                     np.maximum(take(self.paths.count[b : b + 1], idx)[0] - 1, 0)[:, None], -1)[:, 0]
-        self._route_total[b] = s_total
         self.goal_given[b] = False
 
     def _load_blocks(self, rows: np.ndarray) -> None:
@@ -464,25 +496,22 @@ class SceneBatch:
     def _load_controlled(self, rows: np.ndarray) -> None:
         """The per-episode constants of the controlled agents of `rows` (all rows when the padding changed)."""
         st = self.state
-        self._csel = np.maximum(self.ctrl, 0)
+        self.ctrl_track = np.maximum(self.ctrl, 0)
         t = st.num_steps
-        c = self._c
-        if not c or c["log_valid"].shape[2] != t:
-            b, a = self.B, self.A
-            c.clear()
-            c.update(size=np.zeros((b, a, 2)), log_xy=np.zeros((b, a, t, 2)), log_heading=np.zeros((b, a, t)),
-                     log_valid=np.zeros((b, a, t), bool), next_valid=np.zeros((b, a, t), np.int64),
-                     last_valid=np.zeros((b, a), np.int64), path_xy=np.zeros((b, a, t, 2)),
-                     path_s=np.zeros((b, a, t)), path_count=np.zeros((b, a), np.int64))
+        if self.ctrl_log is None or self.ctrl_log.log_valid.shape[2] != t:
+            self.ctrl_log = ControlledLog.empty(self.B, self.A, t)
             rows = np.arange(self.B)
-        bi, ci = rows[:, None], self._csel[rows]
-        for name in ("size", "log_xy", "log_heading", "log_valid"):
-            c[name][rows] = getattr(st, name)[bi, ci]
-        c["next_valid"][rows], c["last_valid"][rows] = valid_index(c["log_valid"][rows])
-        c["path_xy"][rows] = self.paths.xy[bi, ci]
-        c["path_s"][rows] = self.paths.s[bi, ci]
-        c["path_count"][rows] = self.paths.count[bi, ci]
-        self.controlled_paths = sim_agents.LoggedPaths(c["path_xy"], c["path_s"], c["path_count"],
+        c = self.ctrl_log
+        bi, ci = rows[:, None], self.ctrl_track[rows]
+        c.size[rows] = st.size[bi, ci]
+        c.log_xy[rows] = st.log_xy[bi, ci]
+        c.log_heading[rows] = st.log_heading[bi, ci]
+        c.log_valid[rows] = st.log_valid[bi, ci]
+        c.next_valid[rows], c.last_valid[rows] = valid_index(c.log_valid[rows])
+        c.path_xy[rows] = self.paths.xy[bi, ci]
+        c.path_s[rows] = self.paths.s[bi, ci]
+        c.path_count[rows] = self.paths.count[bi, ci]
+        self.controlled_paths = sim_agents.LoggedPaths(c.path_xy, c.path_s, c.path_count,
                                                        take(self.paths.desired_speed, self.ctrl))
 
     # ---- controlled-agent views -----------------------------------------------------------
@@ -490,17 +519,13 @@ class SceneBatch:
         """State field `name` of the controlled agents at each scene's step + offset (clipped) [B,A,...]."""
         arr = getattr(self.state, name)
         t = np.minimum(np.maximum(self.state.step + offset, 0), arr.shape[2] - 1)
-        return arr[self._bsel, self._csel, t[:, None]]
-
-    def ctrl_constant(self, name: str) -> np.ndarray:
-        """A per-episode constant of the controlled agents [B,A,...]: size, log_xy, log_heading, log_valid, ...;
-        a view of the engine's own array (do not write to it)."""
-        return self._c[name]
+        return arr[self._scene_of_slot, self.ctrl_track, t[:, None]]
 
     def ctrl_log_now(self) -> tuple[np.ndarray, np.ndarray]:
         """The controlled agents' logged position [B,A,2] and validity [B,A] at each scene's current step."""
         t = self.state.step[:, None]
-        return self._c["log_xy"][self._bsel, self._arange_a, t], self._c["log_valid"][self._bsel, self._arange_a, t]
+        c, b, a = self.ctrl_log, self._scene_of_slot, self._slot_index
+        return c.log_xy[b, a, t], c.log_valid[b, a, t]
 
     def ctrl_pose(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Current simulated (xy [B,A,2], heading [B,A], speed [B,A]) of the controlled agents."""
@@ -512,8 +537,8 @@ class SceneBatch:
 
     def _progress_at(self, rows: np.ndarray) -> np.ndarray:
         xy, _, _ = self.ctrl_pose()
-        c = self._c
-        progress = kernels.route_progress(xy, c["path_xy"], c["path_s"], c["path_count"])
+        c = self.ctrl_log
+        progress = kernels.route_progress(xy, c.path_xy, c.path_s, c.path_count)
         return progress if rows.size == self.B else progress[rows]
 
     def cand_distance(self) -> tuple[np.ndarray, np.ndarray]:
@@ -555,9 +580,9 @@ class SceneBatch:
         st = self.state
         xy, heading, speed = self.ctrl_pose()
         pose = AgentPose(xy[..., 0], xy[..., 1], heading, speed)
-        c = self._c
-        act = expert_action(self.dynamics, pose, c["log_xy"], c["log_heading"], c["log_valid"], st.step[:, None],
-                            index=(c["next_valid"], c["last_valid"]))
+        c = self.ctrl_log
+        act = expert_action(self.dynamics, pose, c.log_xy, c.log_heading, c.log_valid, st.step[:, None],
+                            index=(c.next_valid, c.last_valid))
         return np.where(self.active[..., None], act, 0.0).astype(np.float32)
 
     def _sim_agents_next(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -568,7 +593,8 @@ class SceneBatch:
         if kind == "constant_velocity":
             sim_next = sim_agents.constant_velocity(st)
         elif kind == "idm":
-            sim_next, self.idm_s, self.idm_speed = sim_agents.idm_step(st, self.paths, self.idm_s, self.idm_speed)
+            sim_next, position, speed = sim_agents.idm_step(st, self.paths, self.idm.path_position, self.idm.speed)
+            self.idm = IdmState(position, speed)
         else:  # predictor
             next_xy, has = self.predictor.sim_agent_targets(self)
             sim_next = sim_agents.follow_forecast(st, next_xy, has)
@@ -606,8 +632,8 @@ class SceneBatch:
         st, cfg = self.state, self.cfg
         self._refresh_candidates()
         xy, heading, speed = self.ctrl_pose()
-        c = self._c
-        collided = kernels.collisions(xy, heading, c["size"], self.ctrl, self.now("xy"), self.now("heading"), st.size,
+        c = self.ctrl_log
+        collided = kernels.collisions(xy, heading, c.size, self.ctrl, self.now("xy"), self.now("heading"), st.size,
                                       self.now("valid"))
         d, _ = self.cand_distance()
         cands = self.candidates
@@ -620,8 +646,8 @@ class SceneBatch:
         lim = _KINEMATIC_LIMITS
         kernels.step_measures(
             kernels.StepInputs(xy, prev_xy, active, prog, collided, off),
-            kernels.SimTracks(st.xy, st.heading, st.speed, st.step, st.dt), self._csel,
-            kernels.Episode(c["log_xy"], c["log_valid"], self.goal_xy, self.goal_given, self.progress, self.route_s0),
+            kernels.SimTracks(st.xy, st.heading, st.speed, st.step, st.dt), self.ctrl_track,
+            kernels.Episode(c.log_xy, c.log_valid, self.goal_xy, self.goal_given, self.progress, self.route_s0),
             kernels.MeasureLimits(float(cfg.goal_radius), float(lim.max_accel * lim.slack),
                                   float(lim.max_curvature * lim.slack), float(lim.min_distance)),
             values, flags)

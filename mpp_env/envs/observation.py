@@ -128,13 +128,13 @@ def build_observation(engine: SceneBatch, with_prediction: bool) -> dict[str, An
     if need_agents:
         idx, mask = nearest_agents(engine, cfg.max_agents)
     if cfg.part("ego"):
-        c = engine.ctrl_constant
+        c = engine.ctrl_log
         lane = engine.step_metrics.get("lane_distance")
         obs["ego"] = np.empty(active.shape + (ego_dim(cfg),), np.float32)
         history = kernels.SimHistory(st.speed, st.heading, st.valid, st.step, st.start_step, st.last_step, st.dt)
-        kernels.ego_rows(pose, history, engine._csel,
-                         bool(engine.kinematics_from_history), c("size"),
-                         kernels.Episode(c("log_xy"), c("log_valid"), engine.goal_xy, engine.goal_given,
+        kernels.ego_rows(pose, history, engine.ctrl_track,
+                         bool(engine.kinematics_from_history), c.size,
+                         kernels.Episode(c.log_xy, c.log_valid, engine.goal_xy, engine.goal_given,
                                          engine.progress, engine.route_s0),
                          engine.route_len, np.zeros_like(speed) if lane is None else lane, active, obs["ego"])
     if cfg.part("agents"):
@@ -167,7 +167,7 @@ def build_observation(engine: SceneBatch, with_prediction: bool) -> dict[str, An
 def _traffic_lights(engine: SceneBatch, ox: np.ndarray, oy: np.ndarray, heading: np.ndarray) -> np.ndarray:
     st, z = engine.state, engine.cfg.max_traffic_lights
     t = np.minimum(st.step, engine.signals.valid.shape[1] - 1)
-    bidx = engine.bsel1
+    bidx = engine.scene_index
     valid = engine.signals.valid[bidx, t]  # [B,S]
     if not valid.any():  # no signal anywhere now (most scenes have none): every slot is masked
         return np.zeros((engine.B, engine.A, z, TRAFFIC_LIGHT_DIM), np.float32)
