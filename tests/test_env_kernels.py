@@ -8,12 +8,13 @@ import pytest
 
 import mpp_env
 from mpp_env.data.random_scenario import random_scenario
+from mpp_env.data.scenario import wrap_angle
 from mpp_env.envs import kernels
 from mpp_env.envs.batch import SceneBatch
 from mpp_env.envs.config import EnvConfig
 from mpp_env.metrics import closed_loop as cl
 from mpp_env.sim.agents import LoggedPaths, path_position
-from mpp_env.sim.arrays import float_mod
+from mpp_env.sim.arrays import float_mod, wrap_angle_value
 from mpp_env.sim.dynamics import AgentPose, BicycleModel
 
 RNG = np.random.default_rng(0)
@@ -121,6 +122,13 @@ def test_bicycle_step_and_float_mod_match_numpy():
     for a in np.concatenate([RNG.uniform(-30, 30, 200), [0.0, -0.0, np.pi, -np.pi, 2 * np.pi]]):
         want = np.float64(a) % (2 * np.pi)
         assert float_mod(a, 2 * np.pi) == want and np.signbit(float_mod(a, 2 * np.pi)) == np.signbit(want)
+
+
+def test_the_kernels_angle_wrap_is_wrap_angle_bit_for_bit():
+    angles = np.concatenate([RNG.uniform(-40, 40, 500), [0.0, -0.0, np.pi, -np.pi, 3 * np.pi, 1e-300, -1e-300]])
+    got = np.array([wrap_angle_value(a) for a in angles])
+    np.testing.assert_array_equal(got, wrap_angle(angles))
+    assert (got >= -np.pi).all() and (got < np.pi).all()
 
 
 @pytest.mark.parametrize("sim_agents", ["log", "idm"])

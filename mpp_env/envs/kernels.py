@@ -18,7 +18,7 @@ from numba import njit
 
 from mpp_env.predictor.road_kernels import quickselect
 from mpp_env.sim.agents import path_position_into
-from mpp_env.sim.arrays import float_mod, key_cache_on_sources
+from mpp_env.sim.arrays import key_cache_on_sources, wrap_angle_value
 
 TIE_BREAK = 1e-9  # metres per index: breaks exact distance ties deterministically
 OBS_LIMIT = 1.0e4
@@ -618,7 +618,7 @@ def step_measures(now: StepInputs, sim: SimTracks, csel: np.ndarray, episode: Ep
             jerk = (a2 - a1) / d_t
             ex, ey = sim_xy[b, i, t3, 0] - sim_xy[b, i, t2, 0], sim_xy[b, i, t3, 1] - sim_xy[b, i, t2, 1]
             dist = math.sqrt(ex * ex + ey * ey)
-            dyaw = float_mod(sim_heading[b, i, t3] - sim_heading[b, i, t2] + math.pi, 2 * math.pi) - math.pi
+            dyaw = wrap_angle_value(sim_heading[b, i, t3] - sim_heading[b, i, t2])
             curvature = dyaw / max(dist, 1e-6) if dist > 1e-6 else 0.0
             sx, sy = x - prev_xy[b, a, 0], y - prev_xy[b, a, 1]
             step_dist = math.sqrt(sx * sx + sy * sy)
@@ -684,7 +684,7 @@ def ego_rows(pose: ControlledPose, sim: SimHistory, csel: np.ndarray, kinematics
             gx, gy = goal_xy[b, a, 0] - ox, goal_xy[b, a, 1] - oy
             row[0] = _finite32(v)
             row[1] = _finite32(0.0 if first else (v - sim_speed[b, i, t_prev]) / d_t)
-            row[2] = _finite32(0.0 if first else math.atan2(math.sin(turn), math.cos(turn)) / d_t)
+            row[2] = _finite32(0.0 if first else wrap_angle_value(turn) / d_t)
             row[3] = _finite32(size[b, a, 0])
             row[4] = _finite32(size[b, a, 1])
             row[5] = _finite32(c * gx + s * gy)

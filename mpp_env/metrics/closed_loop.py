@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from mpp_env.data.scenario import wrap_angle
+
 
 # ---- geometry ------------------------------------------------------------------------------
 def box_corners(xy: np.ndarray, heading: np.ndarray, size: np.ndarray) -> np.ndarray:
@@ -202,7 +204,7 @@ def kinematics(
     accel = np.diff(speed, axis=-1) / dt[..., None]  # [B,A,3]
     jerk = (accel[..., -1] - accel[..., -2]) / dt
     dist = np.linalg.norm(xy[..., -1, :] - xy[..., -2, :], axis=-1)
-    dyaw = (heading[..., -1] - heading[..., -2] + np.pi) % (2 * np.pi) - np.pi
+    dyaw = wrap_angle(heading[..., -1] - heading[..., -2])
     curvature = np.where(dist > 1e-6, dyaw / np.maximum(dist, 1e-6), 0.0)
     return accel[..., -1], curvature, jerk
 

@@ -42,6 +42,12 @@ def float_mod(a: float, b: float) -> float:
 
 
 @njit(cache=True, inline="always")
+def wrap_angle_value(a: float) -> float:
+    """data.scenario.wrap_angle of one angle, for numba kernels: wrapped to [-pi, pi), the same operations."""
+    return float_mod(a + math.pi, 2 * math.pi) - math.pi
+
+
+@njit(cache=True, inline="always")
 def clip_float(x: float, low: float, high: float) -> float:
     """np.clip of one float (NaN stays NaN), for numba kernels."""
     if x != x:

@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 
 from mpp_env.data.scenario import wrap_angle
-from mpp_env.sim.arrays import clip_float, float_mod, gather, key_cache_on_sources
+from mpp_env.sim.arrays import clip_float, gather, key_cache_on_sources, wrap_angle_value
 
 _EPS = 1e-3
 
@@ -277,7 +277,7 @@ def _bicycle_step(pose: FlatPoses, action0: np.ndarray, action1: np.ndarray, lim
         mid = heading[m] + 0.5 * dyaw
         out[0, m] = x[m] + dist * math.cos(mid)
         out[1, m] = y[m] + dist * math.sin(mid)
-        out[2, m] = float_mod(heading[m] + dyaw + math.pi, 2 * math.pi) - math.pi
+        out[2, m] = wrap_angle_value(heading[m] + dyaw)
         out[3, m] = new_speed
 
 
@@ -377,5 +377,5 @@ def expert_actions(
     return acts, np.stack(positions, -2)
 
 
-# The kernels above inline clip_float / float_mod from mpp_env.sim.arrays: re-key their cache on its source too.
+# The kernels above inline clip_float / wrap_angle_value from mpp_env.sim.arrays: re-key their cache on its source too.
 key_cache_on_sources(globals(), "mpp_env.sim.arrays")
