@@ -3,6 +3,9 @@ path_position / bicycle step / selection code), bit for bit, and image loads aga
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -241,3 +244,12 @@ def test_search_radius_equals_the_argsort_walk():
         lower, upper = np.empty(nb), np.empty(nb)
         got = kernels._search_radius(x, y, boxes, counts.astype(np.int64), need, lower, upper)
         assert got == _search_radius_by_argsort(x, y, boxes, counts, need)
+
+
+def test_env_kernels_import_without_torch():
+    # The demo's kernel-compiling helper imports these; mpp_env.predictor's names load lazily, so torch stays out.
+    code = ("import sys, mpp_env.envs.kernels, mpp_env.predictor.road_kernels, mpp_env.predictor; "
+            "print('torch' in sys.modules); from mpp_env.predictor import PredictorConfig; "
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "False"]

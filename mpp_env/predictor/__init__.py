@@ -10,18 +10,36 @@ kernels (the closest road segments, the mixture aggregation).
     out = FastPredictor(model)(batch)        # the fused inference path: the same forecasts, faster
 """
 
-from mpp_env.predictor.config import FeatureConfig, PredictorConfig
-from mpp_env.predictor.fused import FastPredictor
-from mpp_env.predictor.model import CHECKPOINT_DIR, MultiPathPP, RoadEncodingCache
-from mpp_env.predictor.output import PredictorOutput, transform_output
+from __future__ import annotations
 
-__all__ = [
-    "CHECKPOINT_DIR",
-    "FastPredictor",
-    "FeatureConfig",
-    "MultiPathPP",
-    "PredictorConfig",
-    "PredictorOutput",
-    "RoadEncodingCache",
-    "transform_output",
-]
+import importlib
+from typing import Any
+
+# Public name -> the submodule that defines it. Loaded on first use (PEP 562), so that importing a torch-free
+# submodule (road_kernels, config, road_index: what the env's numba kernels and the demo's kernel-compiling helper
+# need) does not import torch through model.py / fused.py.
+_EXPORTS = {
+    "CHECKPOINT_DIR": "model",
+    "FastPredictor": "fused",
+    "FeatureConfig": "config",
+    "MultiPathPP": "model",
+    "PredictorConfig": "config",
+    "PredictorOutput": "output",
+    "RoadEncodingCache": "model",
+    "transform_output": "output",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
