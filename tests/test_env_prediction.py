@@ -84,10 +84,15 @@ def test_road_encodings_of_ended_episodes_are_dropped(scenes, model):
     for _ in range(150):
         _, _, terminated, truncated, info = vec.step(rng.uniform(-1, 1, (2, vec.engine.action_dim)))
         episodes += int(np.sum(terminated | truncated))
-    store = vec.forecaster._road_store
+    f = vec.forecaster
     assert episodes >= 4
-    live = {(b, int(vec.forecaster.episode[b])) for b in range(2)}
-    assert store and all((k[0], k[1]) in live for k in store)  # only the running episodes' agents remain
+    # Only the running episodes' agents hold a road encoding, each computed within the episode.
+    assert f._road_has.any()
+    slot, agent = np.nonzero(f._road_has)
+    assert (f._road_at[slot, agent] >= vec.engine.state.start_step[slot]).all()
+    assert (f._road_at[slot, agent] <= vec.engine.state.step[slot]).all()
+    f.reset_slots(vec.engine, [0])  # a new episode in slot 0: its encodings go, slot 1's stay
+    assert not f._road_has[0].any() and f._road_has[1].any()
 
 
 @pytest.mark.parametrize("setting", [1, 2, None])

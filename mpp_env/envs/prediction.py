@@ -59,6 +59,8 @@ def simulated_scenario(engine: SceneBatch, b: int, upto: int | None = None, star
 
 
 RESET_CACHE_SIZE = 512  # first-step forecasts kept (about 0.1 MB each)
+# Maps whose road segments are kept: the default store's 240 scenes fit (~0.1 MB each); a WOMD-sized map is a few MB.
+ROAD_CACHE_SCENES = 256
 # torch intra-op threads for the env's predictor calls (None: whatever torch is set to). The calls are many small
 # batches (tens to hundreds of agents), for which extra threads cost more in hand-off than they save; one thread
 # was the fastest setting measured (docs/BENCHMARKS.md, "Predictor threads"). Only this call is affected: the
@@ -124,13 +126,20 @@ class Forecaster:
         import torch
 
         from mpp_env.data.random_scenario import random_scenario
-        from mpp_env.predictor.features import RoadCache, build_features, build_road_features
+        from mpp_env.predictor.features import (
+            RoadCache,
+            build_features,
+            build_simulated_features,
+            road_features_at,
+            simulated_windows,
+        )
         from mpp_env.predictor.fused import FastPredictor
         from mpp_env.predictor.model import MultiPathPP
 
         self.torch = torch
-        self.build_features = build_features
-        self.build_road_features = build_road_features
+        self.build_features = build_simulated_features
+        self.road_features_at = road_features_at
+        self.simulated_windows = simulated_windows
         # A MultiPathPP runs through its fused inference path (rebuilt when its weights change, e.g. in joint
         # training); any other predictor module as it is.
         self.model = FastPredictor(model.eval()) if isinstance(model, MultiPathPP) else model.eval()
@@ -144,9 +153,13 @@ class Forecaster:
         else:
             self.horizon = cfg.forecast_horizon
         self.stored = min(self.model_horizon, self.horizon + cfg.forecast_every - 1)
-        self.road_cache = RoadCache(max_scenes=64)  # bounded: a WOMD-sized map is megabytes
+        self.road_cache = RoadCache(max_scenes=ROAD_CACHE_SCENES)
         self.road_refresh = road_refresh  # steps a cached road encoding is reused (it depends on the agent's pose)
-        self._road_store: dict[tuple, tuple[int, Any]] = {}  # (slot, episode, agent) -> (step, encoding)
+        # Each agent's last road encoding in its slot's live episode, as tables: encoding [B,N,W] (torch, allocated
+        # at the first encoding), the step it was computed at and whether there is one [B,N].
+        self._road_enc: Any = None
+        self._road_at = np.zeros((0, 0), np.int64)
+        self._road_has = np.zeros((0, 0), bool)
         probe = random_scenario(0, num_tracks=3, num_steps=12, num_map_points=20, num_polylines=4)
         with torch.no_grad():
             out = self.model(build_features([probe], [np.array([0])], [probe.current_index], model.cfg.features,
@@ -178,6 +191,17 @@ class Forecaster:
         self.episode = np.zeros(b, np.int64) if self._tables_for is None else self.episode
         self.fresh = np.zeros(b, bool)  # loaded and not forecast yet: the first-step forecast can be cached
         self.reset_keys: list[tuple | None] = [None] * b
+        # The road-encoding tables keep what they hold across a re-padding (the agents' track indices stay).
+        at, has = np.zeros((b, n), np.int64), np.zeros((b, n), bool)
+        keep_b, keep_n = min(b, self._road_has.shape[0]), min(n, self._road_has.shape[1])
+        at[:keep_b, :keep_n] = self._road_at[:keep_b, :keep_n]
+        has[:keep_b, :keep_n] = self._road_has[:keep_b, :keep_n]
+        if self._road_enc is not None:
+            with self.torch.inference_mode():
+                enc = self.torch.zeros((b, n, self._road_enc.shape[-1]), dtype=self._road_enc.dtype)
+                enc[:keep_b, :keep_n] = self._road_enc[:keep_b, :keep_n]
+            self._road_enc = enc
+        self._road_at, self._road_has = at, has
         self._tables_for = (b, n)
 
     def reset_slots(self, engine: SceneBatch, slots: list[int], cacheable: bool = True,
@@ -189,11 +213,7 @@ class Forecaster:
         self.refresh_step[slots] = -1
         if new_episode:
             self.episode[slots] += 1
-            # The ended episodes' road encodings are never read again: drop them (the store then holds the live
-            # episodes' agents only, instead of growing until its 100,000-entry clear).
-            ended = {int(b) for b in slots}
-            for key in [k for k in self._road_store if k[0] in ended]:
-                del self._road_store[key]
+            self._road_has[slots] = False  # the ended episodes' road encodings are never read again
         self.fresh[slots] = cacheable
         for b in slots:
             sc = engine.scenarios[b]
@@ -229,8 +249,9 @@ class Forecaster:
                 continue
             self._reset_cache.move_to_end((version, self.reset_keys[b]))
             agents, means, covs, probs, emb, roads, forecast = hit
-            for a, road in roads:  # the road encodings of that first step: later refreshes stay on the same steps
-                self._road_store[(int(b), int(self.episode[b]), a)] = road
+            road_agents, road_at, road_enc = roads  # that first step's road encodings: later refreshes stay in step
+            if road_agents.size:
+                self._put_roads(np.full(road_agents.size, b), road_agents, road_at, road_enc)
             self.has[b] = False
             self.has_forecast[b] = False
             self.means[b, agents], self.covs[b, agents], self.probs[b, agents] = means, covs, probs
@@ -260,9 +281,9 @@ class Forecaster:
             self.fresh[b] = False
             version = version or self._model_version(engine)
             agents = np.unique(agents)
-            episode = int(self.episode[b])
-            roads = [(int(a), self._road_store[(b, episode, int(a))]) for a in agents
-                     if (b, episode, int(a)) in self._road_store]
+            with_road = agents[self._road_has[b, agents]]
+            roads = (with_road, self._road_at[b, with_road].copy(),
+                     None if self._road_enc is None else self._road_enc[b, with_road].clone())
             self._reset_cache[(version, self.reset_keys[b])] = (
                 agents, self.means[b, agents].copy(), self.covs[b, agents].copy(), self.probs[b, agents].copy(),
                 self.embedding[b, agents].copy(), roads, self.has_forecast[b, agents].copy())
@@ -276,54 +297,60 @@ class Forecaster:
                  observed: dict[int, np.ndarray] | None = None) -> None:
         """Forecast agents `rows` = [(scene slot, track indices)] from the simulated state; fill the tables.
         With `observed` (slot -> tracks whose forecast is read), the other rows get only their embedding (the
-        decoder, trajectories and aggregation skip them)."""
+        decoder, trajectories and aggregation skip them). The features of every scene come from the engine's
+        arrays in one gather (`simulated_windows`): the values of `build_features` on `simulated_scenario` views."""
         torch = self.torch
         st = engine.state
         rows = [(b, np.unique(a)) for b, a in rows if len(a)]
         if not rows:
             return
-        views, agents, steps, keys, step_per_row = [], [], [], [], []
         history = self.model.cfg.features.history_steps
-        for b, ags in rows:
-            ags = ags[ags < engine.scenarios[b].num_tracks]
-            step = int(st.step[b])
-            start = max(step - history, 0)  # the features read steps [step - H, step] only
-            views.append(simulated_scenario(engine, b, upto=step, start=start))
-            agents.append(ags)
-            steps.append(step - start)  # the step within the view
-            keys += [(b, int(self.episode[b]), int(a)) for a in ags]
-            step_per_row += [step] * len(ags)
+        slots = np.array([b for b, _ in rows], np.int64)
+        scenarios = [engine.scenarios[b] for b in slots]
+        num_tracks = np.array([sc.num_tracks for sc in scenarios], np.int64)
+        agents = [ags[ags < n] for (_, ags), n in zip(rows, num_tracks)]
+        steps = st.step[slots].astype(np.int64)
+        counts = np.array([a.size for a in agents])
+        row_slot = np.repeat(slots, counts)
+        row_agent = np.concatenate(agents)
+        window = np.maximum(steps[:, None] + np.arange(-history, 1), 0)
+        size = np.zeros((len(slots), int(num_tracks.max()), history + 1, 2), np.float32)
+        for i, sc in enumerate(scenarios):  # the logged sizes (per step) of each scene's window
+            size[i, : sc.num_tracks] = sc.size[:, window[i], :2]
+        tracks = self.simulated_windows(st.xy, st.heading, st.speed, st.valid, st.object_type, slots, steps,
+                                        num_tracks, size, history)
         fcfg = self.model.cfg.features
         # inference_mode: cheaper than no_grad; outputs leave as numpy, encodings stay inside
         with torch.inference_mode(), torch_threads(torch, PREDICTOR_THREADS):
-            batch = self.build_features(views, agents, steps, fcfg, road=False, cache=self.road_cache)
+            batch = self.build_features(tracks, scenarios, agents, steps, fcfg, view_steps=np.minimum(steps, history),
+                                        road=False, cache=self.road_cache)
             road = None
             state = self.model.state_embedding(batch)  # once: the road encoder's context and part of the embedding
             if self.model.road_encoder is not None:
-                road = self._road_encodings(views, agents, steps, keys, step_per_row, batch, state)
+                road = self._road_encodings(engine, slots, agents, steps, row_slot, row_agent, tracks, state)
             embedding, road = self.model.encode(batch, road, state=state)
-            need = np.ones(len(keys), bool)
+            need = None
             if observed is not None:
-                need = np.concatenate([np.isin(ags, observed.get(b, ())) for (b, _), ags in zip(rows, agents)])
-            fc = None if need.all() else torch.from_numpy(np.flatnonzero(need))
+                seen = np.zeros(self.has.shape, bool)
+                for b, tracks_seen in observed.items():
+                    seen[b, tracks_seen] = True
+                need = seen[row_slot, row_agent]
+            fc = None if need is None or need.all() else torch.from_numpy(np.flatnonzero(need))
             out = None
             if fc is None:
                 out = self.model.decode(embedding, batch["current_speed"], batch["agent_size"])
             elif len(fc):
                 out = self.model.decode(embedding[fc], batch["current_speed"][fc], batch["agent_size"][fc])
         self.calls += 1
-        self.rows += len(keys)
-        scene = batch["scene_index"].numpy()
-        slot = np.array([rows[i][0] for i in scene])
-        agent = batch["agent_index"].numpy()
-        self.embedding[slot, agent] = embedding.double().numpy()
-        self.has[slot, agent] = True
+        self.rows += row_agent.size
+        self.embedding[row_slot, row_agent] = embedding.numpy()
+        self.has[row_slot, row_agent] = True
         if out is not None:
+            slot, agent = row_slot, row_agent
             if fc is not None:
                 slot, agent = slot[fc.numpy()], agent[fc.numpy()]
             self._store_forecasts(st, slot, agent, out)
-        for b, _ in rows:
-            self.refresh_step[b] = st.step[b]
+        self.refresh_step[slots] = st.step[slots]
 
     def _store_forecasts(self, st: Any, slot: np.ndarray, agent: np.ndarray, out: Any) -> None:
         """Forecasts `out` (rows = (slot, agent)) moved to the scene frame, into the tables."""
@@ -347,29 +374,52 @@ class Forecaster:
         self.probs[slot, agent] = out.log_probs.double().exp().numpy()
         self.has_forecast[slot, agent] = True
 
-    def _road_encodings(self, views: list, agents: list[np.ndarray], steps: list[int], keys: list[tuple],
-                        step_per_row: list[int], batch: dict[str, Any], state: Any) -> Any:
-        """Road encodings [rows, W]: cached ones (at most `road_refresh` steps old) and, for the rest only, road
+    def _put_roads(self, slot: np.ndarray, agent: np.ndarray, at: np.ndarray, enc: Any) -> None:
+        """Store road encodings `enc` [n,W] of agents (slot, agent), computed at steps `at`."""
+        torch = self.torch
+        with torch.inference_mode():  # the table is an inference tensor: written inside inference mode only
+            if self._road_enc is None:
+                self._road_enc = torch.zeros(self._road_at.shape + (enc.shape[-1],), dtype=enc.dtype)
+            self._road_enc[torch.from_numpy(slot), torch.from_numpy(agent)] = enc
+        self._road_at[slot, agent] = at
+        self._road_has[slot, agent] = True
+
+    def _road_encodings(self, engine: SceneBatch, slots: np.ndarray, agents: list[np.ndarray], steps: np.ndarray,
+                        row_slot: np.ndarray, row_agent: np.ndarray, tracks: dict[str, np.ndarray], state: Any
+                        ) -> Any:
+        """Road encodings [rows, W]: stored ones (at most `road_refresh` steps old) and, for the rest only, road
         features and the road encoder run on just those rows (their state embeddings taken from `state`, that of
         every row of `batch`, the no-road features)."""
         torch = self.torch
-        store = self._road_store
-        hits = [store.get(k) for k in keys]
-        fresh = [h is not None and 0 <= t - h[0] < self.road_refresh for h, t in zip(hits, step_per_row)]
-        if not all(fresh):
-            miss = np.logical_not(fresh)
+        row_step = np.repeat(steps, [a.size for a in agents])
+        age = row_step - self._road_at[row_slot, row_agent]
+        miss = ~(self._road_has[row_slot, row_agent] & (age >= 0) & (age < self.road_refresh))
+        if miss.any():
             ends = np.cumsum([len(a) for a in agents])
-            # Every scene stays in the call (with no agents where nothing is stale): the scene list, and so the
-            # road cache's concatenated segment grids, is then the same from step to step.
-            sub_agents = [ags[miss[ends[i] - len(ags): ends[i]]] for i, ags in enumerate(agents)]
-            sub = self.build_road_features(views, sub_agents, steps, self.model.cfg.features, cache=self.road_cache)
+            # Every scene slot of the engine is in the call (with no agents where nothing is stale): the scene list,
+            # and so the road cache's concatenated segment grids, changes only when a slot loads a new scene (not
+            # with the slots a call covers). Stale rows are ordered by call scene, the slots ascending within it.
+            sub_agents = [np.zeros(0, np.int64)] * engine.B
+            for i, b in enumerate(slots):
+                sub_agents[b] = agents[i][miss[ends[i] - len(agents[i]): ends[i]]]
+            # The agents' poses at their step, as build_features takes them (float64 of the float32 pose).
+            scene = np.repeat(np.arange(len(agents)), [a.size for a in agents])[miss]
+            n_max = tracks["xy"].shape[1]
+            flat = scene * n_max + row_agent[miss]
+            poses = np.concatenate([tracks["xy"].reshape(-1, tracks["xy"].shape[2], 2)[flat, -1],
+                                    tracks["heading"].reshape(-1, tracks["heading"].shape[2])[flat, -1:]], -1)
+            by_slot = np.argsort(row_slot[miss], kind="stable")  # the rows in slot order, as the slot list has them
+            loaded = engine.scenarios[int(slots[0])]
+            scene_list = [loaded if sc is None else sc for sc in engine.scenarios]  # (an unloaded slot has no rows)
+            sub = self.road_features_at(scene_list, sub_agents, engine.state.step, poses[by_slot],
+                                        self.model.cfg.features, cache=self.road_cache)
+            back = np.empty_like(by_slot)
+            back[by_slot] = np.arange(by_slot.size)
+            sub = {k: v[torch.from_numpy(back)] for k, v in sub.items()}
             rows = torch.from_numpy(np.flatnonzero(miss))
             enc = self.model.road_encodings(sub, state.index_select(0, rows))
-            if len(store) > 100_000:
-                store.clear()
-            for j, i in enumerate(np.nonzero(miss)[0]):
-                hits[i] = store[keys[i]] = (step_per_row[i], enc[j])
-        return torch.stack([h[1] for h in hits])
+            self._put_roads(row_slot[miss], row_agent[miss], row_step[miss], enc)
+        return self._road_enc[torch.from_numpy(row_slot), torch.from_numpy(row_agent)]
 
     # ---- serving ------------------------------------------------------------------------
     def observe(self, engine: SceneBatch, idx: np.ndarray, mask: np.ndarray) -> dict[str, np.ndarray]:

@@ -27,6 +27,9 @@ __all__ = [
     "RoadCache",
     "build_features",
     "build_road_features",
+    "build_simulated_features",
+    "road_features_at",
+    "simulated_windows",
     "future_targets",
 ]
 
@@ -125,6 +128,14 @@ def _stack_tracks(scenarios: Sequence[Scenario], steps: np.ndarray, history: int
         kin[2, i, :n], kin[3, i, :n] = vel[..., 0], vel[..., 1]
         packed[i, :n, :, 6:8] = sc.size[:, win, :2]
         otype[i, :n] = sc.object_type
+    return _finish_tracks(xy, heading, kin, packed, valid, otype)
+
+
+def _finish_tracks(xy: np.ndarray, heading: np.ndarray, kin: np.ndarray, packed: np.ndarray, valid: np.ndarray,
+                   otype: np.ndarray) -> dict[str, np.ndarray]:
+    """The stacked-track dict of `_stack_tracks` from its filled arrays (xy, heading, velocity in kin[2:4], size in
+    packed[..., 6:8], valid, type; any values where invalid): invalid steps zeroed, the derived columns written."""
+    s_count, n_max, w = valid.shape
     invalid = ~valid
     xy[invalid] = 0.0  # whatever an invalid step holds (even NaN) never reaches a feature
     heading[invalid] = 0.0
@@ -136,6 +147,31 @@ def _stack_tracks(scenarios: Sequence[Scenario], steps: np.ndarray, history: int
     packed[invalid] = 0.0
     return {"xy": xy, "heading": heading, "valid": valid, "type": otype,
             "kinematics": kin.reshape(6, s_count * n_max, w), "packed": packed.reshape(s_count * n_max, w, STATE_DIM)}
+
+
+def simulated_windows(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, valid: np.ndarray,
+                      object_type: np.ndarray, rows: np.ndarray, steps: np.ndarray, num_tracks: np.ndarray,
+                      size: np.ndarray, history: int) -> dict[str, np.ndarray]:
+    """`_stack_tracks` of simulated histories held as padded arrays (a SceneBatch's): xy [B,N,T,2], heading,
+    speed (signed, along the heading) [B,N,T] float64, valid [B,N,T], object_type [B,N]; scenes `rows` [S] at
+    `steps` [S] with `num_tracks` [S] tracks each, their logged sizes over the window `size` [S,n,H+1,2]
+    (n = max(num_tracks)). The same values as stacking Scenario views of those arrays (positions and headings as
+    float32, velocity = float32 of (cos, sin)(heading) * speed) without building them: one gather of every
+    scene's window [step - H, step]."""
+    n_max = int(num_tracks.max())
+    at = steps[:, None] + np.arange(-history, 1)  # [S, W]
+    bi, ni, t = rows[:, None, None], np.arange(n_max)[None, :, None], np.maximum(at, 0)[:, None, :]
+    win_valid = valid[bi, ni, t] & (at >= 0)[:, None, :] & (ni < num_tracks[:, None, None])
+    hd = heading[bi, ni, t]
+    sp = speed[bi, ni, t]
+    kin = np.zeros((6,) + win_valid.shape)
+    kin[2] = (np.cos(hd) * sp).astype(np.float32)
+    kin[3] = (np.sin(hd) * sp).astype(np.float32)
+    packed = np.zeros(win_valid.shape + (STATE_DIM,), np.float32)
+    packed[..., 6:8] = size
+    return _finish_tracks(xy[bi, ni, t].astype(np.float32).astype(np.float64),
+                          hd.astype(np.float32).astype(np.float64), kin, packed, win_valid,
+                          object_type[rows, :n_max].astype(np.int64))
 
 
 def _state_features(tracks: dict[str, np.ndarray], rows: np.ndarray, keep: np.ndarray | None,
@@ -254,8 +290,37 @@ def build_features(
     scene_index [B], agent_index [B], step [B], agent_type [B], agent_size [B,2], current_speed [B], is_av [B].
     """
     scenarios, agent_arrs, step_arr, cfg, cache = _prepare(scenarios, agents, steps, cfg, cache, "build_features")
+    tracks = _stack_tracks(scenarios, step_arr, cfg.history_steps)
+    return _features(tracks, scenarios, agent_arrs, step_arr, step_arr, cfg, road, cache)
+
+
+def build_simulated_features(
+    tracks: dict[str, np.ndarray],
+    scenarios: Sequence[Scenario],
+    agents: Sequence[np.ndarray],
+    steps: np.ndarray,
+    cfg: FeatureConfig,
+    *,
+    view_steps: np.ndarray | None = None,
+    road: bool = True,
+    cache: RoadCache | None = None,
+) -> dict[str, torch.Tensor]:
+    """`build_features` of simulated histories already stacked by `simulated_windows` (one scene per row of
+    `tracks`), `scenarios` the logged scenes they run on (their map, signals, sdc and frame), `steps` the
+    absolute step of each; the same tensors as `build_features` of each scene's simulated view (`step` then holds
+    `view_steps`, the step within such a view, where given). Agents are not checked: the caller's are valid."""
+    agent_arrs = [np.asarray(a, np.int64).reshape(-1) for a in agents]
+    steps = np.asarray(steps, np.int64)
+    return _features(tracks, list(scenarios), agent_arrs, steps if view_steps is None else np.asarray(
+        view_steps, np.int64), steps, cfg, road, cache if cache is not None else DEFAULT_ROAD_CACHE)
+
+
+def _features(tracks: dict[str, np.ndarray], scenarios: list[Scenario], agent_arrs: list[np.ndarray],
+              step_arr: np.ndarray, road_steps: np.ndarray, cfg: FeatureConfig, road: bool, cache: RoadCache
+              ) -> dict[str, torch.Tensor]:
+    """The body of `build_features` on stacked tracks (`step_arr`: the `step` output; `road_steps`: the steps
+    the scenarios' signal states are read at)."""
     h, k_count = cfg.history_steps, cfg.num_neighbors
-    tracks = _stack_tracks(scenarios, step_arr, h)
     scene_index = np.repeat(np.arange(len(scenarios)), [a.size for a in agent_arrs])
     agent_index = np.concatenate(agent_arrs)
     b_count = agent_index.size
@@ -327,7 +392,7 @@ def build_features(
         "av_valid": av_valid,
     }
     if road:
-        out["road"], out["road_mask"] = _road_features(scenarios, agent_arrs, step_arr, local, cfg, cache)
+        out["road"], out["road_mask"] = _road_features(scenarios, agent_arrs, road_steps, local, cfg, cache)
     tensors = {key: torch.from_numpy(np.ascontiguousarray(v)) for key, v in out.items()}
     tensors.update(
         pose=torch.from_numpy(pose),
@@ -358,6 +423,18 @@ def build_road_features(
     local = np.concatenate([np.concatenate([sc.xy[ag, st].astype(np.float64), sc.heading[ag, st].astype(np.float64)[
         :, None]], -1) for sc, ag, st in zip(scenarios, agent_arrs, step_arr)]).reshape(-1, 3)
     road, mask = _road_features(scenarios, agent_arrs, step_arr, local, cfg, cache)
+    return {"road": torch.from_numpy(road), "road_mask": torch.from_numpy(mask)}
+
+
+def road_features_at(
+    scenarios: Sequence[Scenario], agents: Sequence[np.ndarray], steps: np.ndarray, poses: np.ndarray,
+    cfg: FeatureConfig, *, cache: RoadCache | None = None,
+) -> dict[str, torch.Tensor]:
+    """`build_road_features` for agents whose poses are known: `poses` [B,3] float64 (x, y, heading) in their
+    scene's frame, one row per agent of `agents` in order, `steps` the step each scene's signals are read at."""
+    agent_arrs = [np.asarray(a, np.int64).reshape(-1) for a in agents]
+    road, mask = _road_features(list(scenarios), agent_arrs, np.asarray(steps, np.int64), poses, cfg,
+                                cache if cache is not None else DEFAULT_ROAD_CACHE)
     return {"road": torch.from_numpy(road), "road_mask": torch.from_numpy(mask)}
 
 
