@@ -8,19 +8,23 @@ the top of the stack, so `load_controller` imports `policies` lazily, inside the
 expert action (saying why) when the policy cannot be loaded.
 
 First run: most of a fresh clone's first demo is numba compiling the kernels into its cache. When any kernel's
-cache is missing, a helper process (`warm_env_kernels`) runs the same env without forecasts meanwhile, so that the
-env's kernels compile on the second core while this process imports torch, loads the policy and compiles the
-predictor's kernels; this process then waits for it and loads them from the cache. Later runs find the cache and
-start no helper.
+cache is missing, a helper process starts at once and compiles the kernels of demo_kernel_list.py (every kernel
+the episode calls, with its argument types: cli/demo_kernels.py) while this process imports torch and loads the
+policy; then this process compiles from the same list, each taking the costliest entry the other has not claimed,
+so the work splits over both cores. The episode starts when both are done and loads every kernel from the cache.
+Later runs find the cache and start no helper.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -178,6 +182,16 @@ KERNEL_MODULES = ("mpp_env.envs.kernels", "mpp_env.sim.dynamics", "mpp_env.sim.a
                   "mpp_env.predictor.road_kernels", "mpp_env.predictor.aggregation_kernel")
 
 
+def no_kernel_cache_at_all() -> bool:
+    """Whether the kernel modules' folders hold no numba cache index at all (a fresh clone), known without
+    importing them (which imports torch): the helper can then start before this process's imports."""
+    if os.environ.get("NUMBA_CACHE_DIR"):  # numba caches elsewhere: ask the kernels (kernel_cache_missing)
+        return False
+    package = Path(__file__).resolve().parents[1]
+    folders = {package.joinpath(*name.split(".")[1:-1], "__pycache__") for name in KERNEL_MODULES}
+    return not any(next(folder.glob("*.nbi"), None) for folder in folders if folder.is_dir())
+
+
 def kernel_cache_missing() -> bool:
     """Whether some kernel of KERNEL_MODULES has no numba cache index on disk yet (a first run)."""
     import importlib
@@ -196,59 +210,71 @@ def kernel_cache_missing() -> bool:
     return False
 
 
-def warm_env_kernels(data: str = "default", scenario_id: str | None = None, steps: int = 3) -> None:
-    """Compile into numba's cache the env kernels a demo episode uses: a few expert steps of the same env
-    without forecasts (no torch import; the kernels and their argument types are those of the episode)."""
-    import gymnasium
+@dataclass
+class KernelWarmup:
+    """The first run's helper process and the folder where it and the demo claim kernels to compile."""
 
-    import mpp_env.envs  # noqa: F401  (registers MPPReplay-v0)
-
-    kwargs: dict[str, Any] = {} if data == "default" else {"data": data}
-    env = gymnasium.make(ENV_ID, predictor=None, observation={"prediction": False}, **kwargs)
-    obs, info = env.reset(seed=0, options={"scenario": scenario_id} if scenario_id else None)
-    act = expert_action(env)
-    for _ in range(steps):
-        obs, _, terminated, truncated, info = env.step(act(obs, info))
-        if terminated or truncated:
-            break
-    env.close()
+    process: subprocess.Popen
+    claims: Path
+    prediction: bool = True
 
 
-def start_kernel_warmup(data: str, scenario_id: str) -> subprocess.Popen | None:
-    """A quiet helper process running `warm_env_kernels` when the kernel cache is missing, else None."""
-    import mpp_env.envs  # noqa: F401  (imports the kernel modules here first: their cache-key check runs once)
+def start_kernel_warmup(prediction: bool = True) -> KernelWarmup | None:
+    """A quiet helper process compiling demo_kernel_list's kernels (the predictor's too when `prediction`) when
+    the kernel cache is missing, else None. On a fresh clone it starts before this process imports anything heavy.
+    """
+    if not no_kernel_cache_at_all():
+        import mpp_env.envs  # noqa: F401  (the exact check below imports the kernel modules anyway)
 
-    if not kernel_cache_missing():
-        return None
+        if not kernel_cache_missing():
+            return None
+    claims = Path(tempfile.mkdtemp(prefix="mpp-demo-kernels-"))
     root = str(Path(__file__).resolve().parents[1])
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
-    code = f"from mpp_env.cli.demo_job import warm_env_kernels; warm_env_kernels({data!r}, {scenario_id!r})"
+    code = f"from mpp_env.cli.demo_job import warm_kernels; warm_kernels({str(claims)!r}, {prediction!r})"
     try:
-        return subprocess.Popen([sys.executable, "-c", code], env=env, stdin=subprocess.DEVNULL,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        process = subprocess.Popen([sys.executable, "-c", code], env=env, stdin=subprocess.DEVNULL,
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     except OSError:  # no process to spare: this process compiles everything itself
+        shutil.rmtree(claims, ignore_errors=True)
         return None
+    return KernelWarmup(process, claims, prediction)
 
 
-def wait_for_kernel_warmup(helper: subprocess.Popen | None, timeout: float = 600.0) -> None:
-    """Wait (up to `timeout` s) for the helper to finish: compiling its kernels here too would only duplicate
-    the work (same wall time on an idle machine, more CPU taken from the helper on a loaded one)."""
+def warm_kernels(claims: str | None = None, prediction: bool = True) -> int:
+    """Compile the demo's kernels (demo_kernel_list.py) not claimed by another process sharing `claims`;
+    the predictor's only when `prediction`. Returns how many this process compiled or loaded."""
+    from mpp_env.cli.demo_kernel_list import KERNELS
+    from mpp_env.cli.demo_kernels import compile_kernels
+
+    kernels = KERNELS if prediction else [k for k in KERNELS if not k[0].startswith("mpp_env.predictor.")]
+    return compile_kernels(claims, kernels)
+
+
+def wait_for_kernel_warmup(helper: KernelWarmup | None, timeout: float = 600.0) -> None:
+    """Compile this process's share of the kernels, then wait (up to `timeout` s) for the helper to finish its
+    last one: compiling that one here too would only duplicate the work."""
     if helper is not None:
+        warm_kernels(str(helper.claims), helper.prediction)
         try:
-            helper.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:  # stuck or starved: compile the rest here
+            helper.process.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:  # stuck or starved: the episode compiles the rest here
             pass
 
 
-def stop_kernel_warmup(helper: subprocess.Popen | None) -> None:
-    """End the helper if it is still running (its finished kernels stay cached)."""
-    if helper is not None and helper.poll() is None:
-        helper.terminate()
+def stop_kernel_warmup(helper: KernelWarmup | None) -> None:
+    """End the helper if it is still running (its finished kernels stay cached) and remove the claims."""
+    if helper is None:
+        return
+    process = helper.process
+    if process.poll() is None:
+        process.terminate()
         try:
-            helper.wait(timeout=10)
+            process.wait(timeout=10)
         except subprocess.TimeoutExpired:
-            helper.kill()
-            helper.wait()
+            process.kill()
+            process.wait()
+    shutil.rmtree(helper.claims, ignore_errors=True)
 
 
 def _episode_metrics(info: dict[str, Any]) -> dict[str, Any] | None:
@@ -304,19 +330,20 @@ def _format_metrics(metrics: dict[str, Any]) -> str:
 
 
 def _run_env_part(result: dict[str, Any], frames: list[np.ndarray], timings: dict[str, float], data: str,
-                  scene: Scenario, controller: str, helper: subprocess.Popen | None = None) -> None:
+                  scene: Scenario, controller: str, helper: KernelWarmup | None = None) -> None:
     """The env episode of run_demo: fills result, frames and timings['episode'] in place. With a kernel warm-up
-    `helper`, the episode starts once it is done (the policy, the env and the predictor's kernels meanwhile)."""
+    `helper`, this process loads the policy, compiles its share of the kernels and waits for the helper's before
+    it makes the env (whose predictor calls its kernels at once)."""
     t = time.perf_counter()
     actor, described = load_controller(controller)
     if actor is None and controller != "expert":
         print(f"{described}: driving the logged expert action instead")
     use_prediction = actor is None or bool(getattr(actor.policy_config, "use_prediction", True))
+    wait_for_kernel_warmup(helper)
     env, why = make_env(data) if use_prediction else make_env(data, use_prediction=False)
     if env is None:
         print(f"{why}: replaying the log instead")
     else:
-        wait_for_kernel_warmup(helper)
         try:
             act = with_expert_fallback(policy_action(actor), env) if actor is not None else None
             episode = run_env_episode(env, scene.scenario_id, controller=act,
@@ -348,16 +375,20 @@ def run_demo(
     use_env: bool = True,
     size: int = 512,
     controller: str = "policy",
+    warm_up: bool = True,
 ) -> dict[str, Any]:
     """Run the demo into `out_dir`; returns what it wrote ({'picture', 'video', 'mode', 'timings', ...}).
 
     `controller`: `policy` (shipped prediction-aware policy), `policy_blind` (its twin) or `expert`.
+    `warm_up`: on a cold kernel cache, compile the kernels on two cores first (see the module docstring).
     """
     from mpp_env.visualization.render import log_replay_frames
     from mpp_env.visualization.video import mp4_available, save_picture, write_video
 
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
+    # first, so that on a fresh clone the helper starts before this process imports torch
+    helper = start_kernel_warmup(prediction=controller != "policy_blind") if use_env and warm_up else None
     out = Path(out_dir)
     store = ScenarioStore(data)
     scene = pick_scenario(store, scenario)
@@ -366,12 +397,11 @@ def run_demo(
 
     result: dict[str, Any] = {"scenario_id": scene.scenario_id, "mode": "log replay"}
     frames: list[np.ndarray] = []
-    if use_env:
-        helper = start_kernel_warmup(data, scene.scenario_id)
-        try:
+    try:
+        if use_env:
             _run_env_part(result, frames, timings, data, scene, controller, helper)
-        finally:
-            stop_kernel_warmup(helper)
+    finally:
+        stop_kernel_warmup(helper)
 
     t = time.perf_counter()
     if not frames:
