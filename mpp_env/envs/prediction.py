@@ -445,20 +445,13 @@ class Forecaster:
             self._predict(engine, rows, observed)
             self._to_reset_cache(engine, rows)
         age = np.clip(st.step - self.refresh_step, 0, None)
-        h = self.horizon
         bidx = np.arange(engine.B)[:, None, None]
         pmask = mask & self.has_forecast[bidx, idx]
         # Only the rows with a forecast to show are served (in a multi-agent batch most slots may be empty or done):
         # the others stay zero, as masked entries are.
         bi, ai = np.nonzero(pmask.any(-1))
         row_mask = pmask[bi, ai]  # [n,K]
-        # Forecasts made `age` steps ago: drop the steps already past, hold the last one. One gather of the
-        # [n,K,M,H] entries straight from the tables (not the K agents' whole tables, then their steps).
-        t_idx = np.minimum(age[:, None] + np.arange(h)[None], self.stored - 1)  # [B,H]
-        sel = (bi[:, None, None, None], idx[bi, ai][..., None, None], np.arange(self.num_modes)[:, None],
-               t_idx[bi][:, None, None, :])
-        means = self.means[sel]  # [n,K,M,H,2]
-        covs = self.covs[sel]  # [n,K,M,H,3]
+        means, covs = self._served_window(bi[:, None], idx[bi, ai], age[bi])  # [n,K,M,H,2], [n,K,M,H,3]
         xy, heading, _ = engine.ctrl_pose()
         hd = heading[bi, ai]
         means = to_frame(means[:, None], xy[bi, ai][:, None], hd[:, None])[:, 0]
@@ -484,6 +477,24 @@ class Forecaster:
             "probs": finite_observation(self.probs[bidx, idx], pmask),
             "mask": pmask.astype(np.int8),
         }
+
+    def _served_window(self, slot: np.ndarray, agent: np.ndarray, age: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Means [n,K,M,H,2] and covariances [n,K,M,H,3] (scene frame) of agents (slot [n,1], agent [n,K]) from
+        forecasts made `age` [n] steps ago: the steps already past dropped, the last one held. Whole table rows are
+        gathered (contiguous blocks, ~30x faster here than one gather of every [n,K,M,H] entry), then each distinct
+        age's steps sliced."""
+        h, last = self.horizon, self.stored - 1
+        means, covs = self.means[slot, agent], self.covs[slot, agent]
+        if h == self.stored and not age.any():  # forecasts of this step, every stored step shown
+            return means, covs
+        out_m = np.empty(means.shape[:3] + (h, 2))
+        out_c = np.empty(covs.shape[:3] + (h, 3))
+        for a in np.unique(age):
+            rows = np.flatnonzero(age == a)
+            t = np.minimum(a + np.arange(h), last)
+            out_m[rows] = means[rows][:, :, :, t]
+            out_c[rows] = covs[rows][:, :, :, t]
+        return out_m, out_c
 
     def scene_forecasts(self, engine: SceneBatch, b: int, agents: np.ndarray) -> dict[str, np.ndarray]:
         """Forecasts of `agents` in scene b's frame (for rendering): means [K,M,H,2], covariances, probs, mask."""
