@@ -1,18 +1,21 @@
-"""Environment throughput: simulated seconds per wall-clock second and steps per second of MPPReplay
-(batched with make_vec: 1 and 16 scenes) without prediction, with forecasts refreshed every step and
-every 5 steps, on the default data and on WOMD-sized random scenes, beside highway-env's
-highway-fast-v0 (default config: 1 s simulated per step) measured in the same run; random actions.
+"""Environment throughput: simulated seconds per wall-clock second of MPPReplay batched with make_vec (1 and 16
+scenes) without prediction, with forecasts refreshed every step and every 5 steps, on the default data (the default
+store, as `mpp_env.make_vec(16)` reads it) and on WOMD-sized random scenes, as ratios to highway-env's
+highway-fast-v0 (default config: 1 s simulated per step) measured in the same process in alternating rounds, so that
+the machine's load drifts out of the ratios; random actions, autoreset included; torch at its default threads (what a
+user has). With it, for 16 scenes forecasting every step, the env's agent-forecasts per second against the
+predictor's alone (features + forward) on the same rows, and each env's memory.
 
-    python benchmarks/env_throughput.py [--seconds 5] [--threads 1] [--predictor default|random]
+    python benchmarks/env_throughput.py [--seconds 2] [--rounds 3] [--threads N] [--predictor default|random|PATH]
     python benchmarks/env_throughput.py --thread-rounds 6   # only: the predictor-thread comparison below
 
 `--thread-rounds N` measures instead `mpp_env.make_vec(16)` exactly as the README shows (default data and
 predictor, forecasts every step, torch left at its default) in N rounds that alternate highway-fast-v0 with the
 env under each predictor thread setting (`mpp_env.envs.prediction.PREDICTOR_THREADS`: 1, 2, None = torch's
-default), so that the machine's load drifts out of the ratios.
+default).
 
 Targets (issue 16; 16 scenes batched, against highway-fast-v0's simulated s/s): no prediction >= 80x,
-prediction every step >= 3x, every 5 steps >= 10x. Peak memory is the process's max RSS so far.
+prediction every step >= 3x, every 5 steps >= 10x; the env's agent-forecasts/s >= 75% of the predictor's alone.
 """
 
 from __future__ import annotations
@@ -31,25 +34,6 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def highway_fast(seconds: float) -> tuple[float, float]:
-    """(steps/s, simulated s/s) of highway-fast-v0 with its default config and random actions."""
-    import gymnasium as gym
-    import highway_env  # noqa: F401
-
-    env = gym.make("highway-fast-v0")
-    env.reset(seed=0)
-    env.action_space.seed(0)
-    sim_per_step = 1.0 / env.unwrapped.config["policy_frequency"]
-    steps, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-        steps += 1
-        if terminated or truncated:
-            env.reset()
-    rate = steps / (time.perf_counter() - start)
-    return rate, rate * sim_per_step
-
-
 def default_scenes(count: int) -> tuple[list, str]:
     from mpp_env.data.store import DEFAULT_DATASET_DIR, ScenarioStore
 
@@ -66,28 +50,6 @@ def womd_sized(count: int) -> list:
     from mpp_env.data.random_scenario import random_scenario
 
     return [random_scenario(i, num_tracks=100, num_map_points=30000) for i in range(count)]
-
-
-def measure(num_envs: int, scenes: list, options: dict, seconds: float, warmup: float) -> tuple[float, float, int]:
-    """(vector steps/s, scene steps/s, resets) of make_vec(num_envs) over `seconds` of random actions
-    (autoreset included), after `warmup` seconds that fill the per-scenario caches."""
-    import mpp_env
-
-    env = mpp_env.make_vec(num_envs, data=scenes, **options)
-    env.reset(seed=0)
-    env.action_space.seed(0)
-    start = time.perf_counter()
-    for i in range(1_000_000):  # warm up caches (prepared scenes, maps, first-step forecasts, road encodings)
-        env.step(env.action_space.sample())
-        if i >= 3 and time.perf_counter() - start > warmup:
-            break
-    steps, resets, start = 0, 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        _, _, term, trunc, _ = env.step(env.action_space.sample())
-        steps += 1
-        resets += int((term | trunc).sum())
-    wall = time.perf_counter() - start
-    return steps / wall, steps * env.num_envs / wall, resets
 
 
 class HighwayFast:
@@ -161,13 +123,153 @@ def thread_rounds(rounds: int, seconds: float, warmup: float) -> None:
     print(f"torch threads after the run: {torch.get_num_threads()} (unchanged by the env)")
 
 
+def rss_mb() -> float:
+    """The process's resident memory now (MB)."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+class VecRun:
+    """One make_vec env with random actions, stepped for a few seconds at a time (autoreset included)."""
+
+    def __init__(self, num_envs: int, data: object, dt: float, options: dict, warmup: float):
+        import mpp_env
+
+        before = rss_mb()
+        self.env = mpp_env.make_vec(num_envs, data=data, **options)
+        self.env.reset(seed=0)
+        self.env.action_space.seed(0)
+        self.dt, self.steps, self.wall, self.resets = dt, 0, 0.0, 0
+        f = self.env.forecaster
+        self.rows0 = f.rows if f is not None else 0
+        start = time.perf_counter()
+        for i in range(1_000_000):  # warm up caches (prepared scenes, maps, first-step forecasts, road encodings)
+            self.env.step(self.env.action_space.sample())
+            if i >= 3 and time.perf_counter() - start > warmup:
+                break
+        self.rows0 = f.rows if f is not None else 0
+        self.memory = rss_mb() - before
+
+    def sim_rate(self, seconds: float) -> float:
+        """Simulated seconds per wall-clock second over `seconds` (every scene's steps)."""
+        steps, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            _, _, term, trunc, _ = self.env.step(self.env.action_space.sample())
+            steps += 1
+            self.resets += int((term | trunc).sum())
+        wall = time.perf_counter() - start
+        self.steps += steps
+        self.wall += wall
+        return steps * self.env.num_envs * self.dt / wall
+
+    def rows_per_second(self) -> float:
+        """Agent-forecasts (predictor rows) per wall second over the measured rounds."""
+        f = self.env.forecaster
+        return 0.0 if f is None or self.wall == 0 else (f.rows - self.rows0) / self.wall
+
+
+def step_rows(env: object) -> tuple[list, list[np.ndarray], list[int]]:
+    """The rows a forecasting step of `env` sends to the predictor now, as the predictor's public inputs: per scene
+    its simulated history window (`simulated_scenario`), the agents (the K nearest of the controlled agent and the
+    controlled agent itself) and the step within the window."""
+    from mpp_env.envs.observation import nearest_agents
+    from mpp_env.envs.prediction import simulated_scenario
+
+    engine = env.engine
+    history = env.forecaster.model.cfg.features.history_steps
+    idx, mask = nearest_agents(engine, engine.cfg.max_agents)
+    views, agents, steps = [], [], []
+    for b in range(engine.B):
+        want = np.unique(np.concatenate([idx[b][mask[b]], engine.ctrl[b][engine.active[b]]]))
+        want = want[want < engine.scenarios[b].num_tracks]
+        if not want.size:
+            continue
+        step = int(engine.state.step[b])
+        start = max(step - history, 0)
+        views.append(simulated_scenario(engine, b, upto=step, start=start))
+        agents.append(want)
+        steps.append(step - start)
+    return views, agents, steps
+
+
+def predictor_rate(env: object, seconds: float) -> float:
+    """Agent-forecasts per wall second of the predictor alone on `env`'s current rows (`step_rows`): features
+    (road included) and the model's forward (every row decoded and aggregated), as benchmarks/predictor_throughput.py
+    times them, one torch thread (the env's setting)."""
+    import torch
+
+    from mpp_env.envs.prediction import PREDICTOR_THREADS, torch_threads
+    from mpp_env.predictor.features import RoadCache, build_features
+
+    views, agents, steps = step_rows(env)
+    model, fcfg, cache = env.forecaster.model, env.forecaster.model.cfg.features, RoadCache()
+    rows = sum(a.size for a in agents)
+    with torch.inference_mode(), torch_threads(torch, PREDICTOR_THREADS):
+        model(build_features(views, agents, steps, fcfg, cache=cache))  # the maps' segments cached, as in the env
+        calls, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            model(build_features(views, agents, steps, fcfg, cache=cache))
+            calls += 1
+    return calls * rows / (time.perf_counter() - start)
+
+
+def alternating_table(groups: dict, batches: list[int], modes: dict, rounds: int, seconds: float, warmup: float,
+                      hw: HighwayFast, share: bool) -> None:
+    """Per data set and scene count: the three modes' envs and highway-fast-v0 in alternating rounds (the modes'
+    order reversed every other round); prints each mode's median ratio to highway-fast-v0 over the rounds."""
+    import gc
+
+    header = (f"{'data':<11} {'scenes':>6} {'prediction':<12} {'x highway':>9} {'(rounds)':>13} {'sim s/s':>8} "
+              f"{'scene st/s':>10} {'resets':>6} {'env MB':>7} {'peak MB':>8} {'load':>5}")
+    print(header)
+    print("-" * len(header))
+    for dname, (data, dt) in groups.items():
+        for b in batches:
+            runs = {mode: VecRun(b, data, dt, kwargs, warmup) for mode, kwargs in modes.items()}
+            ratios: dict[str, list[float]] = {m: [] for m in modes}
+            rates: dict[str, list[float]] = {m: [] for m in modes}
+            share_rounds: list[tuple[float, float]] = []
+            for r in range(rounds):
+                hw_rate = hw.sim_rate(seconds)
+                for mode in (list(modes) if r % 2 == 0 else list(modes)[::-1]):
+                    rate = runs[mode].sim_rate(seconds)
+                    rates[mode].append(rate)
+                    ratios[mode].append(rate / hw_rate)
+                if share and b == max(batches) and dname == next(iter(groups)) and "every step" in runs:
+                    env_run = runs["every step"]
+                    rows0, wall0 = env_run.env.forecaster.rows, env_run.wall
+                    env_run.sim_rate(seconds)
+                    env_rows = (env_run.env.forecaster.rows - rows0) / (env_run.wall - wall0)
+                    share_rounds.append((env_rows, predictor_rate(env_run.env, seconds)))
+            load = os.getloadavg()[0]
+            for mode, run in runs.items():
+                v = ratios[mode]
+                print(f"{dname:<11} {b:>6} {mode:<12} {np.median(v):>8.2f}x {min(v):>6.2f}-{max(v):<6.2f} "
+                      f"{np.median(rates[mode]):>8.1f} {run.steps * b / run.wall:>10.1f} {run.resets:>6} "
+                      f"{run.memory:>7.0f} {peak_rss_mb():>8.0f} {load:>5.2f}", flush=True)
+            if share_rounds:
+                env_rows = [e for e, _ in share_rounds]
+                alone = [p for _, p in share_rounds]
+                rel = [e / p for e, p in share_rounds]
+                print(f"  agent-forecasts/s, {b} scenes every step: env {np.median(env_rows):.0f}, the predictor "
+                      f"alone on the same rows {np.median(alone):.0f} (features with road + forward, every row "
+                      f"decoded); env / predictor {np.median(rel):.0%} (rounds {min(rel):.0%}-{max(rel):.0%}; "
+                      "target >= 75%)", flush=True)
+            del runs
+            gc.collect()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--seconds", type=float, default=5.0, help="wall time per measurement")
-    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest here)")
+    parser.add_argument("--seconds", type=float, default=2.0, help="wall time per round and setting")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds per data set and scene count")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch intra-op threads for the whole process (default: torch's own, as a user has)")
     parser.add_argument("--predictor", default="default", help="'default' checkpoint, a path, or 'random' init")
     parser.add_argument("--batches", default="1,16")
-    parser.add_argument("--warmup", type=float, default=3.0, help="seconds of warm-up per row (caches fill)")
+    parser.add_argument("--data", default="default,womd-sized")
+    parser.add_argument("--warmup", type=float, default=2.0, help="seconds of warm-up per env (caches fill)")
+    parser.add_argument("--no-share", action="store_true", help="skip the env-vs-predictor forecasts/s comparison")
     parser.add_argument("--thread-rounds", type=int, default=0,
                         help="only the alternating predictor-thread comparison, this many rounds")
     args = parser.parse_args()
@@ -177,54 +279,43 @@ def main() -> None:
 
     import torch
 
-    torch.set_num_threads(args.threads)
-    from mpp_env.envs import prediction
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     from mpp_env.predictor import CHECKPOINT_DIR, MultiPathPP, PredictorConfig
 
-    prediction.PREDICTOR_THREADS = args.threads  # the env's predictor calls too (they default to 1)
-
+    predictor: object = "default"
+    pname = "the shipped checkpoint ('default', loaded by each env as make_vec does)"
     if args.predictor == "random" or (args.predictor == "default" and not (CHECKPOINT_DIR / "default.pt").exists()):
         torch.manual_seed(0)
         predictor, pname = MultiPathPP(PredictorConfig.preset("small")).eval(), "small config, random weights"
-    else:
+    elif args.predictor != "default":
         predictor, pname = MultiPathPP.from_pretrained(args.predictor), f"checkpoint {args.predictor}"
 
-    hw_steps, hw_sim = highway_fast(args.seconds)
-    print(f"highway-fast-v0 (default config, random actions): {hw_steps:.1f} steps/s, {hw_sim:.1f} simulated s/s")
-    print(f"predictor: {pname}; torch threads {args.threads}; {args.seconds:.0f} s per row; random actions\n")
-    datasets = {}
-    datasets["default"], dname = default_scenes(16)
-    datasets["womd-sized"] = womd_sized(16)
-    print(f"data: default = {dname}; womd-sized = random_scenario(num_tracks=100, num_map_points=30000) x 16\n")
-    header = (f"{'data':<11} {'scenes':>6} {'prediction':<12} {'vec steps/s':>11} {'scene steps/s':>13} "
-              f"{'sim s/s':>9} {'x highway':>9} {'resets':>6} {'peak MB':>8}")
-    print(header)
-    print("-" * len(header))
+    hw = HighwayFast()
+    groups: dict[str, tuple[object, float]] = {}
+    names = args.data.split(",")
+    scenes, dname = default_scenes(16)
+    dt = float(np.mean([s.dt for s in scenes]))
+    if "default" in names:
+        # The default store as a user's make_vec(N) reads it (all of it); the synthetic scenes where it is missing.
+        groups["default"] = ("default" if dname.startswith("default store") else scenes, dt)
+    if "womd-sized" in names:
+        womd = womd_sized(16)
+        groups["womd-sized"] = (womd, float(np.mean([s.dt for s in womd])))
+    print(f"make_vec(N, data=...) with predictor: {pname}; torch threads {torch.get_num_threads()} (the env's "
+          f"predictor calls: prediction.PREDICTOR_THREADS); random actions, autoreset included")
+    store = "default" in groups and groups["default"][0] == "default"
+    print(f"data: default = {'the default store (all its scenes)' if store else dname}; "
+          "womd-sized = random_scenario(num_tracks=100, num_map_points=30000) x 16")
+    print(f"{args.rounds} rounds per row group, each highway-fast-v0 for {args.seconds:g} s then every mode for "
+          f"{args.seconds:g} s (order reversed every other round); ratios are to that round's highway-fast-v0. "
+          "env MB: resident memory the env added (built and warmed); peak MB: the process's max RSS so far\n")
     modes = {"off": dict(predictor=None), "every step": dict(predictor=predictor, forecast_every=1),
              "every 5": dict(predictor=predictor, forecast_every=5)}
-    for dname_, scenes in datasets.items():
-        dt = float(np.mean([s.dt for s in scenes]))
-        for b in (int(x) for x in args.batches.split(",")):
-            for mode, kwargs in modes.items():
-                vec_rate, scene_rate, resets = measure(b, scenes, kwargs, args.seconds, args.warmup)
-                sim = scene_rate * dt
-                print(f"{dname_:<11} {b:>6} {mode:<12} {vec_rate:>11.1f} {scene_rate:>13.1f} {sim:>9.1f} "
-                      f"{sim / hw_sim:>8.1f}x {resets:>6} {peak_rss_mb():>8.0f}", flush=True)
-    # Steady state without terminations (episodes still truncate at the end of each log): the step
-    # cost alone, without the resets that random actions cause about once per vector step.
-    print("\nsteady state, no termination (terminate_on=(); random actions; NOT the target measurement):")
-    dt = float(np.mean([s.dt for s in datasets["default"]]))
-    for mode, kwargs in modes.items():
-        vec_rate, scene_rate, resets = measure(16, datasets["default"], {**kwargs, "terminate_on": ()}, args.seconds,
-                                               args.warmup)
-        sim = scene_rate * dt
-        print(f"{'default':<11} {16:>6} {mode:<12} {vec_rate:>11.1f} {scene_rate:>13.1f} {sim:>9.1f} "
-              f"{sim / hw_sim:>8.1f}x {resets:>6} {peak_rss_mb():>8.0f}", flush=True)
-    hw_steps_end, hw_sim_end = highway_fast(args.seconds)
-    print(f"\nhighway-fast-v0 again at the end: {hw_sim_end:.1f} simulated s/s (the machine's load drifts; the "
-          f"'x highway' column uses the first measurement, {hw_sim:.1f})")
-    print("targets at 16 scenes (issue 16): off >= 80x, every step >= 3x, every 5 >= 10x highway-fast-v0's "
-          "simulated s/s")
+    alternating_table(groups, [int(x) for x in args.batches.split(",")], modes, args.rounds, args.seconds,
+                      args.warmup, hw, not args.no_share)
+    print("\ntargets (issue 16; make_vec(16) on the default data, x highway-fast-v0's simulated s/s): off >= 80x, "
+          "every step >= 3x, every 5 >= 10x; env agent-forecasts/s >= 75% of the predictor's alone")
 
 
 if __name__ == "__main__":
