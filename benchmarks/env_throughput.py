@@ -8,6 +8,7 @@ predictor's alone (features + forward) on the same rows, and each env's memory.
 
     python benchmarks/env_throughput.py [--seconds 2] [--rounds 3] [--threads N] [--predictor default|random|PATH]
     python benchmarks/env_throughput.py --thread-rounds 6   # only: the predictor-thread comparison below
+    python benchmarks/env_throughput.py --profile 8         # only: where a forecasting step's CPU goes
 
 `--thread-rounds N` measures instead `mpp_env.make_vec(16)` exactly as the README shows (default data and
 predictor, forecasts every step, torch left at its default) in N rounds that alternate highway-fast-v0 with the
@@ -129,14 +130,25 @@ def rss_mb() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
+def load_every_scenario(env: object) -> None:
+    """Reset `env` to every scenario of its data once (num_envs at a time): the per-scenario caches (prepared scenes,
+    first observations and forecasts, maps) then hold what a long run's would, as in a user's training."""
+    ids, n = list(env.source.ids), env.num_envs
+    for lo in range(0, len(ids), n):
+        chunk = ids[lo: lo + n]
+        env.reset(seed=0, options={"scenarios": chunk + [chunk[-1]] * (n - len(chunk))})
+
+
 class VecRun:
     """One make_vec env with random actions, stepped for a few seconds at a time (autoreset included)."""
 
-    def __init__(self, num_envs: int, data: object, dt: float, options: dict, warmup: float):
+    def __init__(self, num_envs: int, data: object, dt: float, options: dict, warmup: float, prefill: bool = True):
         import mpp_env
 
         before = rss_mb()
         self.env = mpp_env.make_vec(num_envs, data=data, **options)
+        if prefill:
+            load_every_scenario(self.env)
         self.env.reset(seed=0)
         self.env.action_space.seed(0)
         self.dt, self.steps, self.wall, self.resets = dt, 0, 0.0, 0
@@ -214,7 +226,7 @@ def predictor_rate(env: object, seconds: float) -> float:
 
 
 def alternating_table(groups: dict, batches: list[int], modes: dict, rounds: int, seconds: float, warmup: float,
-                      hw: HighwayFast, share: bool) -> None:
+                      hw: HighwayFast, share: bool, prefill: bool = True) -> None:
     """Per data set and scene count: the three modes' envs and highway-fast-v0 in alternating rounds (the modes'
     order reversed every other round); prints each mode's median ratio to highway-fast-v0 over the rounds."""
     import gc
@@ -225,7 +237,7 @@ def alternating_table(groups: dict, batches: list[int], modes: dict, rounds: int
     print("-" * len(header))
     for dname, (data, dt) in groups.items():
         for b in batches:
-            runs = {mode: VecRun(b, data, dt, kwargs, warmup) for mode, kwargs in modes.items()}
+            runs = {mode: VecRun(b, data, dt, kwargs, warmup, prefill) for mode, kwargs in modes.items()}
             ratios: dict[str, list[float]] = {m: [] for m in modes}
             rates: dict[str, list[float]] = {m: [] for m in modes}
             share_rounds: list[tuple[float, float]] = []
@@ -259,6 +271,79 @@ def alternating_table(groups: dict, batches: list[int], modes: dict, rounds: int
             gc.collect()
 
 
+def profile(seconds: float, warmup: float, terminate: bool, prefill: bool = True) -> None:
+    """CPU per vector step of each part of a forecasting step: make_vec(16) on the default data, forecasts every
+    step, random actions (`terminate`: episodes end at collisions and offroad exits as by default, else only at
+    the log's end, the steady state without reloads; `prefill`: every scenario loaded once first, see
+    `load_every_scenario`). Thread CPU time (one torch thread in the predictor calls),
+    timers around the Forecaster's, the fused predictor's and the engine's methods; nested parts are included in
+    their callers' figures."""
+    from collections import defaultdict
+
+    import mpp_env
+    from mpp_env.envs import prediction, vector
+
+    spent: dict[str, float] = defaultdict(float)
+
+    def timed(owner: object, name: str, label: str | None = None) -> None:
+        inner = getattr(owner, name)
+
+        def wrapper(*a: object, **k: object) -> object:
+            start = time.thread_time()
+            try:
+                return inner(*a, **k)
+            finally:
+                spent[label or name] += time.thread_time() - start
+
+        setattr(owner, name, wrapper)
+
+    env = mpp_env.make_vec(16, **({} if terminate else {"terminate_on": ()}))
+    f, model = env.forecaster, env.forecaster.model
+    parts = {
+        "Forecaster.observe (forecasts + serving)": (prediction.Forecaster, "observe"),
+        "  Forecaster._predict (one predictor call)": (prediction.Forecaster, "_predict"),
+        "    features: engine arrays -> windows": (f, "simulated_windows"),
+        "    features: history, neighbours, AV": (f, "build_features"),
+        "    road: stored / refreshed encodings": (prediction.Forecaster, "_road_encodings"),
+        "      road features of stale rows": (f, "road_features_at"),
+        "      road encoder on stale rows": (model, "road_encodings"),
+        "    network: history encoder (state)": (model, "state_embedding"),
+        "    network: interaction encoder + concat": (model, "encode"),
+        "    network: decoder + trajectories + aggregation": (model, "decode"),
+        "      aggregation (EM, numba)": (model.model, "_mix"),
+        "    scene-frame tables (_store_forecasts)": (prediction.Forecaster, "_store_forecasts"),
+        "observation (all parts, prediction included)": (vector, "build_observation"),
+        "engine step": (env.engine, "step"),
+        "engine load (autoresets)": (env.engine, "load"),
+    }
+    for label, (owner, name) in parts.items():
+        timed(owner, name, label)
+    if prefill:
+        load_every_scenario(env)
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    start = time.perf_counter()
+    while time.perf_counter() - start < warmup:
+        env.step(env.action_space.sample())
+    spent.clear()
+    steps, rows, calls, cpu0, start = 0, f.rows, f.calls, time.thread_time(), time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        env.step(env.action_space.sample())
+        steps += 1
+    cpu = time.thread_time() - cpu0
+    rows, calls = f.rows - rows, f.calls - calls
+    print(f"make_vec(16), forecasts every step, {'default terminations' if terminate else 'no terminations'}, "
+          f"{'every scenario loaded first' if prefill else 'cold caches'}; "
+          f"load {os.getloadavg()[0]:.2f}; {steps} steps: {1e3 * cpu / steps:.1f} ms CPU per vector step, "
+          f"{rows / steps:.1f} forecast rows and {calls / steps:.2f} predictor calls per step, "
+          f"{rows / cpu:,.0f} agent-forecasts per CPU second")
+    for label in parts:
+        print(f"  {label:<52} {1e3 * spent[label] / steps:6.2f} ms")
+    network = sum(spent[k] for k in parts if k.strip().startswith(("network", "features", "road:")))
+    print(f"  predictor (features + road + network, as timed above) {1e3 * network / steps:6.2f} ms = "
+          f"{network / cpu:.0%} of the step")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=2.0, help="wall time per round and setting")
@@ -269,12 +354,21 @@ def main() -> None:
     parser.add_argument("--batches", default="1,16")
     parser.add_argument("--data", default="default,womd-sized")
     parser.add_argument("--warmup", type=float, default=2.0, help="seconds of warm-up per env (caches fill)")
+    parser.add_argument("--cold", action="store_true",
+                        help="do not load every scenario once before measuring (per-scenario caches start empty)")
     parser.add_argument("--no-share", action="store_true", help="skip the env-vs-predictor forecasts/s comparison")
+    parser.add_argument("--profile", type=float, default=0.0, metavar="SECONDS",
+                        help="only: where a forecasting step's CPU goes (16 scenes, every step), this many seconds "
+                             "with and without terminations")
     parser.add_argument("--thread-rounds", type=int, default=0,
                         help="only the alternating predictor-thread comparison, this many rounds")
     args = parser.parse_args()
     if args.thread_rounds:
         thread_rounds(args.thread_rounds, args.seconds, args.warmup)
+        return
+    if args.profile:
+        for terminate in (False, True):
+            profile(args.profile, max(args.warmup, 4.0), terminate, not args.cold)
         return
 
     import torch
@@ -309,11 +403,14 @@ def main() -> None:
           "womd-sized = random_scenario(num_tracks=100, num_map_points=30000) x 16")
     print(f"{args.rounds} rounds per row group, each highway-fast-v0 for {args.seconds:g} s then every mode for "
           f"{args.seconds:g} s (order reversed every other round); ratios are to that round's highway-fast-v0. "
-          "env MB: resident memory the env added (built and warmed); peak MB: the process's max RSS so far\n")
+          "env MB: resident memory the env added (built and warmed); peak MB: the process's max RSS so far")
+    print("caches: " + ("cold (--cold): each env starts with empty per-scenario caches\n" if args.cold else
+                        "each env first loads every scenario once (the per-scenario caches of a long run; --cold: "
+                        "not)\n"))
     modes = {"off": dict(predictor=None), "every step": dict(predictor=predictor, forecast_every=1),
              "every 5": dict(predictor=predictor, forecast_every=5)}
     alternating_table(groups, [int(x) for x in args.batches.split(",")], modes, args.rounds, args.seconds,
-                      args.warmup, hw, not args.no_share)
+                      args.warmup, hw, not args.no_share, not args.cold)
     print("\ntargets (issue 16; make_vec(16) on the default data, x highway-fast-v0's simulated s/s): off >= 80x, "
           "every step >= 3x, every 5 >= 10x; env agent-forecasts/s >= 75% of the predictor's alone")
 
