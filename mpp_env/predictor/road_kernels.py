@@ -8,7 +8,8 @@ the picks and distances are identical to the numpy path's (tests/test_predictor_
 
 Written with scalar loops, bit casts and a hand-written selection rather than numba's array views, row-slice
 assignments, np.partition and np.sort: those compile large generic implementations (~18 s of CPU on the first
-run, now ~3.5 s; tests/test_road_kernels.py pins the selection against numpy's).
+run, now ~3.5 s; tests/test_road_kernels.py pins the selection against numpy's). The per-point candidate keys
+are written inline in grid_closest (an 11-parameter per-point kernel before; same keys, same compile time).
 """
 
 from __future__ import annotations
@@ -41,54 +42,6 @@ def _bits_f32(typingctx, x):  # pragma: no cover - compiled
         return builder.bitcast(args[0], ir.FloatType())
 
     return types.float32(types.uint32), codegen
-
-
-@njit(cache=True)
-def _point_keys(px, py, cx, cy, nx, ny, base, starts, order, table, k):  # pragma: no cover - compiled
-    """(distance bits << 32 | index) keys of one point's candidates, padded with (inf, -1) to at least k."""
-    total = 0
-    for di in range(-1, 2):
-        x = cx + di
-        if x < 0 or x >= nx:
-            continue
-        for dj in range(-1, 2):
-            y = cy + dj
-            if 0 <= y < ny:
-                c = base + x * ny + y
-                total += starts[c + 1] - starts[c]
-    long_cell = base + nx * ny
-    total += starts[long_cell + 1] - starts[long_cell]
-    size = max(total, k)
-    keys = np.empty(size, np.uint64)
-    for j in range(total, size):
-        keys[j] = _PAD
-    j = 0
-    zero, one = np.float32(0.0), np.float32(1.0)
-    for cell_i in range(10):
-        if cell_i < 9:
-            x, y = cx + cell_i // 3 - 1, cy + cell_i % 3 - 1
-            if x < 0 or x >= nx or y < 0 or y >= ny:
-                continue
-            c = base + x * ny + y
-        else:
-            c = long_cell
-        for q in range(starts[c], starts[c + 1]):
-            s = order[q]
-            dx = px - table[0, s]
-            dy = py - table[1, s]
-            t = dx * table[2, s]
-            t = t + dy * table[3, s]
-            t = t * table[4, s]
-            if t < zero:
-                t = zero
-            elif t > one:
-                t = one
-            dx = dx - t * table[2, s]
-            dy = dy - t * table[3, s]
-            d2 = np.float32(dx * dx + dy * dy)
-            keys[j] = (np.uint64(_f32_bits(d2)) << np.uint64(32)) | (np.uint64(s) & _LOW32)
-            j += 1
-    return keys
 
 
 @njit(cache=True)
@@ -138,13 +91,59 @@ def grid_closest(pos, cell_xy, shape, base, starts, order, table, k):  # pragma:
     """Global indices [n, k] (-1 where a point has fewer candidates) and squared distances [n, k] (inf there) of
     the k closest candidate segments of points pos [n, 2] float32, nearest first, ties to the lower index.
     cell_xy [n, 2]: each point's cell; shape [n, 2]: its scene's grid size; base [n]: its scene's first cell;
-    starts/order: the batch's cell CSR (each scene's long segments in the cell after its grid); table [5, S]."""
+    starts/order: the batch's cell CSR (each scene's long segments in the cell after its grid); table [5, S].
+
+    Per point: the (distance bits << 32 | index) keys of the candidates of its 3x3 cells and its scene's long
+    segments, padded with (inf, -1) keys to at least k, then the k smallest in order (one function: a separate
+    per-point kernel's code was optimised twice, in its module and again in this one)."""
     n = pos.shape[0]
     pick = np.full((n, k), -1, np.int64)
     dist = np.full((n, k), np.inf, np.float32)
+    zero, one = np.float32(0.0), np.float32(1.0)
     for i in range(n):
-        keys = _point_keys(pos[i, 0], pos[i, 1], cell_xy[i, 0], cell_xy[i, 1], shape[i, 0], shape[i, 1], base[i],
-                           starts, order, table, k)
+        px, py, cx, cy = pos[i, 0], pos[i, 1], cell_xy[i, 0], cell_xy[i, 1]
+        nx, ny, b = shape[i, 0], shape[i, 1], base[i]
+        total = 0
+        for di in range(-1, 2):
+            x = cx + di
+            if x < 0 or x >= nx:
+                continue
+            for dj in range(-1, 2):
+                y = cy + dj
+                if 0 <= y < ny:
+                    c = b + x * ny + y
+                    total += starts[c + 1] - starts[c]
+        long_cell = b + nx * ny
+        total += starts[long_cell + 1] - starts[long_cell]
+        size = max(total, k)
+        keys = np.empty(size, np.uint64)
+        for j in range(total, size):
+            keys[j] = _PAD
+        j = 0
+        for cell_i in range(10):
+            if cell_i < 9:
+                x, y = cx + cell_i // 3 - 1, cy + cell_i % 3 - 1
+                if x < 0 or x >= nx or y < 0 or y >= ny:
+                    continue
+                c = b + x * ny + y
+            else:
+                c = long_cell
+            for q in range(starts[c], starts[c + 1]):
+                s = order[q]
+                dx = px - table[0, s]
+                dy = py - table[1, s]
+                t = dx * table[2, s]
+                t = t + dy * table[3, s]
+                t = t * table[4, s]
+                if t < zero:
+                    t = zero
+                elif t > one:
+                    t = one
+                dx = dx - t * table[2, s]
+                dy = dy - t * table[3, s]
+                d2 = np.float32(dx * dx + dy * dy)
+                keys[j] = (np.uint64(_f32_bits(d2)) << np.uint64(32)) | (np.uint64(s) & _LOW32)
+                j += 1
         keys = _smallest_sorted(keys, k)
         for q in range(k):  # element by element: a row slice assignment compiles numba's shape-error path (~7 s)
             seg = keys[q] & _LOW32
