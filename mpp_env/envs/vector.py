@@ -20,6 +20,10 @@ from mpp_env.envs.rendering import render_scene
 from mpp_env.envs.reward import REWARD_TERMS
 
 RESET_OBS_CACHE_SIZE = 512  # first observations kept (about 50 KB each with prediction)
+# Scenarios read from a store, kept (least recently used dropped past this many bytes of arrays): a store read
+# decompresses every array (~1 ms a scene here, about a third of a no-prediction step at 16 scenes); the default
+# store's 240 scenes are ~30 MB.
+SCENARIO_CACHE_BYTES = 256 * 2**20
 
 
 def _rows(tree: Any, b: int) -> Any:
@@ -87,9 +91,27 @@ class MPPVectorEnv(VectorEnv):
         self._reset_obs: OrderedDict[tuple, tuple[Any, np.ndarray]] = OrderedDict()
         self.reset_obs_size = RESET_OBS_CACHE_SIZE
         self.reset_obs_hits = 0
+        self._scenes: OrderedDict[int, tuple[Any, int]] = OrderedDict()  # source index -> (scenario, bytes)
+        self._scene_bytes = 0
+        self.scenario_cache_bytes = SCENARIO_CACHE_BYTES
 
     def _draw(self, count: int) -> list:
-        return [self.source[int(i)] for i in self._rng.integers(len(self.source), size=count)]
+        return [self._scenario(int(i)) for i in self._rng.integers(len(self.source), size=count)]
+
+    def _scenario(self, i: int) -> Any:
+        """Scenario i of the data source, kept once read (SCENARIO_CACHE_BYTES; a list source's are references)."""
+        hit = self._scenes.get(i)
+        if hit is not None:
+            self._scenes.move_to_end(i)
+            return hit[0]
+        sc = self.source[i]
+        size = sum(v.nbytes for v in vars(sc).values() if isinstance(v, np.ndarray))
+        self._scenes[i] = (sc, size)
+        self._scene_bytes += size
+        while self._scene_bytes > self.scenario_cache_bytes and len(self._scenes) > 1:
+            _, (_, dropped) = self._scenes.popitem(last=False)
+            self._scene_bytes -= dropped
+        return sc
 
     def _load(self, slots: list[int], scenarios: list) -> None:
         ctrl = [choose_controlled(sc, self.cfg.agent, self._rng) for sc in scenarios]
@@ -165,7 +187,8 @@ class MPPVectorEnv(VectorEnv):
                 self._needs_reset[slots] = False
             return self._observation(), self._info(None)
         ids = options.get("scenarios")
-        scenarios = [self.source.get(i) for i in ids] if ids is not None else self._draw(self.num_envs)
+        scenarios = ([self._scenario(self.source.index_of(i)) for i in ids] if ids is not None
+                     else self._draw(self.num_envs))
         if len(scenarios) != self.num_envs:
             raise ValueError(f"options['scenarios'] names {len(scenarios)} scenarios for {self.num_envs} envs")
         self._load(list(range(self.num_envs)), scenarios)
