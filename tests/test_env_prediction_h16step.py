@@ -5,6 +5,8 @@ issue 16's step work, kept here as the reference), to 1e-5, reset caches and aut
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -130,14 +132,18 @@ def test_predictor_sim_agents_equal_the_reference(scenes, model):
             np.testing.assert_allclose(a[key], b[key], atol=1e-5, rtol=0, err_msg=key)
 
 
-def test_simulated_windows_give_build_features_of_the_views(scenes, model):
-    """Every feature tensor equal, bit for bit, to build_features of the simulated views (step: the view's)."""
+@pytest.mark.parametrize("history", [10, 15])
+def test_simulated_windows_give_build_features_of_the_views(scenes, model, history):
+    """Every feature tensor equal, bit for bit, to build_features of the simulated views (step: the view's); with
+    15 history steps the first steps' windows reach before step 0 (the scenes start at step 10)."""
     env = mpp_env.make_vec(3, data=scenes, predictor=model, max_agents=5, terminate_on=())
     env.reset(seed=1)
-    engine, st, h = env.engine, env.engine.state, model.cfg.features.history_steps
+    engine, st, h = env.engine, env.engine.state, history
+    fcfg = dataclasses.replace(model.cfg.features, history_steps=history)
     rng = np.random.default_rng(0)
     for t in range(16):
-        env.step(rng.uniform(-1, 1, env.action_space.shape))
+        if t:
+            env.step(rng.uniform(-1, 1, env.action_space.shape))
         if t % 5:
             continue
         idx, mask = nearest_agents(engine, 5)
@@ -146,17 +152,12 @@ def test_simulated_windows_give_build_features_of_the_views(scenes, model):
         steps = st.step.astype(np.int64)
         views = [prediction.simulated_scenario(engine, b, upto=int(s), start=max(int(s) - h, 0))
                  for b, s in zip(slots, steps)]
-        ref = build_features(views, agents, np.minimum(steps, h), model.cfg.features, cache=RoadCache())
+        ref = build_features(views, agents, np.minimum(steps, h), fcfg, cache=RoadCache())
         scen = [engine.scenarios[b] for b in slots]
-        num_tracks = np.array([sc.num_tracks for sc in scen])
-        window = np.maximum(steps[:, None] + np.arange(-h, 1), 0)
-        size = np.zeros((engine.B, num_tracks.max(), h + 1, 2), np.float32)
-        for i, sc in enumerate(scen):
-            size[i, :sc.num_tracks] = sc.size[:, window[i], :2]
-        tracks = simulated_windows(st.xy, st.heading, st.speed, st.valid, st.object_type, slots, steps, num_tracks,
-                                   size, h)
-        got = build_simulated_features(tracks, scen, agents, steps, model.cfg.features, view_steps=np.minimum(
-            steps, h), cache=RoadCache())
+        tracks = simulated_windows(st.xy, st.heading, st.speed, st.valid, st.object_type, slots, steps,
+                                   [sc.size for sc in scen], h)
+        got = build_simulated_features(tracks, scen, agents, steps, fcfg, view_steps=np.minimum(steps, h),
+                                       cache=RoadCache())
         assert got.keys() == ref.keys()
         for key in ref:
             assert torch.equal(got[key], ref[key]), key

@@ -313,12 +313,8 @@ class Forecaster:
         counts = np.array([a.size for a in agents])
         row_slot = np.repeat(slots, counts)
         row_agent = np.concatenate(agents)
-        window = np.maximum(steps[:, None] + np.arange(-history, 1), 0)
-        size = np.zeros((len(slots), int(num_tracks.max()), history + 1, 2), np.float32)
-        for i, sc in enumerate(scenarios):  # the logged sizes (per step) of each scene's window
-            size[i, : sc.num_tracks] = sc.size[:, window[i], :2]
         tracks = self.simulated_windows(st.xy, st.heading, st.speed, st.valid, st.object_type, slots, steps,
-                                        num_tracks, size, history)
+                                        [sc.size for sc in scenarios], history)
         fcfg = self.model.cfg.features
         # inference_mode: cheaper than no_grad; outputs leave as numpy, encodings stay inside
         with torch.inference_mode(), torch_threads(torch, PREDICTOR_THREADS):

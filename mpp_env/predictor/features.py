@@ -150,28 +150,37 @@ def _finish_tracks(xy: np.ndarray, heading: np.ndarray, kin: np.ndarray, packed:
 
 
 def simulated_windows(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, valid: np.ndarray,
-                      object_type: np.ndarray, rows: np.ndarray, steps: np.ndarray, num_tracks: np.ndarray,
-                      size: np.ndarray, history: int) -> dict[str, np.ndarray]:
+                      object_type: np.ndarray, rows: np.ndarray, steps: np.ndarray, sizes: Sequence[np.ndarray],
+                      history: int) -> dict[str, np.ndarray]:
     """`_stack_tracks` of simulated histories held as padded arrays (a SceneBatch's): xy [B,N,T,2], heading,
     speed (signed, along the heading) [B,N,T] float64, valid [B,N,T], object_type [B,N]; scenes `rows` [S] at
-    `steps` [S] with `num_tracks` [S] tracks each, their logged sizes over the window `size` [S,n,H+1,2]
-    (n = max(num_tracks)). The same values as stacking Scenario views of those arrays (positions and headings as
-    float32, velocity = float32 of (cos, sin)(heading) * speed) without building them: one gather of every
-    scene's window [step - H, step]."""
-    n_max = int(num_tracks.max())
-    at = steps[:, None] + np.arange(-history, 1)  # [S, W]
-    bi, ni, t = rows[:, None, None], np.arange(n_max)[None, :, None], np.maximum(at, 0)[:, None, :]
-    win_valid = valid[bi, ni, t] & (at >= 0)[:, None, :] & (ni < num_tracks[:, None, None])
-    hd = heading[bi, ni, t]
-    sp = speed[bi, ni, t]
-    kin = np.zeros((6,) + win_valid.shape)
+    `steps` [S], `sizes` their logged per-step sizes ([n_i, T_i, >=2], n_i tracks each). The same values as stacking
+    Scenario views of those arrays (positions and headings as float32, velocity = float32 of (cos, sin)(heading) *
+    speed) without building the views: each scene's window [step - H, step] is one slice per array."""
+    s_count, w = len(rows), history + 1
+    n_max = max(sz.shape[0] for sz in sizes)
+    shape = (s_count, n_max, w)
+    pos, hd, sp = np.zeros(shape + (2,)), np.zeros(shape), np.zeros(shape)
+    win_valid = np.zeros(shape, bool)
+    packed = np.zeros(shape + (STATE_DIM,), np.float32)
+    offsets = np.arange(-history, 1)
+    for i, (b, st, sz) in enumerate(zip(rows, steps, sizes)):
+        n = sz.shape[0]
+        if st >= history:  # the usual case: a plain slice
+            win = slice(st - history, st + 1)
+            win_valid[i, :n] = valid[b][:n, win]
+        else:  # (row b first: a scalar and an index array apart would put the window's axis first)
+            win = np.maximum(st + offsets, 0)
+            win_valid[i, :n] = valid[b][:n, win] & (st + offsets >= 0)
+        pos[i, :n] = xy[b][:n, win]
+        hd[i, :n] = heading[b][:n, win]
+        sp[i, :n] = speed[b][:n, win]
+        packed[i, :n, :, 6:8] = sz[:, win, :2]
+    kin = np.zeros((6,) + shape)
     kin[2] = (np.cos(hd) * sp).astype(np.float32)
     kin[3] = (np.sin(hd) * sp).astype(np.float32)
-    packed = np.zeros(win_valid.shape + (STATE_DIM,), np.float32)
-    packed[..., 6:8] = size
-    return _finish_tracks(xy[bi, ni, t].astype(np.float32).astype(np.float64),
-                          hd.astype(np.float32).astype(np.float64), kin, packed, win_valid,
-                          object_type[rows, :n_max].astype(np.int64))
+    return _finish_tracks(pos.astype(np.float32).astype(np.float64), hd.astype(np.float32).astype(np.float64), kin,
+                          packed, win_valid, object_type[rows, :n_max].astype(np.int64))
 
 
 def _state_features(tracks: dict[str, np.ndarray], rows: np.ndarray, keep: np.ndarray | None,
