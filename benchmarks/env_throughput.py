@@ -9,6 +9,7 @@ predictor's alone (features + forward) on the same rows, and each env's memory.
     python benchmarks/env_throughput.py [--seconds 2] [--rounds 3] [--threads N] [--predictor default|random|PATH]
     python benchmarks/env_throughput.py --thread-rounds 6   # only: the predictor-thread comparison below
     python benchmarks/env_throughput.py --profile 8         # only: where a forecasting step's CPU goes
+    python benchmarks/env_throughput.py --aware-blind 3     # only: aware vs blind benchmark episode cost
 
 `--thread-rounds N` measures instead `mpp_env.make_vec(16)` exactly as the README shows (default data and
 predictor, forecasts every step, torch left at its default) in N rounds that alternate highway-fast-v0 with the
@@ -344,6 +345,36 @@ def profile(seconds: float, warmup: float, terminate: bool, prefill: bool = True
           f"{network / cpu:.0%} of the step")
 
 
+def aware_blind(rounds: int, scenarios: int) -> None:
+    """The closed-loop benchmark's episodes of the shipped aware policy and its blind twin (`mpp bench agents
+    --agents policy policy_blind`: default data, `scenarios` held-out scenarios, seed 0, log sim agents), each
+    `evaluate_agent` timed in alternating rounds in one process after one warm-up run of each; wall and process CPU."""
+    from mpp_env.bench.agents import build_agent, parse_agent
+    from mpp_env.bench.runner import BenchConfig, benchmark_scenarios, evaluate_agent
+
+    cfg = BenchConfig(data="default", scenarios=scenarios, seeds=1, sim_agents="log")
+    scenes = benchmark_scenarios(cfg, lambda text: None)
+    agents = {name: build_agent(parse_agent(name)) for name in ("policy", "policy_blind")}
+    for agent in agents.values():  # imports, the predictor's load, first compiles
+        evaluate_agent(cfg, agent, scenes)
+    wall: dict[str, list[float]] = {n: [] for n in agents}
+    cpu: dict[str, list[float]] = {n: [] for n in agents}
+    for r in range(rounds):
+        for name in (list(agents) if r % 2 == 0 else list(agents)[::-1]):
+            t0, c0 = time.perf_counter(), time.process_time()
+            evaluate_agent(cfg, agents[name], scenes)
+            wall[name].append(time.perf_counter() - t0)
+            cpu[name].append(time.process_time() - c0)
+        print(f"round {r}: " + "; ".join(f"{n} {wall[n][-1]:.2f} s wall, {cpu[n][-1]:.2f} s CPU" for n in agents)
+              + f"; load {os.getloadavg()[0]:.2f}", flush=True)
+    rel_wall = [a / b for a, b in zip(wall["policy"], wall["policy_blind"])]
+    rel_cpu = [a / b for a, b in zip(cpu["policy"], cpu["policy_blind"])]
+    wall_text = f"{np.median(rel_wall):.2f}x ({min(rel_wall):.2f}-{max(rel_wall):.2f})"
+    cpu_text = f"{np.median(rel_cpu):.2f}x ({min(rel_cpu):.2f}-{max(rel_cpu):.2f})"
+    print(f"aware / blind episode cost ({scenarios} scenarios, median of {rounds} rounds): wall {wall_text}, "
+          f"CPU {cpu_text}; target (issue 16) <= 1.5x")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=2.0, help="wall time per round and setting")
@@ -360,11 +391,16 @@ def main() -> None:
     parser.add_argument("--profile", type=float, default=0.0, metavar="SECONDS",
                         help="only: where a forecasting step's CPU goes (16 scenes, every step), this many seconds "
                              "with and without terminations")
+    parser.add_argument("--aware-blind", type=int, default=0, metavar="ROUNDS",
+                        help="only: the aware and blind policies' benchmark episode cost, this many rounds")
     parser.add_argument("--thread-rounds", type=int, default=0,
                         help="only the alternating predictor-thread comparison, this many rounds")
     args = parser.parse_args()
     if args.thread_rounds:
         thread_rounds(args.thread_rounds, args.seconds, args.warmup)
+        return
+    if args.aware_blind:
+        aware_blind(args.aware_blind, 20)
         return
     if args.profile:
         for terminate in (False, True):
