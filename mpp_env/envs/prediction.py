@@ -483,6 +483,9 @@ class Forecaster:
         means, covs = self.means[slot, agent], self.covs[slot, agent]
         if h == self.stored and not age.any():  # forecasts of this step, every stored step shown
             return means, covs
+        first = int(age[0]) if age.size else 0
+        if (age == first).all() and first + h <= self.stored:  # one age, no step held (the usual case): a view
+            return means[:, :, :, first: first + h], covs[:, :, :, first: first + h]
         out_m = np.empty(means.shape[:3] + (h, 2))
         out_c = np.empty(covs.shape[:3] + (h, 3))
         for a in np.unique(age):
