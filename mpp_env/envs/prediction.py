@@ -59,7 +59,8 @@ def simulated_scenario(engine: SceneBatch, b: int, upto: int | None = None, star
 
 
 RESET_CACHE_SIZE = 512  # first-step forecasts kept (about 0.1 MB each)
-# Maps whose road segments are kept: the default store's 240 scenes fit (~0.1 MB each); a WOMD-sized map is a few MB.
+# Maps whose road segments are kept: the default store's 240 fit (0.2 MB each, ~50 MB); a WOMD-sized map (30,000
+# points) is 1.5 MB, so at most ~375 MB for stores of such maps.
 ROAD_CACHE_SCENES = 256
 # torch intra-op threads for the env's predictor calls (None: whatever torch is set to). The calls are many small
 # batches (tens to hundreds of agents), for which extra threads cost more in hand-off than they save; one thread
