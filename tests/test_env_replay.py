@@ -169,7 +169,7 @@ def test_options_run(scenes, sim_agents, dynamics):
 
 
 def test_idm_agents_brake_for_a_stopped_ego():
-    from tests.test_metrics_closed_loop import make_scene, straight_track
+    from test_metrics_closed_loop import make_scene, straight_track
 
     ego = straight_track(20.0, 0.0, 0.0, 10.0)
     follower = straight_track(0.0, 0.0, 0.0, 10.0)
