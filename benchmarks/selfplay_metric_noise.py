@@ -4,6 +4,21 @@ logs (`train/collision_rate`: collided / finished vehicles over the last 5 itera
 drift in it is scene-draw noise, not learning.
 
     python benchmarks/selfplay_metric_noise.py --iters 30
+
+With `--heldout K` it measures instead the held-out figure the trainer reads (every held-out scene, deterministic
+actions, `train.mappo.evaluate_batched`): the policy, then K copies whose every weight tensor has Gaussian noise of
+`--perturb` x its own standard deviation added. No copy learnt anything, so their spread is how far the held-out
+collision rate wanders between nearby policies (the closed loop is chaotic: a small change of one vehicle's
+actions changes who meets whom), the yardstick for a training curve's fall.
+
+    python benchmarks/selfplay_metric_noise.py --init runs/bc_mlp_blind/policy.pt --heldout 8 --perturb 0.01
+
+With `--by-uncontrolled` it prints the held-out collision rate of the policy at `--init` (deterministic, every
+vehicle) split by how many of the scene's tracks are not controlled (not eligible: they replay their log and do not
+react to the controlled vehicles).
+
+With `--compare LABEL=RUN_DIR ...` it draws the held-out collision rate of finished `train.mappo` runs over minutes,
+one line each, with each run's fitted trend (`train.mappo.eval_trend`) in the legend, into `--png`.
 """
 
 from __future__ import annotations
@@ -22,7 +37,22 @@ def main() -> None:
     parser.add_argument("--log-std", type=float, default=-1.5, help="the exploration noise the trainer samples with")
     parser.add_argument("--iters", type=int, default=30)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--heldout", type=int, default=0, help="> 0: the held-out figure of this many perturbed copies")
+    parser.add_argument("--perturb", type=float, default=0.01, help="weight noise, x each tensor's std (--heldout)")
+    parser.add_argument("--compare", nargs="+", default=[], metavar="LABEL=RUN_DIR", help="plot these runs' curves")
+    parser.add_argument("--png", default="runs/selfplay_heldout.png", help="where --compare writes its figure")
+    parser.add_argument("--by-uncontrolled", action="store_true", help="collision rate by uncontrolled tracks")
+    parser.add_argument("--sim-agents", default="log", help="what drives the uncontrolled tracks (--by-uncontrolled)")
     args = parser.parse_args()
+    if args.by_uncontrolled:
+        collisions_by_uncontrolled(args.init, args.sim_agents)
+        return
+    if args.compare:
+        compare_runs(dict(item.split("=", 1) for item in args.compare), args.png)
+        return
+    if args.heldout > 0:
+        heldout_spread(args.init, args.heldout, args.perturb, args.seed)
+        return
 
     from mpp_env.data.store import ScenarioStore
     from policies import load_policy
@@ -68,6 +98,103 @@ def main() -> None:
     valid = np.array([r for r in rates if np.isfinite(r)])
     print(f"frozen policy: windowed training collision rate {valid.min():.3f} .. {valid.max():.3f} "
           f"(mean {valid.mean():.3f}) over {len(valid)} iterations")
+
+
+def collisions_by_uncontrolled(init: str, sim_agents: str = "log") -> None:
+    """Held-out collision rate per vehicle of the policy at `init`, by the number of uncontrolled tracks of a scene
+    (those replay their log, or follow the env's `sim_agents` model: idm reacts to the vehicle ahead)."""
+    from mpp_env.data.store import ScenarioStore
+    from policies import load_policy
+    from train.common import observation_to_td, split_store
+    from train.mappo import Config, actor_controller, env_kwargs, evaluation_env
+
+    torch.set_num_threads(1)
+    cfg = Config(predictor="none")
+    store = ScenarioStore(cfg.data)
+    _, eval_ids = split_store(store, cfg.holdout_fraction)
+    scenes = [store.get(i) for i in eval_ids]
+    actor, _, _ = load_policy(init)
+    env = evaluation_env(scenes, **env_kwargs(cfg, actor.policy_config.use_prediction), sim_agents=sim_agents)
+    act = actor_controller(actor)
+    obs, info = env.reset(options={"scenarios": list(eval_ids)})
+    vehicles, collided = info["mask"].copy(), np.zeros(info["mask"].shape, bool)
+    while env.mask.any():
+        live = env.mask.copy()
+        actions = np.zeros(env.action_space.shape, np.float32)
+        actions[live] = act(observation_to_td(obs, live.shape)[torch.from_numpy(live)])
+        obs, _, _, _, info = env.step(actions)
+        collided |= live & (info["metric_collision"] > 0)
+    uncontrolled = np.array([len(sc.object_type) for sc in scenes]) - vehicles.sum(1)
+    for label, sel in (("0", uncontrolled == 0), ("1-4", (uncontrolled > 0) & (uncontrolled <= 4)),
+                       ("5 or more", uncontrolled > 4)):
+        v = vehicles[sel]
+        rate = collided[sel][v].mean() if v.any() else float("nan")
+        print(f"scenes with {label} uncontrolled tracks ({sim_agents}): {sel.sum()} scenes, {v.sum()} vehicles, "
+              f"collision {rate:.3f}")
+    print(f"all: {vehicles.sum()} vehicles, collision {collided[vehicles].mean():.3f}")
+
+
+def compare_runs(runs: dict[str, str], png: str) -> None:
+    """Held-out collision (left) and goal rate (right) over minutes of each run in `runs` (label -> run folder)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from train.mappo import eval_trend, read_scalars
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
+    for label, folder in runs.items():
+        rows = read_scalars(folder)
+        for ax, key in zip(axes, ("eval/collision", "eval/goal_reached")):
+            pts = [(r["time"] / 60, r[key]) for r in rows if key in r]
+            trend = eval_trend(rows, key)
+            ax.plot(*zip(*pts), "o-", markersize=3,
+                    label=f"{label}: {trend['slope']:+.3f} ± {trend['stderr']:.3f} / 15 min")
+    for ax, title in zip(axes, ("held-out collision rate per vehicle", "held-out goal rate per vehicle")):
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("minutes")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(png, dpi=70)
+    plt.close(fig)
+    print(f"wrote {png}")
+
+
+def heldout_spread(init: str, copies: int, perturb: float, seed: int) -> None:
+    """Print the held-out metrics of the policy at `init` and of `copies` weight-perturbed copies, then their spread."""
+    import copy
+    import os
+
+    from mpp_env.data.store import ScenarioStore
+    from policies import load_policy
+    from train.common import split_store
+    from train.mappo import Config, actor_controller, env_kwargs, evaluate_batched, evaluation_env
+
+    torch.set_num_threads(1)
+    cfg = Config(predictor="none")
+    store = ScenarioStore(cfg.data)
+    _, eval_ids = split_store(store, cfg.holdout_fraction)
+    actor, _, _ = load_policy(init)
+    env = evaluation_env([store.get(i) for i in eval_ids], **env_kwargs(cfg, actor.policy_config.use_prediction))
+    keys = ("collision", "offroad", "goal_reached", "progress_ratio")
+    gen = torch.Generator().manual_seed(seed)
+    rows = []
+    for k in range(copies + 1):
+        policy = copy.deepcopy(actor)
+        if k:
+            with torch.no_grad():
+                for param in policy.parameters():
+                    if param.numel() > 1:
+                        param.add_(torch.randn(param.shape, generator=gen) * perturb * param.std())
+        m = evaluate_batched(env, actor_controller(policy), eval_ids)
+        rows.append([m[key] for key in keys])
+        print(f"{'policy' if k == 0 else f'copy {k}'}: " + "  ".join(f"{key} {m[key]:.3f}" for key in keys)
+              + f"  ({m['vehicles']:.0f} vehicles, load average {os.getloadavg()[0]:.1f})", flush=True)
+    spread = np.array(rows[1:])
+    print(f"{copies} copies, weight noise {perturb} x std: " + "  ".join(
+        f"{key} {spread[:, i].mean():.3f} ± {spread[:, i].std(ddof=1):.3f} (range {spread[:, i].min():.3f} .. "
+        f"{spread[:, i].max():.3f})" for i, key in enumerate(keys)))
 
 
 if __name__ == "__main__":

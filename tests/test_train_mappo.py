@@ -27,6 +27,7 @@ from train.mappo import (
     agent_samples,
     constant_velocity,
     env_kwargs,
+    eval_trend,
     evaluate_batched,
     evaluation_env,
     fill_values,
@@ -386,3 +387,17 @@ def test_config_takes_the_scene_and_split_fields_from_the_shared_settings():
     assert (cfg.predictor, cfg.forecast_every, cfg.holdout_fraction, cfg.holdout_seeds_from,
             cfg.max_train_scenarios) == ("default", 1, 0.2, -1, 0)
     assert (cfg.terminate_on, cfg.max_eval_scenarios) == ("collision,offroad", 12)  # self-play's own defaults
+
+
+def test_eval_trend_is_the_least_squares_slope_per_15_minutes_with_its_standard_error():
+    rng = np.random.default_rng(0)
+    minutes = np.linspace(0, 15, 12)
+    rate = 0.17 - 0.004 * minutes + rng.normal(0, 0.005, 12)
+    rows = [{"time": 60 * m, "eval/collision": r} for m, r in zip(minutes, rate)]
+    rows += [{"time": 30.0, "train/reward": 1.0}]  # rows without the key are not points
+    trend = eval_trend(rows, "eval/collision")
+    (slope, _), cov = np.polyfit(minutes, rate, 1, cov=True)
+    assert trend["slope"] == pytest.approx(15 * slope) and trend["evaluations"] == 12
+    assert trend["stderr"] == pytest.approx(15 * np.sqrt(cov[0, 0]))  # residual variance over n - 2
+    assert trend["slope"] < -5 * trend["stderr"]  # a clear fall: -0.06 per 15 minutes against scatter 0.005
+    assert np.isnan(eval_trend(rows[:2], "eval/collision")["slope"])

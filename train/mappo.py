@@ -394,12 +394,13 @@ def run(cfg: Config) -> dict[str, Any]:
         scalars.update({"train/fps": frames / elapsed, "train/agent_fps": agent_frames / elapsed,
                         "train/collect_agent_fps": agent_frames / collect_total,
                         "train/frames": frames, "train/agent_frames": agent_frames,
-                        "train/critic_only": float(it <= warmup)})
+                        "train/critic_only": float(it <= warmup), "train/load_average": os.getloadavg()[0]})
         logger.log(it, scalars)
         print(f"mappo: iter {it} frames {frames} (agent-steps {agent_frames}) fps {frames / elapsed:.1f} "
               f"agent-fps {agent_frames / elapsed:.1f} (collecting {agent_frames / collect_total:.0f}) reward "
               f"{scalars['train/reward']:.3f} collision rate {scalars['train/collision_rate']:.3f} "
-              f"(collect {scalars['train/collect_seconds']:.1f} s, update {scalars['train/update_seconds']:.1f} s)"
+              f"(collect {scalars['train/collect_seconds']:.1f} s, update {scalars['train/update_seconds']:.1f} s, "
+              f"load average {scalars['train/load_average']:.1f})"
               f"{' (critic warm-up)' if it <= warmup else ''}", flush=True)
         out_of_time = elapsed >= cfg.minutes * 60 or (cfg.max_iters and it >= cfg.max_iters)
         if it % cfg.eval_every == 0 and not out_of_time:
@@ -418,15 +419,45 @@ def run(cfg: Config) -> dict[str, Any]:
               "collect_agent_fps": agent_frames / max(collect_total, 1e-9), "collector": kind,
               "collector_workers": workers, "load_average": list(os.getloadavg()), "before": before, "after": after,
               "constant_velocity": baseline, "history": history, "init": cfg.init, "config": asdict(cfg)}
+    rows = read_scalars(out)
+    result["trend_per_15_min"] = {k: eval_trend(rows, f"eval/{k}") for k in ("collision", "offroad", "goal_reached",
+                                                                             "progress_ratio")}
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     plot_curves(out)
     logger.close()
+    slope, stderr, n = (result["trend_per_15_min"]["collision"][k] for k in ("slope", "stderr", "evaluations"))
+    print(f"mappo: held-out collision trend {slope:+.4f} per 15 minutes (standard error {stderr:.4f}, "
+          f"{n:.0f} evaluations)", flush=True)
     print(f"mappo: {it} iterations, {frames} scene-steps, {agent_frames} agent-steps in {seconds:.0f} s "
           f"({frames / seconds:.1f} scene-steps/s, {agent_frames / seconds:.1f} agent-steps/s; collection alone "
           f"{agent_frames / max(collect_total, 1e-9):.0f} agent-steps/s)\n"
           f"mappo: constant velocity: {format_metrics(baseline)}\n"
           f"mappo: before: {format_metrics(before)}\nmappo: after:  {format_metrics(after)}", flush=True)
     return result
+
+
+def read_scalars(out: Any) -> list[dict[str, float]]:
+    """The rows of out/scalars.jsonl (one per logged step: its wall-clock `time` in s and the scalars)."""
+    from pathlib import Path
+
+    text = (Path(out) / "scalars.jsonl").read_text()
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
+
+
+def eval_trend(rows: Sequence[dict[str, float]], key: str = "eval/collision", minutes: float = 15.0
+               ) -> dict[str, float]:
+    """Least-squares slope of `key` over wall-clock time across the rows holding it (the held-out evaluations),
+    per `minutes`, with its standard error: whether a curve falls by more than its scatter (NaN below 3 points)."""
+    pts = np.array([(r["time"] / 60.0, r[key]) for r in rows if key in r and np.isfinite(r[key])], float)
+    n = len(pts)
+    if n < 3:
+        return {"slope": float("nan"), "stderr": float("nan"), "evaluations": float(n)}
+    t, y = pts[:, 0], pts[:, 1]
+    tc = t - t.mean()
+    slope = float((tc * (y - y.mean())).sum() / (tc**2).sum())
+    resid = y - y.mean() - slope * tc
+    stderr = float(np.sqrt((resid**2).sum() / (n - 2) / (tc**2).sum()))
+    return {"slope": slope * minutes, "stderr": stderr * minutes, "evaluations": float(n)}
 
 
 def plot_curves(out: Any) -> Any:
@@ -437,7 +468,7 @@ def plot_curves(out: Any) -> Any:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [json.loads(line) for line in (out / "scalars.jsonl").read_text().splitlines() if line.strip()]
+    rows = read_scalars(out)
     panels = [("train/collision_rate", "eval/collision", "collision rate per vehicle"),
               ("train/reward", None, "train reward / live vehicle-step"),
               (None, "eval/progress_ratio", "progress ratio (o) / goal rate (x), held out"),
