@@ -401,3 +401,44 @@ def test_eval_trend_is_the_least_squares_slope_per_15_minutes_with_its_standard_
     assert trend["stderr"] == pytest.approx(15 * np.sqrt(cov[0, 0]))  # residual variance over n - 2
     assert trend["slope"] < -5 * trend["stderr"]  # a clear fall: -0.06 per 15 minutes against scatter 0.005
     assert np.isnan(eval_trend(rows[:2], "eval/collision")["slope"])
+
+
+def values_of_every_row(critic, data):
+    """The reference fill_values: the critic on every live row's observation and on its next observation."""
+    live = data[GROUP, "mask"]
+    with torch.no_grad():
+        now = critic(data[GROUP, "observation"][live].select(*critic.in_keys))["state_value"]
+        after = critic(data["next", GROUP, "observation"][live].select(*critic.in_keys))["state_value"]
+    return now, after
+
+
+@pytest.mark.parametrize("source", ["staggered", "store"])
+def test_fill_values_reuses_the_next_steps_value_and_matches_evaluating_every_next_observation(source,
+                                                                                                one_torch_thread):
+    from torchrl.collectors import Collector
+
+    if source == "staggered":  # vehicle 1 collides and leaves mid-batch, vehicle 0 drives on, the scene resets
+        env = make_env([staggered_scene()], seed=0, max_controlled=4, terminate_on=("collision",), **BLIND)
+    else:  # default data, 2 scenes x 6 slots, untrained policy: vehicles leave the road and end at different steps
+        from mpp_env.data.store import ScenarioStore
+
+        store = ScenarioStore("default")
+        env = make_train_env(str(store.path), tuple(store.ids[:4]), 2, 0, "cpu",
+                             {**BLIND, "max_controlled": 6, "terminate_on": ("collision", "offroad")})
+    torch.manual_seed(0)
+    actor, critic = make_actor_critic(env.venv.single_observation_space, env.venv.single_action_space, kind="mlp",
+                                      use_prediction=False, hidden=[16])
+    steps = 120 if source == "staggered" else 40
+    collector = Collector(env, SharedGroupActor(actor), frames_per_batch=env.batch_size[0] * steps, total_frames=-1,
+                          auto_register_policy_transforms=False)
+    data = next(iter(collector)).clone()
+    collector.shutdown()
+    live, done = data[GROUP, "mask"], data["next", GROUP, "done"].squeeze(-1)
+    ended = live & done
+    assert ended.any() and (live & ~done)[..., :-1, :].any()  # both kinds of row are in the batch
+    with torch.no_grad():
+        fill_values(critic, data)
+    now, after = values_of_every_row(critic, data)
+    torch.testing.assert_close(data[GROUP, "state_value"][live], now)
+    torch.testing.assert_close(data["next", GROUP, "state_value"][live], after)
+    assert (data["next", GROUP, "state_value"][~live] == 0).all()

@@ -163,16 +163,31 @@ class SharedGroupActor(TensorDictModuleBase):
 
 def fill_values(critic: TensorDictModuleBase, data: TensorDictBase, group: str = GROUP) -> None:
     """Write `(group, "state_value")` and `("next", group, "state_value")` for the agents live at each step
-    (one critic pass over the live rows; the next value of a vehicle that just finished bootstraps truncations)."""
+    (one critic pass; the next value of a vehicle that just finished bootstraps truncations).
+
+    A vehicle that goes on to the next step of the batch observes there what it observed as its `next` (its scene
+    did not reset: that waits for all of the scene's vehicles to be done), so its next value is its value one step
+    later: the critic runs on the live rows and on the next observations of the rows that end a vehicle's stretch in
+    the batch only (done, or the batch's last step), about half the rows of two passes."""
     live = data.get((group, "mask"))
-    obs = data.get((group, "observation"))[live]
-    next_obs = data.get(("next", group, "observation"))[live]
+    done = data.get(("next", group, "done")).squeeze(-1)
+    t_dim = data.ndim - 1  # the collector's time dim, also in the group's [*batch, T, A] tensors
+    steps = live.shape[t_dim]
+    carried = torch.zeros_like(live)
+    carried.narrow(t_dim, 0, steps - 1).copy_((live & ~done).narrow(t_dim, 0, steps - 1)
+                                              & live.narrow(t_dim, 1, steps - 1))
+    last = live & ~carried
+    obs = data.get((group, "observation"))[live].select(*critic.in_keys)
+    next_obs = data.get(("next", group, "observation"))[last].select(*critic.in_keys)
     n = obs.batch_size[0]
-    both = torch.cat([obs.select(*critic.in_keys), next_obs.select(*critic.in_keys)], 0)
-    values = critic(both).get("state_value")
+    values = critic(torch.cat([obs, next_obs], 0)).get("state_value")
     zeros = torch.zeros(*live.shape, 1, device=values.device)
-    data.set((group, "state_value"), zeros.masked_scatter(live.unsqueeze(-1), values[:n]))
-    data.set(("next", group, "state_value"), zeros.masked_scatter(live.unsqueeze(-1), values[n:]))
+    value = zeros.masked_scatter(live.unsqueeze(-1), values[:n])
+    following = torch.zeros_like(value)
+    following.narrow(t_dim, 0, steps - 1).copy_(value.narrow(t_dim, 1, steps - 1))
+    next_value = torch.where(carried.unsqueeze(-1), following, zeros).masked_scatter(last.unsqueeze(-1), values[n:])
+    data.set((group, "state_value"), value)
+    data.set(("next", group, "state_value"), next_value)
 
 
 def make_gae(gamma: float, lmbda: float, group: str = GROUP) -> Any:
