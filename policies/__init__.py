@@ -1,25 +1,44 @@
 """Driving policies: TensorDict actor/critic modules that read the MPPReplay observation.
 
 `make_actor_critic(space_or_spec, action_spec, kind="set"|"mlp", use_prediction=True)` builds them;
-`save_policy`/`load_policy` store them with their config; `deterministic()` evaluates without sampling.
+`save_policy`/`load_policy` store them with their config; `deterministic()` evaluates without sampling;
+`load_inference_actor` runs a checkpoint's deterministic actor as plain PyTorch (no TorchRL import).
 Imports neither `mpp_env.envs` nor `train` (the layering rule).
 """
 
-from policies.checkpoint import load_policy, save_policy
-from policies.factory import PolicyConfig, actor_critic_from_config, make_actor_critic
-from policies.heads import deterministic
-from policies.observation import ObservationLayout
-from policies.qvalue import QValue, copy_actor_encoder, qvalue_network
+from __future__ import annotations
 
-__all__ = [
-    "ObservationLayout",
-    "PolicyConfig",
-    "QValue",
-    "actor_critic_from_config",
-    "copy_actor_encoder",
-    "deterministic",
-    "load_policy",
-    "make_actor_critic",
-    "qvalue_network",
-    "save_policy",
-]
+import importlib
+from typing import Any
+
+# Public name -> the submodule that defines it, loaded on first use (PEP 562): importing TorchRL and TensorDict
+# costs ~3 s (tensordict imports torch._dynamo), which `policies.inference` alone does not need.
+_EXPORTS = {
+    "InferenceActor": "inference",
+    "ObservationLayout": "observation",
+    "PolicyConfig": "factory",
+    "QValue": "qvalue",
+    "actor_critic_from_config": "factory",
+    "copy_actor_encoder": "qvalue",
+    "deterministic": "heads",
+    "load_inference_actor": "inference",
+    "load_policy": "checkpoint",
+    "make_actor_critic": "factory",
+    "qvalue_network": "qvalue",
+    "save_policy": "checkpoint",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -5,13 +5,15 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
-from torchrl.modules import ProbabilisticActor, ValueOperator
 
 from mpp_env.checkpoint_io import load_checkpoint
 from policies.factory import PolicyConfig, actor_critic_from_config
+
+if TYPE_CHECKING:
+    from torchrl.modules import ProbabilisticActor, ValueOperator
 
 # 2: MPPReplay observation version 2 (no logged position in `ego`) and forecasts read per agent row.
 CHECKPOINT_VERSION = 2
@@ -59,15 +61,9 @@ def save_policy(
     return path
 
 
-def load_policy(
-    path: str | os.PathLike[str], map_location: str | torch.device = "cpu"
-) -> tuple[ProbabilisticActor, ValueOperator, dict[str, Any]]:
-    """(actor, critic, extra) from `save_policy`'s file; the critic keeps fresh weights if none were saved.
-
-    Raises FileNotFoundError for a missing file and PolicyCheckpointError (a ValueError naming the file)
-    for anything else that is not a loadable policy checkpoint: unreadable, another kind of checkpoint
-    (a predictor's), another version, or a config or weights that do not build the policy.
-    """
+def read_policy_payload(path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """`save_policy`'s payload (version, config, actor and critic weights, extra), checked: FileNotFoundError for a
+    missing file, PolicyCheckpointError (naming the file) for one that is not a policy checkpoint of this version."""
     path = Path(path)
     try:
         payload = load_checkpoint(path, "policy checkpoint", map_location)
@@ -82,13 +78,35 @@ def load_policy(
         raise PolicyCheckpointError(
             f"{path}: not a policy checkpoint of version {CHECKPOINT_VERSION}, found {found}{hint}"
         )
+    return payload
+
+
+def load_policy(
+    path: str | os.PathLike[str], map_location: str | torch.device = "cpu"
+) -> tuple[ProbabilisticActor, ValueOperator, dict[str, Any]]:
+    """(actor, critic, extra) from `save_policy`'s file; the critic keeps fresh weights if none were saved.
+
+    Raises FileNotFoundError for a missing file and PolicyCheckpointError (a ValueError naming the file)
+    for anything else that is not a loadable policy checkpoint: unreadable, another kind of checkpoint
+    (a predictor's), another version, or a config or weights that do not build the policy.
+    """
+    path = Path(path)
+    payload = read_policy_payload(path, map_location)
     try:
         actor, critic = actor_critic_from_config(PolicyConfig.from_dict(payload["config"]))
         actor.load_state_dict(payload["actor"])
         if payload.get("critic") is not None:
             critic.load_state_dict(payload["critic"])
-    except (TypeError, KeyError, ValueError, RuntimeError, AttributeError) as e:
-        reason = " ".join(f"{type(e).__name__}: {e}".split())
-        message = f"{path}: a policy checkpoint whose config or weights do not load ({reason})"
-        raise PolicyCheckpointError(message) from e
+    except LOAD_ERRORS as e:
+        raise weights_error(path, e) from e
     return actor, critic, dict(payload.get("extra") or {})
+
+
+# What building a policy from a checkpoint's config and weights raises when they do not fit each other.
+LOAD_ERRORS = (TypeError, KeyError, ValueError, RuntimeError, AttributeError)
+
+
+def weights_error(path: str | os.PathLike[str], e: Exception) -> PolicyCheckpointError:
+    """The error for a checkpoint whose config or weights do not build the policy, naming the file and why."""
+    reason = " ".join(f"{type(e).__name__}: {e}".split())
+    return PolicyCheckpointError(f"{path}: a policy checkpoint whose config or weights do not load ({reason})")

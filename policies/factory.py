@@ -8,15 +8,16 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from torch import nn
-from torchrl.modules import ProbabilisticActor, ValueOperator
 
-from policies.heads import categorical_actor, tanh_normal_actor, value_critic
 from policies.mlp import MLPEncoder
 from policies.observation import ObservationLayout
 from policies.set_policy import SetEncoder
+
+if TYPE_CHECKING:  # TorchRL is imported where the actor and critic are built, not by the config or the encoders
+    from torchrl.modules import ProbabilisticActor, ValueOperator
 
 KINDS = ("set", "mlp")
 
@@ -89,6 +90,8 @@ def make_encoder(config: PolicyConfig) -> nn.Module:
 
 def actor_critic_from_config(config: PolicyConfig) -> tuple[ProbabilisticActor, ValueOperator]:
     """Actor and critic for `config` (each carries it as `.policy_config`)."""
+    from policies.heads import categorical_actor, tanh_normal_actor, value_critic
+
     a = config.action
     if a["type"] == "continuous":
         import torch

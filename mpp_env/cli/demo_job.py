@@ -65,11 +65,9 @@ def shipped_checkpoint(name: str) -> Path:
 
 
 def policy_action(actor: Any) -> Controller:
-    """A single gym observation dict -> the actor's deterministic action (batch of one, as TorchRL nests keys)."""
+    """A single gym observation dict -> the actor's deterministic action (`policies.InferenceActor`: plain PyTorch,
+    no TorchRL import; a batch of one, keys nested as the observation nests them)."""
     import torch
-    from tensordict import TensorDict
-
-    from policies import deterministic  # lazy: the demo is the top of the stack (see the module docstring)
 
     def to_tensor(value: Any) -> Any:
         if isinstance(value, dict):
@@ -78,9 +76,7 @@ def policy_action(actor: Any) -> Controller:
         return t.to(torch.float32) if t.dtype == torch.float64 else t
 
     def act(obs: Any, info: dict[str, Any]) -> np.ndarray:
-        td = TensorDict(to_tensor(obs), batch_size=[1])
-        with deterministic():
-            return actor(td)["action"][0].numpy()
+        return actor(to_tensor(obs))[0].numpy()
 
     return act
 
@@ -114,10 +110,11 @@ def load_controller(name: str = "policy") -> tuple[Any | None, str]:
     if file is None:
         return None, ""
     try:
-        from policies import load_policy  # lazy: mpp_env must not import policies at module import time
+        # Lazy: mpp_env must not import policies at module import time. The inference actor gives the TorchRL
+        # actor's deterministic actions (tests/test_policies_inference.py) without importing TorchRL (~3 s).
+        from policies import load_inference_actor
 
-        path = shipped_checkpoint(file)
-        actor, _, _ = load_policy(path)
+        actor = load_inference_actor(shipped_checkpoint(file))
     except Exception as e:  # no torch policy stack, missing or unreadable file: the demo still runs
         return None, f"shipped policy {file} cannot be loaded ({type(e).__name__}: {e})"
     return actor, f"{name} ({file})"
