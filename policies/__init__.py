@@ -8,8 +8,7 @@ Imports neither `mpp_env.envs` nor `train` (the layering rule).
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from mpp_env.lazy_exports import lazy_exports
 
 # Public name -> the submodule that defines it, loaded on first use (PEP 562): importing TorchRL and TensorDict
 # costs ~3 s (tensordict imports torch._dynamo), which `policies.inference` alone does not need.
@@ -31,14 +30,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

@@ -319,3 +319,13 @@ def tiny_predictor(horizon: int = 20, seed: int = 0):
     cfg = dataclasses.replace(PredictorConfig.preset("small"), num_heads=1, num_anchors=6, aggregation="topk",
                               horizon=horizon)
     return MultiPathPP(cfg).eval()
+
+
+def modules_loaded_after(code: str, modules: tuple[str, ...]) -> list[bool]:
+    """Whether each of `modules` is imported after running `code` in a fresh interpreter (import-cost tests)."""
+    import subprocess
+    import sys
+
+    probe = f"{code}\nimport sys\nprint(*[m in sys.modules for m in {list(modules)!r}])"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout.split()
+    return [word == "True" for word in out]

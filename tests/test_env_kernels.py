@@ -3,11 +3,9 @@ path_position / bicycle step / selection code), bit for bit, and image loads aga
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import numpy as np
 import pytest
+from helpers import modules_loaded_after
 
 import mpp_env
 from mpp_env.data.random_scenario import random_scenario
@@ -248,8 +246,7 @@ def test_search_radius_equals_the_argsort_walk():
 
 def test_env_kernels_import_without_torch():
     # The demo's kernel-compiling helper imports these; mpp_env.predictor's names load lazily, so torch stays out.
-    code = ("import sys, mpp_env.envs.kernels, mpp_env.predictor.road_kernels, mpp_env.predictor; "
-            "print('torch' in sys.modules); from mpp_env.predictor import PredictorConfig; "
-            "print('torch' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    assert out == ["False", "False"]
+    assert modules_loaded_after("import mpp_env.envs.kernels, mpp_env.predictor.road_kernels, mpp_env.predictor",
+                                ("torch",)) == [False]
+    assert modules_loaded_after("from mpp_env.predictor import PredictorConfig", ("torch",)) == [False]
+    assert modules_loaded_after("from mpp_env.predictor import MultiPathPP", ("torch",)) == [True]

@@ -1,12 +1,10 @@
 """policies.inference: a checkpoint's deterministic actor as plain PyTorch gives the TorchRL actor's actions
 (under `deterministic()`) exactly, and loads without importing TorchRL or TensorDict."""
 
-import subprocess
-import sys
-
 import pytest
 import torch
 from gymnasium import spaces
+from helpers import modules_loaded_after
 from test_policies import ACTION_SPACE, observation_space, observation_td
 
 from policies import deterministic, load_inference_actor, load_policy, make_actor_critic, save_policy
@@ -75,8 +73,8 @@ def test_a_file_that_is_not_a_policy_is_named_in_the_error(tmp_path):
 
 
 def test_loading_the_inference_actor_imports_neither_torchrl_nor_tensordict():
-    code = ("import sys; from policies import load_inference_actor; from mpp_env.cli.demo_job import shipped_checkpoint; "
-            "load_inference_actor(shipped_checkpoint('set_aware.pt')); "
-            "print('torchrl' in sys.modules, 'tensordict' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    assert out == ["False", "False"]
+    code = ("from policies import load_inference_actor\nfrom mpp_env.cli.demo_job import shipped_checkpoint\n"
+            "load_inference_actor(shipped_checkpoint('set_aware.pt'))")
+    assert modules_loaded_after(code, ("torchrl", "tensordict")) == [False, False]
+    code = code.replace("load_inference_actor", "load_policy")  # the TorchRL actor, for contrast
+    assert modules_loaded_after(code, ("torchrl", "tensordict")) == [True, True]

@@ -12,8 +12,7 @@ kernels (the closest road segments, the mixture aggregation).
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from mpp_env.lazy_exports import lazy_exports
 
 # Public name -> the submodule that defines it. Loaded on first use (PEP 562), so that importing a torch-free
 # submodule (road_kernels, config, road_index: what the env's numba kernels and the demo's kernel-compiling helper
@@ -32,14 +31,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
