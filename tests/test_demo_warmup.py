@@ -113,8 +113,8 @@ def test_processes_sharing_claims_compile_each_kernel_once(tmp_path) -> None:
 
 _RECORD = """
 import json
-from mpp_env.cli.demo_kernels import _record_cold_demo
-print(json.dumps(_record_cold_demo()))
+from mpp_env.cli.demo_job import record_demo_kernels
+print(json.dumps(record_demo_kernels()))
 """
 
 

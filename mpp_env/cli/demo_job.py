@@ -420,3 +420,15 @@ def run_demo(
         print(f"wrote {path} ({path.stat().st_size / 1024:.0f} KiB)")
     print(f"{result['mode']}: {len(frames)} frames; " + ", ".join(f"{k} {v:.2f} s" for k, v in timings.items()))
     return result
+
+
+def record_demo_kernels() -> list[Any]:
+    """The kernels a demo episode calls, recorded from a cold run of it in this process, costliest first (what
+    `python -m mpp_env.cli.demo_kernels` writes into demo_kernel_list.py; run it with an empty NUMBA_CACHE_DIR)."""
+    import tempfile
+
+    from mpp_env.cli.demo_kernels import record_kernel_calls
+
+    with tempfile.TemporaryDirectory() as out, record_kernel_calls() as calls:
+        run_demo(out, use_env=True, controller="policy", warm_up=False)
+    return sorted(calls, key=lambda k: -k[3])

@@ -137,22 +137,13 @@ def compile_kernels(claims: str | os.PathLike[str] | None = None, kernels: list[
     return done
 
 
-def _record_cold_demo() -> list[Kernel]:
-    """The kernels a demo episode calls, from a cold run of it in this process (costliest first)."""
-    from mpp_env.cli.demo_job import run_demo
-
-    with tempfile.TemporaryDirectory() as out, record_kernel_calls() as calls:
-        run_demo(out, use_env=True, controller="policy", warm_up=False)
-    return sorted(calls, key=lambda k: -k[3])
-
-
 def write_kernel_list(path: Path | None = None) -> Path:
     """Record a cold demo episode in a subprocess with an empty NUMBA_CACHE_DIR and write demo_kernel_list.py."""
     path = path or Path(__file__).with_name("demo_kernel_list.py")
     with tempfile.TemporaryDirectory() as cache:
         env = {**os.environ, "NUMBA_CACHE_DIR": cache, "SDL_VIDEODRIVER": "dummy"}
-        code = ("import json; from mpp_env.cli.demo_kernels import _record_cold_demo; "
-                "print(json.dumps(_record_cold_demo()))")
+        code = ("import json; from mpp_env.cli.demo_job import record_demo_kernels; "
+                "print(json.dumps(record_demo_kernels()))")
         out = subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, text=True)
     kernels = json.loads(out.stdout.strip().splitlines()[-1])
     lines = [f"    ({m!r}, {n!r}, {s!r}, {c:.1f})," for m, n, s, c in kernels]
