@@ -28,7 +28,6 @@ from mpp_env.sim.state import SimState, put_scene, single_scene, stack_scenes
 _MAP_CACHE_SIZE = 256
 _PREPARED_CACHE_SIZE = 256
 _IMAGE_CACHE_BYTES = 256 * 2**20  # loaded-slot images (~0.3 MB each on the default data)
-TIE_BREAK = kernels.TIE_BREAK  # metres per index: breaks exact distance ties deterministically
 _KINEMATIC_LIMITS = cl.KinematicLimits()
 _CURRENT_FIELDS = ("xy", "heading", "speed", "valid")
 
@@ -47,14 +46,6 @@ def to_frame(xy: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> np.ndar
     s = np.sin(heading).reshape(heading.shape + (1,) * extra)
     d = xy - o
     return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
-
-
-def rotate_vectors(v: np.ndarray, heading: np.ndarray) -> np.ndarray:
-    """Vectors [B,A,...,2] rotated by -heading [B,A] (into the frames)."""
-    extra = v.ndim - heading.ndim - 1
-    c = np.cos(heading).reshape(heading.shape + (1,) * extra)
-    s = np.sin(heading).reshape(heading.shape + (1,) * extra)
-    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], -1)
 
 
 def choose_controlled(sc: Scenario, agent: str | int, rng: np.random.Generator, cap: int = 1) -> np.ndarray:
@@ -515,12 +506,6 @@ class SceneBatch:
                                                        take(self.paths.desired_speed, self.ctrl))
 
     # ---- controlled-agent views -----------------------------------------------------------
-    def ctrl_at(self, name: str, offset: int = 0) -> np.ndarray:
-        """State field `name` of the controlled agents at each scene's step + offset (clipped) [B,A,...]."""
-        arr = getattr(self.state, name)
-        t = np.minimum(np.maximum(self.state.step + offset, 0), arr.shape[2] - 1)
-        return arr[self._scene_of_slot, self.ctrl_track, t[:, None]]
-
     def ctrl_log_now(self) -> tuple[np.ndarray, np.ndarray]:
         """The controlled agents' logged position [B,A,2] and validity [B,A] at each scene's current step."""
         t = self.state.step[:, None]
@@ -563,16 +548,7 @@ class SceneBatch:
         # Agents done in a multi-agent episode (not `active`) keep their candidates until their slot is reloaded.
         if kernels.refresh_candidates(xy, self.active, force, self.map.kernel_arrays(), IS_LANE, IS_ROAD_EDGE, p,
                                       self.candidates.kernel_arrays()):
-            self._now.pop("candidates", None)
             self._now.pop("cand_distance", None)
-
-    def candidate_segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Candidate segments of each controlled agent: a, b [B,A,C,2], type [B,A,C], mask [B,A,C]."""
-        hit = self._now.get("candidates")
-        if hit is None:
-            hit = self._now["candidates"] = (self.candidates.a, self.candidates.b, self.candidates.type,
-                                             self.candidates.mask & self.active[..., None])
-        return hit
 
     # ---- stepping -----------------------------------------------------------------------
     def expert_action(self) -> np.ndarray:
