@@ -22,13 +22,11 @@ _ACTOR_PREFIX = "module.0.module."
 
 
 def _lookup(obs: Mapping[str, Any], key: Key) -> torch.Tensor:
-    """obs[key] for a flat or nested (tuple) observation key."""
-    if isinstance(key, tuple):
-        value: Any = obs
-        for part in key:
-            value = value[part]
-        return value
-    return obs[key]
+    """obs[key] for an observation key (a path: ("ego",), ("prediction", "means"))."""
+    value: Any = obs
+    for part in key:
+        value = value[part]
+    return value
 
 
 class InferenceActor(nn.Module):
