@@ -43,15 +43,17 @@ def main() -> None:
     parser.add_argument("--png", default="runs/selfplay_heldout.png", help="where --compare writes its figure")
     parser.add_argument("--by-uncontrolled", action="store_true", help="collision rate by uncontrolled tracks")
     parser.add_argument("--sim-agents", default="log", help="what drives the uncontrolled tracks (--by-uncontrolled)")
+    parser.add_argument("--late-entrants", default="replay", choices=("replay", "remove"),
+                        help="tracks entering after the first step (--by-uncontrolled, --heldout)")
     args = parser.parse_args()
     if args.by_uncontrolled:
-        collisions_by_uncontrolled(args.init, args.sim_agents)
+        collisions_by_uncontrolled(args.init, args.sim_agents, args.late_entrants)
         return
     if args.compare:
         compare_runs(dict(item.split("=", 1) for item in args.compare), args.png)
         return
     if args.heldout > 0:
-        heldout_spread(args.init, args.heldout, args.perturb, args.seed)
+        heldout_spread(args.init, args.heldout, args.perturb, args.seed, args.late_entrants)
         return
 
     from mpp_env.data.store import ScenarioStore
@@ -100,16 +102,17 @@ def main() -> None:
           f"(mean {valid.mean():.3f}) over {len(valid)} iterations")
 
 
-def collisions_by_uncontrolled(init: str, sim_agents: str = "log") -> None:
+def collisions_by_uncontrolled(init: str, sim_agents: str = "log", late_entrants: str = "replay") -> None:
     """Held-out collision rate per vehicle of the policy at `init`, by the number of uncontrolled tracks of a scene
-    (those replay their log, or follow the env's `sim_agents` model: idm reacts to the vehicle ahead)."""
+    (those replay their log, or follow the env's `sim_agents` model: idm reacts to the vehicle ahead; a track that
+    enters after the first step always replays its log, or with `late_entrants="remove"` never exists)."""
     from mpp_env.data.store import ScenarioStore
     from policies import load_policy
     from train.common import observation_to_td, split_store
     from train.mappo import Config, actor_controller, env_kwargs, evaluation_env
 
     torch.set_num_threads(1)
-    cfg = Config(predictor="none")
+    cfg = Config(predictor="none", late_entrants=late_entrants)
     store = ScenarioStore(cfg.data)
     _, eval_ids = split_store(store, cfg.holdout_fraction)
     scenes = [store.get(i) for i in eval_ids]
@@ -161,7 +164,7 @@ def compare_runs(runs: dict[str, str], png: str) -> None:
     print(f"wrote {png}")
 
 
-def heldout_spread(init: str, copies: int, perturb: float, seed: int) -> None:
+def heldout_spread(init: str, copies: int, perturb: float, seed: int, late_entrants: str = "replay") -> None:
     """Print the held-out metrics of the policy at `init` and of `copies` weight-perturbed copies, then their spread."""
     import copy
     import os
@@ -172,7 +175,7 @@ def heldout_spread(init: str, copies: int, perturb: float, seed: int) -> None:
     from train.mappo import Config, actor_controller, env_kwargs, evaluate_batched, evaluation_env
 
     torch.set_num_threads(1)
-    cfg = Config(predictor="none")
+    cfg = Config(predictor="none", late_entrants=late_entrants)
     store = ScenarioStore(cfg.data)
     _, eval_ids = split_store(store, cfg.holdout_fraction)
     actor, _, _ = load_policy(init)

@@ -245,3 +245,36 @@ def test_torchrl_face_passes_check_env_specs_and_resets_per_scene(scenes):
     assert (td["next", GROUP, "reward"].squeeze(-1)[~live] == 0).all()
     same = seeded_rollout(MPPMultiAgentTorchEnv(3, 6, data=scenes, **BLIND))
     torch.testing.assert_close(same["next", GROUP, "reward"], td["next", GROUP, "reward"])  # seeded: same rollout
+
+
+def late_tracks(sc) -> np.ndarray:
+    """Track indices not valid at the scenario's first step that its log has later (they enter the scene)."""
+    t0 = sc.current_index
+    return np.nonzero(~sc.valid[:, t0] & sc.valid[:, t0 + 1:].any(1))[0]
+
+
+@pytest.mark.parametrize("late_entrants", ["replay", "remove"])
+def test_late_entrants_replay_their_log_or_never_exist(scenes, late_entrants):
+    """`replay`: a track entering later appears at its first logged step; `remove` (GPUDrive / PufferDrive): never,
+    so no vehicle observes it, while the controlled vehicles and the tracks valid at the start are the same."""
+    sc = next(s for s in scenes if late_tracks(s).size)
+    late = late_tracks(sc)
+    env = mpp_env.make_multi_agent_vec(1, 8, data=[sc], late_entrants=late_entrants, terminate_on=(), **BLIND)
+    ref = mpp_env.make_multi_agent_vec(1, 8, data=[sc], terminate_on=(), **BLIND)
+    _, info = env.reset(seed=0)
+    _, ref_info = ref.reset(seed=0)
+    np.testing.assert_array_equal(info["agent_index"], ref_info["agent_index"])
+    seen_late = 0
+    for act in action_sequence(sc.num_steps - sc.current_index - 1, 1, 8) * 0:
+        env.step(act)
+        st = env.engine.state
+        seen_late += int(st.valid[0, late, st.step[0]].sum())
+        if late_entrants == "remove":
+            start_valid = sc.valid[:, sc.current_index]
+            np.testing.assert_array_equal(st.valid[0, :sc.num_tracks, st.step[0]] & ~start_valid, False)
+    assert (seen_late > 0) == (late_entrants == "replay")
+
+
+def test_late_entrants_bad_value_is_named():
+    with pytest.raises(ValueError, match="late_entrants 'drop'.*replay or remove"):
+        mpp_env.make_multi_agent_vec(1, 2, late_entrants="drop", **BLIND)

@@ -73,6 +73,7 @@ class Config(PPOSettings, SceneSplitSettings):
     reward: str = SELF_PLAY_REWARD  # comma-separated weights over mpp_env's DEFAULT_REWARD ("" = the env's own)
     num_scenes: int = 16  # scenes stepped together per collector process
     max_controlled: int = 32  # vehicle slots per scene (the group's size); more vehicles are not controlled
+    late_entrants: str = "replay"  # tracks entering after the first step: replay (their log) | remove (never exist)
     collector_kind: str = "auto"  # single | multi (auto: single for 1 worker, else multi)
     collector_workers: int = 1  # collection processes, num_scenes scenes each
     max_eval_scenarios: int = 12  # held-out scenarios per evaluation (0 = all)
@@ -93,6 +94,7 @@ def env_kwargs(cfg: Config, use_prediction: bool) -> dict[str, Any]:
     predictor = None if cfg.predictor.lower() == "none" or not use_prediction else cfg.predictor
     return {"predictor": predictor, "observation": {"prediction": bool(use_prediction)},
             "forecast_every": cfg.forecast_every, "max_controlled": cfg.max_controlled,
+            "late_entrants": cfg.late_entrants,
             "terminate_on": tuple(t for t in cfg.terminate_on.split(",") if t), "reward": reward_weights(cfg.reward)}
 
 

@@ -21,7 +21,7 @@ from mpp_env.metrics import closed_loop as cl
 from mpp_env.sim import agents as sim_agents
 from mpp_env.sim.arrays import gather
 from mpp_env.sim.dynamics import AgentPose, expert_action, make_dynamics, valid_index
-from mpp_env.sim.state import SimState, put_scene, single_scene, stack_scenes
+from mpp_env.sim.state import SimState, put_scene, remove_late_entrants, single_scene, stack_scenes
 
 # Per-scenario caches: 256 holds the whole default dataset (240 scenes, about 0.5 MB each prepared);
 # a WOMD-sized map is ~1.5 MB.
@@ -293,6 +293,8 @@ class SceneBatch:
         mask[ctrl] = True
         simulated = ~mask & sc.valid[:, sc.current_index] & (self.cfg.sim_agents != "log")
         single = single_scene(sc, mask, simulated)
+        if self.cfg.late_entrants == "remove":
+            remove_late_entrants(single, sc.current_index)
         one = stack_scenes([single])
         paths = sim_agents.logged_paths(one)
         s0, v0 = sim_agents.idm_start(one, paths)

@@ -21,6 +21,10 @@ OBSERVATION_PARTS = ("ego", "agents", "road", "route", "traffic_lights", "predic
 OFF_BY_DEFAULT = ("log_position",)
 # The reward's terms and default weights live in reward.py (imported here for the option checks).
 TERMINATIONS = ("collision", "offroad", "goal")
+# What becomes of the tracks not valid at the episode's first step (they enter the log later): `replay` (they appear
+# where and when the log has them and replay it, as in Waymax) or `remove` (they never exist, as in GPUDrive and
+# PufferDrive, which create only the entities valid at the first step).
+LATE_ENTRANTS = ("replay", "remove")
 
 
 # Integer options and their smallest allowed value; positive real options.
@@ -48,6 +52,7 @@ class EnvConfig:
     predictor: Any = "default"
     agent: str | int = "sdc"
     sim_agents: str = "log"
+    late_entrants: str = "replay"
     dynamics: Any = "bicycle"
     reward: dict[str, float] = field(default_factory=dict)
     observation: dict[str, bool] = field(default_factory=dict)
@@ -100,6 +105,8 @@ class EnvConfig:
             raise ValueError(f"unknown terminate_on {sorted(bad)}; known: {', '.join(TERMINATIONS)}")
         if self.sim_agents not in ("log", "idm", "constant_velocity", "predictor"):
             raise ValueError(f"unknown sim_agents {self.sim_agents!r}; use log, idm, constant_velocity or predictor")
+        if self.late_entrants not in LATE_ENTRANTS:
+            raise ValueError(f"unknown late_entrants {self.late_entrants!r}; use {' or '.join(LATE_ENTRANTS)}")
         self.road_candidates = max(self.road_candidates, 2 * self.max_road_segments)
 
     @property

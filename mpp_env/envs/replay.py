@@ -31,6 +31,8 @@ class MPPReplay(gym.Env):
         (no `prediction` observation).
       agent: `sdc`, a track index, or `random` (a tracks_to_predict vehicle drawn per reset).
       sim_agents: `log` (replay), `idm`, `constant_velocity` or `predictor` for the other agents.
+      late_entrants: the tracks not valid at the first step: `replay` (they appear when their log has them and
+        replay it, as in Waymax; the default) or `remove` (they never exist, as in GPUDrive and PufferDrive).
       dynamics: `bicycle` (acceleration, curvature) or `delta` (dx, dy, dyaw); actions in [-1, 1].
       reward: weights of the terms (see `mpp_env.envs.reward`: terms, clips and default weights).
       observation: {part: bool} to switch parts off (`{"prediction": False}`: prediction-blind), or the opt-in

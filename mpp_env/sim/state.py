@@ -131,6 +131,15 @@ def single_scene(sc: Scenario, controlled: np.ndarray, simulated: np.ndarray) ->
     return out
 
 
+def remove_late_entrants(scene: dict[str, np.ndarray], start: int) -> None:
+    """Make the tracks not valid at step `start` never valid in a single_scene dict (in place): they do not exist in
+    the episode, as in GPUDrive and PufferDrive, instead of appearing later and replaying their log."""
+    absent = ~scene["log_valid"][:, start]
+    scene["log_valid"][absent] = False
+    scene["valid"][absent] = False
+    scene["simulated"][absent] = False
+
+
 def stack_scenes(scenes: list[dict[str, np.ndarray]], num_agents: int = 0, num_steps: int = 0) -> SimState:
     """A SimState from single-scene field dicts, padded to the largest N and T (or the given minimum)."""
     n = max([num_agents] + [len(s["agent_mask"]) for s in scenes])
