@@ -7,6 +7,7 @@ user has). With it, for 16 scenes forecasting every step, the env's agent-foreca
 predictor's alone (features + forward) on the same rows, and each env's memory.
 
     python benchmarks/env_throughput.py [--seconds 2] [--rounds 3] [--threads N] [--predictor default|random|PATH]
+    python benchmarks/env_throughput.py --modes off --batches 16 --data default   # only: no prediction, 16 scenes
     python benchmarks/env_throughput.py --thread-rounds 6   # only: the predictor-thread comparison below
     python benchmarks/env_throughput.py --profile 8         # only: where a forecasting step's CPU goes
     python benchmarks/env_throughput.py --aware-blind 3     # only: aware vs blind benchmark episode cost
@@ -388,6 +389,8 @@ def main() -> None:
     parser.add_argument("--cold", action="store_true",
                         help="do not load every scenario once before measuring (per-scenario caches start empty)")
     parser.add_argument("--no-share", action="store_true", help="skip the env-vs-predictor forecasts/s comparison")
+    parser.add_argument("--modes", default="off,every step,every 5",
+                        help="which prediction modes to measure (comma-separated: off, every step, every 5)")
     parser.add_argument("--profile", type=float, default=0.0, metavar="SECONDS",
                         help="only: where a forecasting step's CPU goes (16 scenes, every step), this many seconds "
                              "with and without terminations")
@@ -445,6 +448,10 @@ def main() -> None:
                         "not)\n"))
     modes = {"off": dict(predictor=None), "every step": dict(predictor=predictor, forecast_every=1),
              "every 5": dict(predictor=predictor, forecast_every=5)}
+    wanted = [m.strip() for m in args.modes.split(",")]
+    if unknown := set(wanted) - set(modes):
+        parser.error(f"unknown --modes {sorted(unknown)}; known: {', '.join(modes)}")
+    modes = {m: modes[m] for m in wanted}
     alternating_table(groups, [int(x) for x in args.batches.split(",")], modes, args.rounds, args.seconds,
                       args.warmup, hw, not args.no_share, not args.cold)
     print("\ntargets (issue 16; make_vec(16) on the default data, x highway-fast-v0's simulated s/s): off >= 80x, "
