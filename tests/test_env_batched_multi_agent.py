@@ -278,3 +278,25 @@ def test_late_entrants_replay_their_log_or_never_exist(scenes, late_entrants):
 def test_late_entrants_bad_value_is_named():
     with pytest.raises(ValueError, match="late_entrants 'drop'.*replay or remove"):
         mpp_env.make_multi_agent_vec(1, 2, late_entrants="drop", **BLIND)
+
+
+def test_a_vehicle_whose_log_ends_early_is_truncated_there_and_leaves_the_scene(scenes):
+    """A vehicle that leaves the logged scene before its end (a roundabout exit) is done at its last logged step,
+    not driven on past it (where it would stand in the others' way)."""
+    env = mpp_env.make_multi_agent_vec(1, 32, data=scenes, autoreset_mode="disabled", terminate_on=(), **BLIND)
+    for sc in scenes:
+        _, info = env.reset(options={"scenarios": [sc.scenario_id]})
+        tracks = info["agent_index"][0]
+        last = np.array([np.nonzero(sc.valid[i])[0].max() if i >= 0 else -1 for i in tracks])
+        early = (tracks >= 0) & (last < sc.num_steps - 1)
+        if early.any():
+            break
+    else:
+        raise AssertionError("the fixture's scenes should hold a vehicle whose log ends before the scene's")
+    done_at = np.full(32, -1)
+    while env.mask.any():
+        _, _, terminated, truncated, info = env.step(np.zeros((1, 32, 2), np.float32))
+        assert not terminated.any()
+        done_at[truncated[0]] = info["step"][0]
+    np.testing.assert_array_equal(done_at[early], last[early])
+    np.testing.assert_array_equal(done_at[(tracks >= 0) & ~early], sc.num_steps - 1)

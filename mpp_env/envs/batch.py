@@ -643,7 +643,9 @@ class SceneBatch:
         for name in cfg.terminate_on:
             terminated |= step_metrics["goal_reached" if name == "goal" else name]
         terminated &= active
-        truncated = np.broadcast_to(st.done[:, None], active.shape) & active & ~terminated
+        # A vehicle's episode ends with its own log (one that leaves the scene early, as at a roundabout exit, is
+        # not driven on past where its log ends), or the scene's.
+        truncated = (st.done[:, None] | (st.step[:, None] >= c.last_valid)) & active & ~terminated
         if self.predictor is not None:
             self.predictor.after_step(self)
         return {"reward": reward, "terms": terms, "terminated": terminated, "truncated": truncated,

@@ -4,10 +4,11 @@ observations, rewards and dones as `[B, A, ...]` arrays and an agent mask.
 
 It is the trainers' face of the multi-agent env; `mpp_env.parallel_env` stays the per-agent (PettingZoo) face of
 one scene. Semantics per vehicle are the parallel env's: a vehicle that collides (or leaves the road, with
-`terminate_on`) or reaches the end of its log is done and removed from its scene; a scene is done when every
-one of its vehicles is, and then (autoreset) draws its next scenario within the same step. Forecasts come from
-the engine's Forecaster: one predictor call per step for every agent any controlled vehicle observes, each
-vehicle reading them in its own frame (`forecast_every`, `observation={"prediction": False}` as in MPPReplay).
+`terminate_on`) or reaches the end of its own log (its last logged step) is done and removed from its scene; a
+scene is done when every one of its vehicles is, and then (autoreset) draws its next scenario within the same step.
+Forecasts come from the engine's Forecaster: one predictor call per step for every agent any controlled vehicle
+observes, each vehicle reading them in its own frame (`forecast_every`, `observation={"prediction": False}` as in
+MPPReplay).
 """
 
 from __future__ import annotations

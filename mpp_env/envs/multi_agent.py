@@ -1,7 +1,7 @@
 """MPPParallelEnv: a PettingZoo ParallelEnv in which a policy drives every eligible vehicle of a scene
 (valid at the start with a logged future, sdc first, up to `max_controlled`), each observing in its
 own frame. Agents are named `vehicle_0` ... in that order; an agent that collides, leaves the road
-(with terminate_on) or reaches the end of the log is done and removed from the scene."""
+(with terminate_on) or reaches the end of its own log (its last logged step) is done and removed from the scene."""
 
 from __future__ import annotations
 

@@ -41,7 +41,8 @@ class MPPReplay(gym.Env):
         predictor's is an error); forecast_every: steps between predictor refreshes.
       max_agents (K), max_road_segments (P), render_mode (`rgb_array` or `human`),
       and the other EnvConfig fields (terminate_on, goal_radius, route_points, ...).
-    Episodes run from the scenario's current_index to the end of its log (truncated there).
+    Episodes run from the scenario's current_index to the end of the controlled vehicle's log (truncated there: the
+    scene's last step, or the vehicle's last logged step where it leaves the scene earlier).
     `reset(options={"scenario": id})` picks a scenario; otherwise one is drawn with the env's seed.
     """
 
