@@ -16,7 +16,15 @@ from mpp_env.envs.config import EnvConfig
 from mpp_env.metrics import closed_loop as cl
 from mpp_env.sim.agents import LoggedPaths, path_position
 from mpp_env.sim.arrays import float_mod, wrap_angle_value
-from mpp_env.sim.dynamics import AgentPose, BicycleModel
+from mpp_env.sim.dynamics import (
+    AgentPose,
+    BicycleModel,
+    PoseArrays,
+    bicycle_expert_rows,
+    bicycle_step_rows,
+    expert_action,
+    valid_index,
+)
 
 RNG = np.random.default_rng(0)
 
@@ -123,6 +131,36 @@ def test_bicycle_step_and_float_mod_match_numpy():
     for a in np.concatenate([RNG.uniform(-30, 30, 200), [0.0, -0.0, np.pi, -np.pi, 2 * np.pi]]):
         want = np.float64(a) % (2 * np.pi)
         assert float_mod(a, 2 * np.pi) == want and np.signbit(float_mod(a, 2 * np.pi)) == np.signbit(want)
+
+
+def test_engine_bicycle_rows_equal_step_and_expert_action():
+    """The engine's [B,A] kernels (bicycle_step_rows, bicycle_expert_rows) against BicycleModel.step and
+    expert_action (then zero where inactive, float32) bit for bit, NaN actions and gappy logs included."""
+    model = BicycleModel()
+    b, a, t = 7, 3, 40
+    xy, heading, speed = RNG.normal(0, 30, (b, a, 2)), RNG.uniform(-7, 7, (b, a)), RNG.uniform(-20, 40, (b, a))
+    actions = RNG.uniform(-1.5, 1.5, (b, a, 2))
+    actions[0, 0] = np.nan
+    out = PoseArrays(np.empty_like(xy), np.empty_like(heading), np.empty_like(speed))
+    bicycle_step_rows(PoseArrays(xy, heading, speed), actions, model.limits, out)
+    want = model.step(AgentPose(xy[..., 0], xy[..., 1], heading, speed), actions)
+    np.testing.assert_array_equal(out.xy, np.stack([want.x, want.y], -1))
+    np.testing.assert_array_equal(out.heading, want.heading)
+    np.testing.assert_array_equal(out.speed, want.speed)
+
+    log_xy = np.cumsum(RNG.normal(0, 1.5, (b, a, t, 2)), 2)
+    log_valid = RNG.random((b, a, t)) < 0.8
+    log_valid[1, 1] = False
+    log_valid[2, 0, 10:] = False
+    index = valid_index(log_valid)
+    step = RNG.integers(0, t, b)
+    step[3] = t - 1
+    active = RNG.random((b, a)) < 0.8
+    got = np.full((b, a, 2), 7.0, np.float32)
+    bicycle_expert_rows(PoseArrays(xy, heading, speed), log_xy, index, step, active, model.limits, (3.0, 10), got)
+    act = expert_action(model, AgentPose(xy[..., 0], xy[..., 1], heading, speed), log_xy, np.zeros((b, a, t)),
+                        log_valid, step[:, None], index=index)
+    np.testing.assert_array_equal(got, np.where(active[..., None], act, 0.0).astype(np.float32))
 
 
 def test_the_kernels_angle_wrap_is_wrap_angle_bit_for_bit():

@@ -20,7 +20,16 @@ from mpp_env.envs.road import SceneMap, put_padded, scene_map
 from mpp_env.metrics import closed_loop as cl
 from mpp_env.sim import agents as sim_agents
 from mpp_env.sim.arrays import gather
-from mpp_env.sim.dynamics import AgentPose, expert_action, make_dynamics, valid_index
+from mpp_env.sim.dynamics import (
+    AgentPose,
+    BicycleModel,
+    PoseArrays,
+    bicycle_expert_rows,
+    bicycle_step_rows,
+    expert_action,
+    make_dynamics,
+    valid_index,
+)
 from mpp_env.sim.state import SimState, put_scene, remove_late_entrants, single_scene, stack_scenes
 
 # Per-scenario caches: 256 holds the whole default dataset (240 scenes, about 0.5 MB each prepared);
@@ -30,6 +39,7 @@ _PREPARED_CACHE_SIZE = 256
 _IMAGE_CACHE_BYTES = 256 * 2**20  # loaded-slot images (~0.3 MB each on the default data)
 _KINEMATIC_LIMITS = cl.KinematicLimits()
 _CURRENT_FIELDS = ("xy", "heading", "speed", "valid")
+_EXPERT_LOOKAHEAD = (3.0, 10)  # expert_action's default lookahead (metres, steps), as its kernel takes it
 
 
 def take(arr: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -557,8 +567,13 @@ class SceneBatch:
         """[B,A,action_dim] the expert's action from the current simulated state toward the log."""
         st = self.state
         xy, heading, speed = self.ctrl_pose()
-        pose = AgentPose(xy[..., 0], xy[..., 1], heading, speed)
         c = self.ctrl_log
+        if isinstance(self.dynamics, BicycleModel):  # one kernel call (what expert_action does, bit for bit)
+            out = np.empty((self.B, self.A, 2), np.float32)
+            bicycle_expert_rows(PoseArrays(xy, heading, speed), c.log_xy, (c.next_valid, c.last_valid), st.step,
+                                self.active, self.dynamics.limits, _EXPERT_LOOKAHEAD, out)
+            return out
+        pose = AgentPose(xy[..., 0], xy[..., 1], heading, speed)
         act = expert_action(self.dynamics, pose, c.log_xy, c.log_heading, c.log_valid, st.step[:, None],
                             index=(c.next_valid, c.last_valid))
         return np.where(self.active[..., None], act, 0.0).astype(np.float32)
@@ -591,9 +606,14 @@ class SceneBatch:
         if not np.isfinite(actions).all():
             actions = np.nan_to_num(actions)
         cx, ch, cs = self.ctrl_pose()
-        new = self.dynamics.step(AgentPose(cx[..., 0], cx[..., 1], ch, cs), actions)
-        new_xy = np.stack([new.x, new.y], -1)
-        moves = kernels.ControlledMoves(self.ctrl, self.ctrl_mask, self.active, new_xy, new.heading, new.speed)
+        if isinstance(self.dynamics, BicycleModel):  # one kernel call (what BicycleModel.step does, bit for bit)
+            nxt = PoseArrays(np.empty_like(cx), np.empty_like(ch), np.empty_like(cs))
+            bicycle_step_rows(PoseArrays(cx, ch, cs), np.ascontiguousarray(actions), self.dynamics.limits, nxt)
+            new_xy, new_heading, new_speed = nxt
+        else:
+            new = self.dynamics.step(AgentPose(cx[..., 0], cx[..., 1], ch, cs), actions)
+            new_xy, new_heading, new_speed = np.stack([new.x, new.y], -1), new.heading, new.speed
+        moves = kernels.ControlledMoves(self.ctrl, self.ctrl_mask, self.active, new_xy, new_heading, new_speed)
         sim = kernels.Tracks(st.xy, st.heading, st.speed, st.valid)
         if self.cfg.sim_agents == "log":
             log = kernels.Tracks(st.log_xy, st.log_heading, st.log_speed, st.log_valid)

@@ -259,26 +259,51 @@ def expert_action(
     return out.reshape(lead + (2,))
 
 
+class PoseArrays(NamedTuple):
+    """Agents' xy [B,A,2], heading [B,A] and signed speed [B,A] (an engine's controlled agents): the batch
+    kernels' pose argument."""
+
+    xy: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+
+
+@njit(cache=True, inline="always")
+def _bicycle_next(x: float, y: float, heading: float, v: float, action0: float, action1: float,
+                  limits: BicycleLimits) -> tuple[float, float, float, float]:
+    """BicycleModel.step of one agent: its next x, y, heading, speed."""
+    dt, max_accel, max_curvature, max_speed = limits
+    dt2 = dt * dt
+    accel = clip_float(action0, -1.0, 1.0) * max_accel
+    curvature = clip_float(action1, -1.0, 1.0) * max_curvature
+    new_speed = clip_float(v + accel * dt, -max_speed, max_speed)
+    accel = (new_speed - v) / dt
+    dist = v * dt + 0.5 * accel * dt2
+    dyaw = curvature * dist
+    mid = heading + 0.5 * dyaw
+    return x + dist * math.cos(mid), y + dist * math.sin(mid), wrap_angle_value(heading + dyaw), new_speed
+
+
 @njit(cache=True)
 def _bicycle_step(pose: FlatPoses, action0: np.ndarray, action1: np.ndarray, limits: BicycleLimits,
                   out: np.ndarray) -> None:
     """BicycleModel.step of M agents (flat [M] arrays) into out [4,M] = x, y, heading, speed."""
     x, y, heading, speed = pose
-    dt, max_accel, max_curvature, max_speed = limits
-    dt2 = dt * dt
     for m in range(x.shape[0]):
-        v = speed[m]
-        accel = clip_float(action0[m], -1.0, 1.0) * max_accel
-        curvature = clip_float(action1[m], -1.0, 1.0) * max_curvature
-        new_speed = clip_float(v + accel * dt, -max_speed, max_speed)
-        accel = (new_speed - v) / dt
-        dist = v * dt + 0.5 * accel * dt2
-        dyaw = curvature * dist
-        mid = heading[m] + 0.5 * dyaw
-        out[0, m] = x[m] + dist * math.cos(mid)
-        out[1, m] = y[m] + dist * math.sin(mid)
-        out[2, m] = wrap_angle_value(heading[m] + dyaw)
-        out[3, m] = new_speed
+        out[0, m], out[1, m], out[2, m], out[3, m] = _bicycle_next(x[m], y[m], heading[m], speed[m], action0[m],
+                                                                   action1[m], limits)
+
+
+@njit(cache=True)
+def bicycle_step_rows(pose: PoseArrays, actions: np.ndarray, limits: BicycleLimits, out: PoseArrays) -> None:
+    """BicycleModel.step of [B,A] agents (actions [B,A,2]) written into `out`'s arrays: what `step` returns,
+    without its broadcasting and flattening (the engine's per-step call)."""
+    xy, heading, speed = pose
+    out_xy, out_heading, out_speed = out
+    for b in range(xy.shape[0]):
+        for a in range(xy.shape[1]):
+            out_xy[b, a, 0], out_xy[b, a, 1], out_heading[b, a], out_speed[b, a] = _bicycle_next(
+                xy[b, a, 0], xy[b, a, 1], heading[b, a], speed[b, a], actions[b, a, 0], actions[b, a, 1], limits)
 
 
 def _flat(v: np.ndarray, lead: tuple[int, ...], extra: int) -> np.ndarray:
@@ -336,23 +361,50 @@ def _bicycle_expert(pose: FlatPoses, xy: np.ndarray, index: tuple[np.ndarray, np
     (first_at_or_after [M,T], last_valid [M]); `lookahead`: (min_lookahead metres, lookahead_steps)."""
     x, y, heading, speed = pose
     first_at_or_after, last_valid = index
-    min_lookahead, lookahead_steps = lookahead
-    t = xy.shape[1]
     for m in range(x.shape[0]):
-        j2 = first_at_or_after[m, min(step[m] + 2, t - 1)]
-        if j2 >= t:
-            j2 = last_valid[m]
-        pick = j2
-        for k in range(2, lookahead_steps + 1):
-            j = first_at_or_after[m, min(step[m] + k, t - 1)]
-            if j >= t:
-                j = j2
-            pick = j
-            if math.hypot(xy[m, j, 0] - x[m], xy[m, j, 1] - y[m]) >= min_lookahead:
-                break
-        out[m, 0], out[m, 1] = _bicycle_track(x[m], y[m], heading[m], speed[m],
-                                              (xy[m, j2, 0], xy[m, j2, 1], max(j2 - step[m], 1)),
-                                              (xy[m, pick, 0], xy[m, pick, 1]), limits)
+        out[m, 0], out[m, 1] = _expert_one(x[m], y[m], heading[m], speed[m], xy[m], first_at_or_after[m],
+                                           (last_valid[m], step[m]), limits, lookahead)
+
+
+@njit(cache=True, inline="always")
+def _expert_one(x: float, y: float, heading: float, speed: float, xy: np.ndarray, first_at_or_after: np.ndarray,
+                clock: tuple[int, int], limits: BicycleLimits, lookahead: tuple[float, int]) -> tuple[float, float]:
+    """_bicycle_expert of one agent (its log xy [T,2], valid_index's first_at_or_after [T]; clock: its last valid
+    step and the step now)."""
+    last_valid, step = clock
+    min_lookahead, lookahead_steps = lookahead
+    t = xy.shape[0]
+    j2 = first_at_or_after[min(step + 2, t - 1)]
+    if j2 >= t:
+        j2 = last_valid
+    pick = j2
+    for k in range(2, lookahead_steps + 1):
+        j = first_at_or_after[min(step + k, t - 1)]
+        if j >= t:
+            j = j2
+        pick = j
+        if math.hypot(xy[j, 0] - x, xy[j, 1] - y) >= min_lookahead:
+            break
+    return _bicycle_track(x, y, heading, speed, (xy[j2, 0], xy[j2, 1], max(j2 - step, 1)), (xy[pick, 0], xy[pick, 1]),
+                          limits)
+
+
+@njit(cache=True)
+def bicycle_expert_rows(pose: PoseArrays, log_xy: np.ndarray, index: tuple[np.ndarray, np.ndarray], step: np.ndarray,
+                        active: np.ndarray, limits: BicycleLimits, lookahead: tuple[float, int], out: np.ndarray
+                        ) -> None:
+    """expert_action (bicycle) of [B,A] agents at each scene's step [B] (logs [B,A,T,2], index: valid_index's
+    [B,A,T] and [B,A]) as float32 out [B,A,2], zero where not `active`: the engine's per-step call."""
+    xy, heading, speed = pose
+    first_at_or_after, last_valid = index
+    for b in range(xy.shape[0]):
+        for a in range(xy.shape[1]):
+            if not active[b, a]:
+                out[b, a, 0] = out[b, a, 1] = 0.0
+                continue
+            a0, a1 = _expert_one(xy[b, a, 0], xy[b, a, 1], heading[b, a], speed[b, a], log_xy[b, a],
+                                 first_at_or_after[b, a], (last_valid[b, a], step[b]), limits, lookahead)
+            out[b, a, 0], out[b, a, 1] = a0, a1
 
 
 def expert_actions(
