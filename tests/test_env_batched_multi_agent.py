@@ -300,3 +300,43 @@ def test_a_vehicle_whose_log_ends_early_is_truncated_there_and_leaves_the_scene(
         done_at[truncated[0]] = info["step"][0]
     np.testing.assert_array_equal(done_at[early], last[early])
     np.testing.assert_array_equal(done_at[(tracks >= 0) & ~early], sc.num_steps - 1)
+
+
+def test_ttc_term_flags_the_steps_whose_constant_velocity_projection_overlaps(scenes):
+    """term_ttc is 1 exactly where, every agent going on at its velocity, the vehicle's box overlaps another's at
+    one of TTC_SAMPLES seconds ahead while not overlapping now (recomputed here with closed_loop's numpy test);
+    with its default weight 0 it is never computed."""
+    from mpp_env.envs.reward import TTC_SAMPLES
+    from mpp_env.metrics import closed_loop as cl
+
+    ids = [sc.scenario_id for sc in scenes]
+    env = mpp_env.make_multi_agent_vec(len(scenes), 16, data=scenes, autoreset_mode="disabled", terminate_on=(),
+                                       reward={"ttc": -1.0}, **BLIND)
+    plain = mpp_env.make_multi_agent_vec(len(scenes), 16, data=scenes, autoreset_mode="disabled", terminate_on=(),
+                                         **BLIND)
+    env.reset(options={"scenarios": ids})
+    plain.reset(options={"scenarios": ids})
+    e, flagged = env.engine, 0
+    for act in action_sequence(40, len(scenes), 16, seed=3):
+        _, reward, terminated, truncated, info = env.step(act)
+        _, plain_reward, _, _, plain_info = plain.step(act)
+        assert not plain_info["term_ttc"].any()
+        xy, heading, speed = e.ctrl_pose()
+        all_xy, all_heading, all_speed, all_valid = (e.now(k).copy() for k in ("xy", "heading", "speed", "valid"))
+        fb, fa = np.nonzero(terminated | truncated)  # they were in the scene when the step was measured
+        all_valid[fb, e.ctrl[fb, fa]] = True
+        unit = np.stack([np.cos(heading), np.sin(heading)], -1)
+        all_unit = np.stack([np.cos(all_heading), np.sin(all_heading)], -1)
+        now, _ = cl.collisions(xy, heading, e.ctrl_log.size, e.ctrl, all_xy, all_heading, e.state.size, all_valid)
+        want = np.zeros_like(now)
+        for tau in TTC_SAMPLES:
+            ahead, _ = cl.collisions(xy + tau * speed[..., None] * unit, heading, e.ctrl_log.size, e.ctrl,
+                                     all_xy + tau * all_speed[..., None] * all_unit, all_heading, e.state.size,
+                                     all_valid)
+            want |= ahead
+        live = info["mask"] | terminated | truncated  # the slots that stepped
+        want &= ~now & live
+        np.testing.assert_array_equal(info["term_ttc"][live] > 0, want[live])
+        np.testing.assert_allclose(reward - plain_reward, -info["term_ttc"], atol=1e-5)
+        flagged += int(want[live].sum())
+    assert flagged > 0

@@ -15,7 +15,7 @@ from mpp_env.data.enums import IS_LANE, IS_ROAD_EDGE, ObjectType
 from mpp_env.data.scenario import Scenario, ScenarioError
 from mpp_env.envs import kernels
 from mpp_env.envs.config import EnvConfig
-from mpp_env.envs.reward import reward_terms, total_reward
+from mpp_env.envs.reward import TTC_SAMPLES, reward_terms, total_reward
 from mpp_env.envs.road import SceneMap, put_padded, scene_map
 from mpp_env.metrics import closed_loop as cl
 from mpp_env.sim import agents as sim_agents
@@ -649,8 +649,9 @@ class SceneBatch:
             kernels.MeasureLimits(float(cfg.goal_radius), float(lim.max_accel * lim.slack),
                                   float(lim.max_curvature * lim.slack), float(lim.min_distance)),
             values, flags)
+        near = self._near_collision(xy, heading, speed, collided) if self._reward_weights["ttc"] else None
         terms = reward_terms(progress=values[5], collision=flags[0], offroad=flags[1], log_divergence=values[1],
-                             jerk=values[2], goal_first=flags[4], active=active)
+                             jerk=values[2], goal_first=flags[4], active=active, near_collision=near)
         reward = total_reward(terms, self._reward_weights)
         step_metrics = {
             "collision": flags[0], "offroad": flags[1], "goal_reached": flags[2], "progress": values[0],
@@ -670,6 +671,20 @@ class SceneBatch:
             self.predictor.after_step(self)
         return {"reward": reward, "terms": terms, "terminated": terminated, "truncated": truncated,
                 "metrics": step_metrics}
+
+    def _near_collision(self, xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, collided: np.ndarray
+                        ) -> np.ndarray:
+        """[B,A] the ttc flag: not overlapping now, but overlapping another agent at one of TTC_SAMPLES seconds ahead
+        with every agent going on at its current velocity (nuPlan's time-to-collision projection)."""
+        st = self.state
+        all_xy, all_heading, all_valid = self.now("xy"), self.now("heading"), self.now("valid")
+        all_velocity = np.stack([np.cos(all_heading), np.sin(all_heading)], -1) * self.now("speed")[..., None]
+        velocity = np.stack([np.cos(heading), np.sin(heading)], -1) * speed[..., None]
+        near = np.zeros(collided.shape, bool)
+        for tau in TTC_SAMPLES:  # three horizons, each one batched kernel call over every scene and agent
+            near |= kernels.collisions(xy + tau * velocity, heading, self.ctrl_log.size, self.ctrl,
+                                       all_xy + tau * all_velocity, all_heading, st.size, all_valid)
+        return near & ~collided
 
     def deactivate(self, mask: np.ndarray) -> None:
         """Remove controlled agents [B,A] from the scene (done in a multi-agent episode)."""

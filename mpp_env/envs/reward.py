@@ -12,6 +12,10 @@ into reward terms (clipped, zero for inactive agents and for NaN) and the reward
 | log_divergence | metres from the logged position | [0, 100] |
 | comfort | abs(jerk), m/s^3 | at most 50 |
 | goal | 1 on the step the goal is first reached | |
+| ttc | 1 on a step without an overlap where, all agents going on at their current velocity, the box would overlap another agent's within 1.5 s (checked at TTC_SAMPLES; nuPlan's time-to-collision test) | |
+
+`ttc` is the collision's early warning: a dense cost a self-play policy can learn to brake from long before the
+collision ends its episode. Its default weight is 0 (the engine does not compute it then).
 """
 
 from __future__ import annotations
@@ -20,9 +24,9 @@ from collections.abc import Mapping
 
 import numpy as np
 
-__all__ = ["DEFAULT_REWARD", "REWARD_TERMS", "TERM_CLIPS", "reward_terms", "total_reward"]
+__all__ = ["DEFAULT_REWARD", "REWARD_TERMS", "TERM_CLIPS", "TTC_SAMPLES", "reward_terms", "total_reward"]
 
-REWARD_TERMS = ("progress", "collision", "offroad", "log_divergence", "comfort", "goal")
+REWARD_TERMS = ("progress", "collision", "offroad", "log_divergence", "comfort", "goal", "ttc")
 DEFAULT_REWARD = {
     "progress": 0.1,
     "collision": -5.0,
@@ -30,7 +34,10 @@ DEFAULT_REWARD = {
     "log_divergence": -0.02,
     "comfort": -0.002,
     "goal": 5.0,
+    "ttc": 0.0,
 }
+# Seconds ahead at which the ttc term projects every agent at its current velocity and tests the boxes for overlap.
+TTC_SAMPLES = (0.5, 1.0, 1.5)
 # (low, high) of the continuous terms.
 TERM_CLIPS = {"progress": (-10.0, 10.0), "log_divergence": (0.0, 100.0), "comfort": (-np.inf, 50.0)}
 
@@ -42,9 +49,11 @@ def _clipped(x: np.ndarray, term: str, active: np.ndarray) -> np.ndarray:
 
 
 def reward_terms(progress: np.ndarray, collision: np.ndarray, offroad: np.ndarray, log_divergence: np.ndarray,
-                 jerk: np.ndarray, goal_first: np.ndarray, active: np.ndarray) -> dict[str, np.ndarray]:
+                 jerk: np.ndarray, goal_first: np.ndarray, active: np.ndarray,
+                 near_collision: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The terms [B, A] (float64, in REWARD_TERMS order) of one step's measures [B, A]: progress gained, collision
-    and offroad flags, distance from the log, signed jerk, first arrival at the goal; `active` the agents in play."""
+    and offroad flags, distance from the log, signed jerk, first arrival at the goal, the time-to-collision flag
+    (None: not measured, 0); `active` the agents in play."""
     return {
         "progress": _clipped(progress, "progress", active),
         "collision": (collision & active).astype(np.float64),
@@ -52,6 +61,7 @@ def reward_terms(progress: np.ndarray, collision: np.ndarray, offroad: np.ndarra
         "log_divergence": _clipped(log_divergence, "log_divergence", active),
         "comfort": _clipped(np.abs(jerk), "comfort", active),
         "goal": (goal_first & active).astype(np.float64),
+        "ttc": (np.zeros_like(active) if near_collision is None else near_collision & active).astype(np.float64),
     }
 
 
