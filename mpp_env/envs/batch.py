@@ -39,6 +39,7 @@ _PREPARED_CACHE_SIZE = 256
 _IMAGE_CACHE_BYTES = 256 * 2**20  # loaded-slot images (~0.3 MB each on the default data)
 _KINEMATIC_LIMITS = cl.KinematicLimits()
 _CURRENT_FIELDS = ("xy", "heading", "speed", "valid")
+_STATE_FIELDS = tuple(f.name for f in fields(SimState))
 _EXPERT_LOOKAHEAD = (3.0, 10)  # expert_action's default lookahead (metres, steps), as its kernel takes it
 
 
@@ -162,6 +163,9 @@ class MapSegments:
                            np.zeros((b, 1), bool), np.ones((b, 5, 1)), np.zeros((b, 1, 4)), np.zeros((b, 1), np.int64))
 
 
+_MAP_FIELDS = tuple(f.name for f in fields(MapSegments))
+
+
 @dataclass
 class Signals:
     """Every scene's traffic signals [B,G], zero-padded along G."""
@@ -229,6 +233,7 @@ class SceneBatch:
         # Per prepared key: (the slot arrays' shapes, the slot's rows of them right after its load, bytes).
         self._images: dict[tuple, tuple[tuple, list[np.ndarray], int]] = {}
         self._image_bytes = 0
+        self._bytes: tuple[list[np.ndarray], tuple] | None = None  # _slot_bytes' layout and the arrays it is of
         b, a = num_scenes, num_controlled
         # The controlled agents [B,A]: slot a of scene b drives track ctrl[b, a] (-1: an empty slot).
         self.ctrl = np.full((b, a), -1, np.int64)
@@ -393,18 +398,36 @@ class SceneBatch:
         st = self.state
         p = self.paths
         m, sg = self.map, self.signals
-        return [*(getattr(st, f.name) for f in fields(SimState)), p.xy, p.s, p.count, p.desired_speed,
-                self.idm.path_position, self.idm.speed, *(getattr(m, f.name) for f in fields(MapSegments)),
+        return [*(getattr(st, name) for name in _STATE_FIELDS), p.xy, p.s, p.count, p.desired_speed,
+                self.idm.path_position, self.idm.speed, *(getattr(m, name) for name in _MAP_FIELDS),
                 sg.xy, sg.group, sg.valid, self.ctrl, self.ctrl_mask, self.active, self.goal_xy, self.goal_given,
                 *self.ctrl_log.arrays(), *self._start_arrays(), self.route_len, self.progress]
 
+    def _slot_bytes(self) -> tuple[tuple, tuple[np.ndarray, ...], np.ndarray] | None:
+        """(shapes, byte views [B, row bytes] of every slot array, each array's byte offset within an image) of the
+        current slot arrays (kept until an array is replaced), or None when one is not C-contiguous."""
+        arrays = self._slot_arrays()
+        hit = self._bytes
+        if hit is not None and len(hit[0]) == len(arrays) and all(x is y for x, y in zip(hit[0], arrays)):
+            return hit[1]
+        if not all(arr.flags.c_contiguous for arr in arrays):
+            return None
+        views = tuple(arr.reshape(self.B, -1).view(np.uint8) for arr in arrays)
+        offsets = np.cumsum([0] + [v.shape[1] for v in views], dtype=np.int64)
+        layout = (tuple(arr.shape for arr in arrays), views, offsets)
+        self._bytes = (arrays, layout)
+        return layout
+
     def _keep_images(self, rows: np.ndarray, keys: list[tuple]) -> None:
-        """Remember the just-loaded rows of every slot array (at the current padding) per prepared key."""
+        """Remember the just-loaded rows of every slot array (at the current padding) per prepared key, packed into
+        one byte buffer per image (the slot arrays' rows in _slot_arrays order)."""
+        layout = self._slot_bytes()
         arrays = self._slot_arrays()
         shapes = tuple(arr.shape for arr in arrays)
         for b, key in zip(rows, keys):
-            image = [arr[b].copy() for arr in arrays]
-            size = sum(x.nbytes for x in image)
+            image: np.ndarray | list[np.ndarray] = (np.concatenate([v[b] for v in layout[1]]) if layout is not None
+                                                    else [arr[b].copy() for arr in arrays])
+            size = image.nbytes if layout is not None else sum(x.nbytes for x in image)
             old = self._images.pop(key, None)
             if old is not None:
                 self._image_bytes -= old[2]
@@ -414,20 +437,24 @@ class SceneBatch:
             self._image_bytes += size
 
     def _load_images(self, slots: list[int], scenarios: list[Scenario], controlled: list[np.ndarray]) -> bool:
-        """Load every slot from its remembered image (one copy per array) if all have one at this padding."""
+        """Load every slot from its remembered image (one kernel call per slot copying every array's row from the
+        packed image) if all have one at this padding."""
         if self.state is None or not self._images:
             return False
         hits = [self._images.get(self._prepared_key(sc, ctrl)) for sc, ctrl in zip(scenarios, controlled)]
         if any(h is None for h in hits):
             return False
-        arrays = self._slot_arrays()
-        shapes = tuple(arr.shape for arr in arrays)
-        if any(h[0] != shapes for h in hits):
+        layout = self._slot_bytes()
+        shapes = layout[0] if layout is not None else tuple(arr.shape for arr in self._slot_arrays())
+        if any(h[0] != shapes or (layout is None and isinstance(h[1], np.ndarray)) for h in hits):
             return False
         for b, sc, (_, image, _) in zip(slots, scenarios, hits):
             self.scenarios[b] = sc
-            for arr, row in zip(arrays, image):
-                arr[b] = row
+            if isinstance(image, np.ndarray):
+                kernels.copy_rows(layout[1], b, image, layout[2])
+            else:
+                for arr, row in zip(self._slot_arrays(), image):
+                    arr[b] = row
         return True
 
     def _start_arrays(self) -> tuple[np.ndarray, ...]:

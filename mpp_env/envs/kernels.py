@@ -823,5 +823,20 @@ def advance_to(sim: Tracks, following: Tracks, agent_mask: np.ndarray, step: np.
         step[b] = t
 
 
+@njit(cache=True)
+def _copy_bytes(dst: np.ndarray, src: np.ndarray) -> None:
+    """dst[:] = src of two 1-D byte arrays (a separate function: LLVM vectorizes this loop, not the inlined one)."""
+    for j in range(dst.shape[0]):
+        dst[j] = src[j]
+
+
+@njit(cache=True)
+def copy_rows(rows: tuple[np.ndarray, ...], b: int, image: np.ndarray, offsets: np.ndarray) -> None:
+    """Row b of every byte view rows[k] ([B, row bytes] uint8) from image[offsets[k]:offsets[k + 1]]: a loaded
+    slot's every array from its packed image (SceneBatch._load_images) in one call."""
+    for k in range(len(rows)):
+        _copy_bytes(rows[k][b], image[offsets[k]:offsets[k + 1]])
+
+
 # These kernels inline / call jitted helpers from mpp_env.sim.agents and mpp_env.sim.arrays: re-key their cache.
 key_cache_on_sources(globals(), "mpp_env.sim.agents", "mpp_env.sim.arrays", "mpp_env.predictor.road_kernels")
