@@ -45,6 +45,37 @@ def test_selection_matches_a_stable_argsort():
         np.testing.assert_array_equal(keys[out[:got]], keys[want])
 
 
+def test_selection_from_a_hint_is_the_selection():
+    """kernels._smallest_from (road_rows' warm start) picks exactly _smallest's indices, in its order, from any
+    hint: the last step's picks (keys moved a little), random indices, or ones with non-finite keys."""
+    scratch, want, got = np.empty(300), np.empty(64, np.int64), np.empty(64, np.int64)
+    order, flags = np.empty(300, np.int64), np.zeros(300, bool)
+    used = 0
+    for trial in range(400):
+        n = int(RNG.integers(70, 300))
+        count = int(RNG.integers(1, 64))
+        keys = RNG.uniform(0, 50, n)
+        if trial % 3 == 0:
+            keys = keys.round(1)  # many exact ties
+        keys[RNG.random(n) < 0.1] = np.inf
+        keys[RNG.random(n) < 0.02] = np.nan
+        k = kernels._smallest(keys, count, scratch, want)
+        if trial % 2 == 0:
+            moved = keys + RNG.normal(0, 0.3, n)  # the next step's keys
+            if kernels._smallest(moved, count, scratch, got) < count:
+                continue
+            hint, keys, k = got[:count].copy(), moved, kernels._smallest(moved, count, scratch, want)
+        else:
+            hint = RNG.choice(n, count, replace=False)
+        picked = kernels._smallest_from(keys, count, hint, order, flags, got)
+        assert not flags.any()
+        if picked >= 0:
+            used += 1
+            assert picked == k == count
+            np.testing.assert_array_equal(got[:count], want[:count])
+    assert used > 100
+
+
 def test_collisions_and_offroad_match_closed_loop():
     b, a, n, c = 5, 3, 30, 40
     xy = RNG.uniform(-20, 20, (b, a, 2))

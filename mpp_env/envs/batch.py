@@ -120,6 +120,7 @@ class RoadCandidates:
     distance: np.ndarray  # [B,A,C] the agent's current distance to each candidate
     fraction: np.ndarray  # [B,A,C] where along each candidate its closest point lies, in [0, 1]
     segments: cl.Segments  # the candidates prepared for distance queries (each field [B,A,C], contiguous)
+    order: kernels.RoadOrder | None = None  # the road observation's last picks (its next search's start)
 
     @staticmethod
     def empty(b: int, a: int, c: int) -> RoadCandidates:

@@ -182,12 +182,69 @@ class CandidateArrays(NamedTuple):
     fields: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
+class RoadOrder(NamedTuple):
+    """What road_rows picked at the last step per controlled agent (index [B,A,P] into the candidates, nearest
+    first; count [B,A]): the next step's search starts from it. Only a hint: any content gives the same rows."""
+
+    index: np.ndarray
+    count: np.ndarray
+
+
+@njit(cache=True, inline="always")
+def _before(keys: np.ndarray, i: int, j: int) -> bool:
+    """Candidate i sorts before j: by key, then by index (the order _smallest gives)."""
+    return keys[i] < keys[j] or (keys[i] == keys[j] and i < j)
+
+
+@njit(cache=True)
+def _smallest_from(keys: np.ndarray, count: int, hint: np.ndarray, scratch: np.ndarray, flags: np.ndarray,
+                   out: np.ndarray) -> int:
+    """_smallest(keys, count) (the same indices in the same order) using `hint`, `count` distinct indices that were
+    among the smallest before: the largest of their keys bounds the count-th smallest, so only the keys up to it
+    are sorted, starting from the hint's order (nearly sorted when the keys moved little). Returns -1, having
+    written nothing, when the hint is of no use (a non-finite key, or many more keys than `count` under the bound).
+    scratch: int64, at least len(keys); flags: bool, len(keys), all False (left so)."""
+    n = keys.shape[0]
+    bound = -np.inf
+    for j in range(count):
+        v = keys[hint[j]]
+        if not np.isfinite(v):
+            return -1
+        bound = max(bound, v)
+    m = 0
+    for j in range(count):
+        scratch[m] = hint[j]
+        flags[hint[j]] = True
+        m += 1
+    limit = 2 * count
+    for i in range(n):
+        if not flags[i] and keys[i] <= bound:
+            if m >= limit:
+                break
+            scratch[m] = i
+            m += 1
+    for j in range(count):
+        flags[hint[j]] = False
+    if m >= limit:
+        return -1
+    for j in range(1, m):  # insertion sort by (key, index)
+        i = scratch[j]
+        k = j
+        while k > 0 and _before(keys, i, scratch[k - 1]):
+            scratch[k] = scratch[k - 1]
+            k -= 1
+        scratch[k] = i
+    for j in range(count):
+        out[j] = scratch[j]
+    return count
+
+
 @njit(cache=True)
 def road_rows(pose: ControlledPose, cands: CandidateArrays, active: np.ndarray, dist: np.ndarray, frac: np.ndarray,
-              num_types: int, out: np.ndarray, out_mask: np.ndarray) -> None:
+              num_types: int, order: RoadOrder, out: np.ndarray, out_mask: np.ndarray) -> None:
     """The `road` observation rows [B,A,P,7+num_types] (and mask [B,A,P]): the P closest candidate segments
     (distance `dist`, closest point's fraction `frac` [B,A,C]), nearest first, in each controlled frame; none
-    for agents not `active`."""
+    for agents not `active`. `order` (RoadOrder): the last step's picks, the search's start, rewritten."""
     xy, heading = pose.xy, pose.heading
     cand, cand_a, cand_b, cand_type, cand_mask = cands.index, cands.a, cands.b, cands.type, cands.mask
     out[:] = 0.0
@@ -196,13 +253,22 @@ def road_rows(pose: ControlledPose, cands: CandidateArrays, active: np.ndarray, 
     c_count = cand.shape[2]
     keys = np.empty(c_count)
     scratch = np.empty(c_count)
+    ordered = np.empty(max(c_count, 2 * p), np.int64)
+    flags = np.zeros(c_count, np.bool_)
     pick = np.empty(p, np.int64)
     for b in range(cand.shape[0]):
         for a in range(cand.shape[1]):
             for i in range(c_count):
                 live = cand_mask[b, a, i] and active[b, a]
                 keys[i] = dist[b, a, i] + TIE_BREAK * cand[b, a, i] if live else np.inf
-            picked = _smallest(keys, p, scratch, pick)
+            picked = -1
+            if order.count[b, a] == p and p <= c_count:
+                picked = _smallest_from(keys, p, order.index[b, a], ordered, flags, pick)
+            if picked < 0:
+                picked = _smallest(keys, p, scratch, pick)
+            order.count[b, a] = picked
+            for j in range(picked):
+                order.index[b, a, j] = pick[j]
             if picked == 0:
                 continue
             ox, oy, h = xy[b, a, 0], xy[b, a, 1], heading[b, a]

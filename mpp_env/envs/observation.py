@@ -149,7 +149,11 @@ def build_observation(engine: SceneBatch, with_prediction: bool) -> dict[str, An
         cands = engine.candidates
         feats = np.empty(cands.index.shape[:2] + (cfg.max_road_segments, ROAD_DIM), np.float32)
         rmask = np.empty(feats.shape[:3], np.int8)
-        kernels.road_rows(pose, cands.kernel_arrays(), active, d, t, NUM_POLYLINE_TYPES, feats, rmask)
+        order = cands.order
+        if order is None or order.index.shape != feats.shape[:3]:
+            order = cands.order = kernels.RoadOrder(np.zeros(feats.shape[:3], np.int64),
+                                                    np.zeros(feats.shape[:2], np.int64))
+        kernels.road_rows(pose, cands.kernel_arrays(), active, d, t, NUM_POLYLINE_TYPES, order, feats, rmask)
         obs["road"] = feats
         obs["road_mask"] = rmask
     if cfg.part("route"):
