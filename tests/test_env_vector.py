@@ -205,3 +205,24 @@ def test_first_step_forecast_cache_follows_the_weights(scenes):
     changed, _ = vec.reset(seed=1)
     assert vec.forecaster.reset_hits == 2
     assert not np.allclose(changed["prediction"]["means"], first["prediction"]["means"])
+
+
+@pytest.mark.parametrize("agent", ["sdc", "random"])
+def test_controlled_agent_choice_is_choose_controlled(scenes, agent):
+    """The vector env keeps each scenario's controlled agent where the choice draws nothing (sdc, a track index):
+    every reload picks what choose_controlled picks; `random` still draws from the env's generator each time."""
+    from mpp_env.envs.batch import choose_controlled
+
+    vec = mpp_env.make_vec(2, data=scenes, predictor=None, agent=agent)
+    vec.reset(seed=3)
+    rng = np.random.default_rng(3)
+    rng.integers(len(vec.source), size=2)  # the reset's draws: scenarios, then their controlled agents
+    for sc in vec.engine.scenarios:
+        choose_controlled(sc, agent, rng)
+    for _ in range(5):
+        slots = [0, 1]
+        scenarios = [vec.engine.scenarios[b] for b in slots]
+        want = [choose_controlled(sc, agent, rng) for sc in scenarios]
+        vec._load(slots, scenarios)
+        for b, w in zip(slots, want):
+            np.testing.assert_array_equal(vec.engine.ctrl[b, : len(w)], w)

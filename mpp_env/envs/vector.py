@@ -24,6 +24,7 @@ RESET_OBS_CACHE_SIZE = 512  # first observations kept (about 50 KB each with pre
 # decompresses every array (~1 ms a scene here, about a third of a no-prediction step at 16 scenes); the default
 # store's 240 scenes are ~30 MB.
 SCENARIO_CACHE_BYTES = 256 * 2**20
+CONTROLLED_CACHE_SIZE = 4096  # scenarios whose controlled agent is kept (a few hundred bytes each)
 
 
 def _rows(tree: Any, b: int) -> Any:
@@ -92,6 +93,7 @@ class MPPVectorEnv(VectorEnv):
         self.reset_obs_size = RESET_OBS_CACHE_SIZE
         self.reset_obs_hits = 0
         self._scenes: OrderedDict[int, tuple[Any, int]] = OrderedDict()  # source index -> (scenario, bytes)
+        self._ctrl_cache: dict[tuple, np.ndarray] = {}  # scenario key -> its controlled track (see _controlled)
         self._scene_bytes = 0
         self.scenario_cache_bytes = SCENARIO_CACHE_BYTES
 
@@ -113,8 +115,22 @@ class MPPVectorEnv(VectorEnv):
             self._scene_bytes -= dropped
         return sc
 
+    def _controlled(self, sc: Any) -> np.ndarray:
+        """choose_controlled of `sc`: kept per scenario where it does not draw from the generator (agent `sdc` or
+        a track index: the choice depends only on the scenario)."""
+        agent = self.cfg.agent
+        if agent == "random":
+            return choose_controlled(sc, agent, self._rng)
+        key = (sc.scenario_id, sc.num_tracks, sc.num_steps)
+        hit = self._ctrl_cache.get(key)
+        if hit is None:
+            if len(self._ctrl_cache) >= CONTROLLED_CACHE_SIZE:
+                self._ctrl_cache.pop(next(iter(self._ctrl_cache)))
+            hit = self._ctrl_cache[key] = choose_controlled(sc, agent, self._rng)
+        return hit.copy()
+
     def _load(self, slots: list[int], scenarios: list) -> None:
-        ctrl = [choose_controlled(sc, self.cfg.agent, self._rng) for sc in scenarios]
+        ctrl = [self._controlled(sc) for sc in scenarios]
         self.engine.load(slots, scenarios, ctrl)
         self._scenario_index[slots] = [self.source.index_of(sc.scenario_id) for sc in scenarios]
 
