@@ -194,6 +194,58 @@ def test_engine_bicycle_rows_equal_step_and_expert_action():
     np.testing.assert_array_equal(got, np.where(active[..., None], act, 0.0).astype(np.float32))
 
 
+def _traffic_lights_numpy(engine: SceneBatch) -> np.ndarray:
+    """observation._traffic_lights, the numpy formula of the `traffic_lights` rows before their kernel."""
+    from mpp_env.envs.observation import TRAFFIC_LIGHT_DIM, finite_observation
+    from mpp_env.sim.arrays import gather
+
+    xy, heading, _ = engine.ctrl_pose()
+    ox, oy = xy[..., 0], xy[..., 1]
+    st, z = engine.state, engine.cfg.max_traffic_lights
+    t = np.minimum(st.step, engine.signals.valid.shape[1] - 1)
+    bidx = engine.scene_index
+    valid = engine.signals.valid[bidx, t]  # [B,S]
+    if not valid.any():
+        return np.zeros((engine.B, engine.A, z, TRAFFIC_LIGHT_DIM), np.float32)
+    group = engine.signals.group[bidx, t]
+    c, s = np.cos(heading)[..., None], np.sin(heading)[..., None]
+    sx, sy = engine.signals.xy[:, None, :, 0], engine.signals.xy[:, None, :, 1]  # [B,1,S]
+    dx, dy = sx - ox[..., None], sy - oy[..., None]
+    lx, ly = c * dx + s * dy, c * dy - s * dx  # [B,A,S]
+    dist = np.sqrt(lx * lx + ly * ly)
+    d = np.where(valid[:, None], dist, np.inf)
+    zz = min(z, d.shape[-1])
+    pick = np.argsort(d, axis=-1, kind="stable")[..., :zz]
+    ok = np.isfinite(gather(d, pick, -1)) & engine.active[..., None]
+    pg = gather(np.broadcast_to(group[:, None], d.shape), pick, -1)
+    feats = np.concatenate([np.stack([gather(lx, pick, -1), gather(ly, pick, -1), gather(dist, pick, -1)], -1),
+                            np.eye(4)[pg], np.ones(pick.shape + (1,))], -1)
+    feats = finite_observation(feats, ok)
+    if zz < z:
+        feats = np.pad(feats, ((0, 0), (0, 0), (0, z - zz), (0, 0)))
+    return feats
+
+
+@pytest.mark.parametrize("z", [0, 1, 3, 8])
+def test_traffic_light_rows_match_numpy(z):
+    scenes = [random_scenario(i, num_tracks=6, num_signals=int(RNG.integers(0, 6))) for i in range(4)]
+    e = SceneBatch(EnvConfig(data=scenes, predictor=None, max_traffic_lights=z), 4, 2)
+    e.load(list(range(4)), scenes, [np.array([0, 1])] * 4)
+    e.deactivate(np.array([[False, True], [False, False], [False, False], [True, False]]))
+    rows = 0
+    for _ in range(12):
+        e.step(RNG.uniform(-1, 1, (4, 2, 2)))
+        xy, heading, speed = e.ctrl_pose()
+        want = _traffic_lights_numpy(e)
+        got = np.full_like(want, 7.0)
+        sg = e.signals
+        kernels.traffic_light_rows(kernels.ControlledPose(xy, heading, speed), sg.xy, sg.group, sg.valid,
+                                   e.state.step, e.active, got)
+        np.testing.assert_array_equal(got, want)
+        rows += int(want[..., 7].sum())
+    assert rows > 0 or z == 0
+
+
 def test_the_kernels_angle_wrap_is_wrap_angle_bit_for_bit():
     angles = np.concatenate([RNG.uniform(-40, 40, 500), [0.0, -0.0, np.pi, -np.pi, 3 * np.pi, 1e-300, -1e-300]])
     got = np.array([wrap_angle_value(a) for a in angles])

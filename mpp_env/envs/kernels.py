@@ -295,6 +295,45 @@ def road_rows(pose: ControlledPose, cands: CandidateArrays, active: np.ndarray, 
 
 
 @njit(cache=True)
+def traffic_light_rows(pose: ControlledPose, signal_xy: np.ndarray, signal_group: np.ndarray,
+                       signal_valid: np.ndarray, step: np.ndarray, active: np.ndarray, out: np.ndarray) -> None:
+    """The `traffic_lights` observation rows [B,A,Z,8]: the Z nearest signal stop points (signal_xy [B,G,2]) valid
+    at each scene's step (signal_group / signal_valid [B,T,G], the step clipped to T - 1), nearest first (ties:
+    lower index), in each controlled frame: x, y, distance, state one-hot (4), 1; zero rows where none or not
+    `active` (observation._traffic_lights' numpy formula before this kernel, value for value)."""
+    xy, heading = pose.xy, pose.heading
+    out[:] = 0.0
+    g_count = signal_xy.shape[1]
+    z = min(out.shape[2], g_count)
+    t_count = signal_valid.shape[1]
+    keys = np.empty(g_count)
+    lx_all = np.empty(g_count)
+    ly_all = np.empty(g_count)
+    scratch = np.empty(g_count)
+    pick = np.empty(max(z, 1), np.int64)
+    for b in range(xy.shape[0] if z > 0 else 0):
+        t = min(step[b], t_count - 1)
+        for a in range(xy.shape[1]):
+            if not active[b, a]:
+                continue
+            ox, oy, h = xy[b, a, 0], xy[b, a, 1], heading[b, a]
+            c, s = math.cos(h), math.sin(h)
+            for g in range(g_count):
+                dx, dy = signal_xy[b, g, 0] - ox, signal_xy[b, g, 1] - oy
+                lx, ly = c * dx + s * dy, c * dy - s * dx
+                lx_all[g], ly_all[g] = lx, ly
+                keys[g] = math.sqrt(lx * lx + ly * ly) if signal_valid[b, t, g] else np.inf
+            for j in range(_smallest(keys, z, scratch, pick)):
+                g = pick[j]
+                row = out[b, a, j]
+                row[0] = _finite32(lx_all[g])
+                row[1] = _finite32(ly_all[g])
+                row[2] = _finite32(keys[g])
+                row[3 + signal_group[b, t, g]] = 1.0
+                row[7] = 1.0
+
+
+@njit(cache=True)
 def segment_blocks(map_seg: np.ndarray, seg_mask: np.ndarray, rows: np.ndarray, boxes: np.ndarray,
                    counts: np.ndarray) -> None:
     """Bounding boxes [B,NB,4] (x_lo, y_lo, x_hi, y_hi) and real-segment counts [B,NB] of the map's consecutive

@@ -35,7 +35,6 @@ from mpp_env.data.enums import NUM_POLYLINE_TYPES, ObjectType
 from mpp_env.envs import kernels
 from mpp_env.envs.batch import SceneBatch
 from mpp_env.envs.config import EnvConfig
-from mpp_env.sim.arrays import gather
 
 OBS_LIMIT = kernels.OBS_LIMIT  # one bound for the numpy, numba (kernels._finite32) and torch paths
 OBSERVATION_VERSION = 2
@@ -100,23 +99,6 @@ def nearest_agents(engine: SceneBatch, k: int) -> tuple[np.ndarray, np.ndarray]:
     return kernels.nearest_agents(xy, engine.ctrl, engine.active, engine.now("xy"), engine.now("valid"), k)
 
 
-_EYE: dict[int, np.ndarray] = {}
-
-
-def _eye(n: int) -> np.ndarray:
-    e = _EYE.get(n)
-    if e is None:
-        e = _EYE[n] = np.eye(n)
-    return e
-
-
-def _in_frame(x: np.ndarray, y: np.ndarray, ox: np.ndarray, oy: np.ndarray, c: np.ndarray, s: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray]:
-    """Points (x, y) [B,A,...] into frames with origin (ox, oy) and heading cos/sin (c, s), all broadcast."""
-    dx, dy = x - ox, y - oy
-    return c * dx + s * dy, c * dy - s * dx
-
-
 def build_observation(engine: SceneBatch, with_prediction: bool) -> dict[str, Any]:
     """The observation dict of every controlled agent: arrays [B,A,...] (see the module docstring)."""
     cfg, st = engine.cfg, engine.state
@@ -162,33 +144,9 @@ def build_observation(engine: SceneBatch, with_prediction: bool) -> dict[str, An
         kernels.route_rows(xy, heading, paths.xy, paths.s, engine.progress, engine.route_total, cfg.route_spacing,
                            active, obs["route"])
     if cfg.part("traffic_lights"):
-        obs["traffic_lights"] = _traffic_lights(engine, xy[..., 0], xy[..., 1], heading)
+        obs["traffic_lights"] = np.empty(active.shape + (cfg.max_traffic_lights, TRAFFIC_LIGHT_DIM), np.float32)
+        sg = engine.signals
+        kernels.traffic_light_rows(pose, sg.xy, sg.group, sg.valid, st.step, active, obs["traffic_lights"])
     if with_prediction:
         obs["prediction"] = engine.predictor.observe(engine, idx, mask)
     return obs
-
-
-def _traffic_lights(engine: SceneBatch, ox: np.ndarray, oy: np.ndarray, heading: np.ndarray) -> np.ndarray:
-    st, z = engine.state, engine.cfg.max_traffic_lights
-    t = np.minimum(st.step, engine.signals.valid.shape[1] - 1)
-    bidx = engine.scene_index
-    valid = engine.signals.valid[bidx, t]  # [B,S]
-    if not valid.any():  # no signal anywhere now (most scenes have none): every slot is masked
-        return np.zeros((engine.B, engine.A, z, TRAFFIC_LIGHT_DIM), np.float32)
-    group = engine.signals.group[bidx, t]
-    c, s = np.cos(heading), np.sin(heading)
-    sx, sy = engine.signals.xy[:, None, :, 0], engine.signals.xy[:, None, :, 1]  # [B,1,S]
-    lx, ly = _in_frame(sx, sy, ox[..., None], oy[..., None], c[..., None], s[..., None])  # [B,A,S]
-    dist = np.sqrt(lx * lx + ly * ly)
-    d = np.where(valid[:, None], dist, np.inf)
-    n_sig = d.shape[-1]
-    zz = min(z, n_sig)
-    pick = np.argsort(d, axis=-1, kind="stable")[..., :zz]
-    ok = np.isfinite(gather(d, pick, -1)) & engine.active[..., None]
-    pg = gather(np.broadcast_to(group[:, None], d.shape), pick, -1)
-    feats = np.concatenate([np.stack([gather(lx, pick, -1), gather(ly, pick, -1), gather(dist, pick, -1)], -1),
-                            _eye(4)[pg], np.ones(pick.shape + (1,))], -1)
-    feats = finite_observation(feats, ok)
-    if zz < z:
-        feats = np.pad(feats, ((0, 0), (0, 0), (0, z - zz), (0, 0)))
-    return feats
