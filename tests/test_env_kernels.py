@@ -295,7 +295,7 @@ def _refresh_all(engine: SceneBatch, counts: np.ndarray) -> tuple[np.ndarray, ..
     outs = [np.zeros_like(x) for x in (c.index, c.mask, c.center, c.a, c.b, c.type, c.lane, c.edge)]
     reach = np.full_like(e.candidates.reach, -1.0)
     fields = tuple(np.zeros_like(f) for f in e.candidates.segment_fields)
-    p = min(e.cfg.max_road_segments, e.map.table.shape[2])
+    p = min(e.cfg.max_road_segments, e.map.size)
     road = e.map.kernel_arrays()._replace(block_count=counts)
     out = kernels.CandidateArrays(outs[0], outs[1], outs[2], reach, *outs[3:], fields)
     kernels.refresh_candidates(xy, e.ctrl_mask, np.ones_like(e.ctrl_mask), road, IS_LANE, IS_ROAD_EDGE, p, out)
@@ -307,7 +307,11 @@ def test_pruned_candidate_search_equals_the_full_search():
     scenes = [random_scenario(s, num_tracks=12, num_map_points=3000 + 500 * s) for s in range(4)]
     engine = SceneBatch(cfg, 4, 2)
     engine.load(list(range(4)), scenes, [np.array([0, 1])] * 4)
-    assert engine.map.block_box.shape[1] == -(-engine.map.table.shape[2] // kernels.SEGMENT_BLOCK)
+    atlas = engine.map
+    for o, n in zip(atlas.offset, atlas.length):  # each map's blocks: from its offset, counting its segments
+        assert o % kernels.SEGMENT_BLOCK == 0
+        blocks = slice(o // kernels.SEGMENT_BLOCK, -(-(o + n) // kernels.SEGMENT_BLOCK))
+        assert atlas.block_count[blocks].sum() == n
     for _ in range(5):  # the loaded positions, then random ones across and beyond each map
         pruned = _refresh_all(engine, engine.map.block_count)
         full = _refresh_all(engine, np.zeros_like(engine.map.block_count))  # no block counts: nothing pruned
@@ -371,3 +375,40 @@ def test_env_kernels_import_without_torch():
                                 ("torch",)) == [False]
     assert modules_loaded_after("from mpp_env.predictor import PredictorConfig", ("torch",)) == [False]
     assert modules_loaded_after("from mpp_env.predictor import MultiPathPP", ("torch",)) == [True]
+
+
+def test_map_atlas_rebuilt_when_full_changes_nothing(monkeypatch):
+    """A small atlas budget (rebuilt with the loaded and a few cached maps at most every few loads) gives the same
+    rollout as the default one; the slots always point at their own maps."""
+    from mpp_env.envs import batch
+
+    data = [random_scenario(i, num_tracks=6 + i % 5, num_map_points=200 + 300 * (i % 4), num_polylines=6 + i % 5)
+            for i in range(12)]
+
+    def rollout() -> tuple[list, batch.SceneBatch]:
+        vec = mpp_env.make_vec(3, data=data, predictor=None)
+        obs, _ = vec.reset(seed=2)
+        vec.action_space.seed(2)
+        out = [obs]
+        for _ in range(120):
+            obs, reward, terminated, truncated, _ = vec.step(vec.action_space.sample())
+            out.append((obs, reward, terminated, truncated))
+        return out, vec.engine
+
+    want, _ = rollout()
+    monkeypatch.setattr(batch, "_ATLAS_BYTES", batch._ATLAS_SEGMENT_BYTES * 2500)
+    got, engine = rollout()
+    assert engine.loads >= 15 and len(engine.map.where) < len(data)  # rebuilt: not every map is still there
+    for w, g in zip(want, got):
+        for x, y in zip(w if isinstance(w, tuple) else (w,), g if isinstance(g, tuple) else (g,)):
+            if isinstance(x, dict):
+                for k in x:
+                    np.testing.assert_array_equal(x[k], y[k])
+            else:
+                np.testing.assert_array_equal(x, y)
+    atlas = engine.map
+    assert atlas.used <= 2500 + 3 * 2000
+    for b, (key, m) in enumerate(engine._slot_maps):
+        o, n = atlas.offset[b], atlas.length[b]
+        assert atlas.where[key] == (o, n) and n == len(m.seg_type)
+        np.testing.assert_array_equal(atlas.a[o: o + n], m.seg_a)

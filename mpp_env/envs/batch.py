@@ -6,7 +6,7 @@ forecasts; the Gymnasium, vector and PettingZoo envs only translate its `[B, A, 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -36,7 +36,11 @@ from mpp_env.sim.state import SimState, put_scene, remove_late_entrants, single_
 # a WOMD-sized map is ~1.5 MB.
 _MAP_CACHE_SIZE = 256
 _PREPARED_CACHE_SIZE = 256
-_IMAGE_CACHE_BYTES = 256 * 2**20  # loaded-slot images (~0.3 MB each on the default data)
+_IMAGE_CACHE_BYTES = 256 * 2**20  # loaded-slot images (~0.5 MB each on the default data)
+# The maps' atlas (MapAtlas) is rebuilt with the loaded and the most recently cached maps (half of it) past this
+# (~81 B a segment: the default data's 240 maps ~47 MB, a WOMD-sized map ~2.4 MB).
+_ATLAS_BYTES = 256 * 2**20
+_ATLAS_SEGMENT_BYTES = 81  # table 40, a 16, b 16, type 8, a block's box and count per segment 1.25
 _KINEMATIC_LIMITS = cl.KinematicLimits()
 _CURRENT_FIELDS = ("xy", "heading", "speed", "valid")
 _STATE_FIELDS = tuple(f.name for f in fields(SimState))
@@ -143,28 +147,82 @@ class RoadCandidates:
 
 
 @dataclass
-class MapSegments:
-    """Every scene's map as segments [B,S], zero-padded along S (grown on demand when a larger map loads)."""
+class MapAtlas:
+    """Every map in use, its segments one map after another (each starting at a multiple of kernels.SEGMENT_BLOCK,
+    so that its blocks do too), and each scene slot's map as (offset, length) into them: a load points its slot at
+    its map instead of copying the map into a padded [B,S] row. `size` is the padding those rows had (the most
+    segments of any map loaded so far): the candidate search still sees each map padded to it, so its results are
+    the padded rows' exactly."""
 
-    a: np.ndarray  # [B,S,2] start points
-    b: np.ndarray  # [B,S,2] end points
-    type: np.ndarray  # [B,S] int64 polyline type
-    mask: np.ndarray  # [B,S] bool, True for real segments
-    table: np.ndarray  # [B,5,S] ax, ay, abx, aby, ab2 packed for the candidate search (padding: zero-length)
-    block_box: np.ndarray  # [B,K,4] bounding box of each block of kernels.SEGMENT_BLOCK consecutive segments
-    block_count: np.ndarray  # [B,K] int64 real segments per block
+    table: np.ndarray  # [5,cap] ax, ay, abx, aby, ab2 (ab2 at least 1e-12) packed for the candidate search
+    a: np.ndarray  # [cap,2] start points
+    b: np.ndarray  # [cap,2] end points
+    type: np.ndarray  # [cap] int64 polyline type
+    block_box: np.ndarray  # [cap / SEGMENT_BLOCK, 4] bounding box of each block of consecutive segments of a map
+    block_count: np.ndarray  # [cap / SEGMENT_BLOCK] int64 real segments per block
+    offset: np.ndarray  # [B] int64 each slot's map's first segment
+    length: np.ndarray  # [B] int64 each slot's map's segments
+    size: int = 1
+    used: int = 0
+    where: dict[str, tuple[int, int]] = field(default_factory=dict)  # map key -> (offset, length)
+
+    @staticmethod
+    def empty(b: int, capacity: int = 4096) -> MapAtlas:
+        k = capacity // kernels.SEGMENT_BLOCK
+        return MapAtlas(np.ones((5, capacity)), np.zeros((capacity, 2)), np.zeros((capacity, 2)),
+                        np.zeros(capacity, np.int64), np.zeros((k, 4)), np.zeros(k, np.int64), np.zeros(b, np.int64),
+                        np.zeros(b, np.int64))
 
     def kernel_arrays(self) -> kernels.MapArrays:
         """The arrays as the kernels take them."""
-        return kernels.MapArrays(self.table, self.mask, self.a, self.b, self.type, self.block_box, self.block_count)
+        return kernels.MapArrays(self.table, self.a, self.b, self.type, self.block_box, self.block_count,
+                                 self.offset, self.length, self.size)
 
-    @staticmethod
-    def empty(b: int) -> MapSegments:
-        return MapSegments(np.zeros((b, 1, 2)), np.zeros((b, 1, 2)), np.zeros((b, 1), np.int64),
-                           np.zeros((b, 1), bool), np.ones((b, 5, 1)), np.zeros((b, 1, 4)), np.zeros((b, 1), np.int64))
+    def place(self, key: str, m: SceneMap) -> tuple[int, int]:
+        """(offset, length) of map `m` (named `key`) in the atlas, added (with its blocks' boxes) if not there."""
+        hit = self.where.get(key)
+        if hit is not None:
+            return hit
+        n = len(m.seg_type)
+        block = kernels.SEGMENT_BLOCK
+        need = -(-n // block) * block
+        if self.used + need > self.table.shape[1]:
+            self._reserve(max(2 * self.table.shape[1], self.used + need))
+        o = self.used
+        self.table[:, o: o + n] = m.prepared
+        np.maximum(self.table[4, o: o + n], 1e-12, out=self.table[4, o: o + n])
+        self.a[o: o + n], self.b[o: o + n], self.type[o: o + n] = m.seg_a, m.seg_b, m.seg_type
+        nb = need // block
+        boxes, counts = np.zeros((1, nb, 4)), np.zeros((1, nb), np.int64)
+        kernels.segment_blocks(np.ascontiguousarray(self.table[None, :, o: o + need]), np.arange(need)[None] < n,
+                               np.zeros(1, np.int64), boxes, counts)
+        self.block_box[o // block: o // block + nb], self.block_count[o // block: o // block + nb] = boxes[0], counts[0]
+        self.used += need
+        self.where[key] = (o, n)
+        return o, n
 
+    def _reserve(self, capacity: int) -> None:
+        """Grow the atlas' arrays to `capacity` segments (a multiple of SEGMENT_BLOCK), keeping what they hold."""
+        capacity = -(-capacity // kernels.SEGMENT_BLOCK) * kernels.SEGMENT_BLOCK
+        old = self.table.shape[1]
 
-_MAP_FIELDS = tuple(f.name for f in fields(MapSegments))
+        def grown(arr: np.ndarray, axis: int, scale: int = 1) -> np.ndarray:
+            shape = list(arr.shape)
+            shape[axis] = capacity // scale
+            out = np.zeros(shape, arr.dtype)
+            out[(slice(None),) * axis + (slice(0, old // scale),)] = arr
+            return out
+
+        self.table, self.a, self.b = grown(self.table, 1), grown(self.a, 0), grown(self.b, 0)
+        self.type = grown(self.type, 0)
+        self.block_box = grown(self.block_box, 0, kernels.SEGMENT_BLOCK)
+        self.block_count = grown(self.block_count, 0, kernels.SEGMENT_BLOCK)
+
+    def compact(self, keep: dict[str, SceneMap]) -> None:
+        """Rebuild with only the maps `keep` (key -> map; every slot's included): the dropped maps' room freed."""
+        self.where, self.used = {}, 0
+        for key, m in keep.items():
+            self.place(key, m)
 
 
 @dataclass
@@ -252,7 +310,8 @@ class SceneBatch:
         self.scene_index = np.arange(b)  # [B] 0..B-1, beside per-scene indices
         self._scene_of_slot = self.scene_index[:, None]  # [B,1] beside [B,A] indices
         self._slot_index = np.arange(a)[None]  # [1,A] 0..A-1
-        self.map = MapSegments.empty(b)
+        self.map = MapAtlas.empty(b)
+        self._slot_maps: list[tuple[str, SceneMap] | None] = [None] * b  # each slot's map (key, map)
         self.signals = Signals.empty(b)
         self.paths: sim_agents.LoggedPaths | None = None
         self.idm: IdmState | None = None  # with sim_agents="idm"; [B,N] at the state's padding
@@ -285,8 +344,12 @@ class SceneBatch:
         self._now.update(xy=xy, heading=heading, speed=speed, valid=valid, ctrl_pose=(cxy, ch, cs))
 
     # ---- loading ------------------------------------------------------------------------
+    @staticmethod
+    def _map_key(sc: Scenario) -> str:
+        return f"{sc.scenario_id}/{sc.num_map_points}/{sc.num_polylines}"
+
     def _scene_map(self, sc: Scenario) -> SceneMap:
-        key = f"{sc.scenario_id}/{sc.num_map_points}/{sc.num_polylines}"
+        key = self._map_key(sc)
         m = self._maps.get(key)
         if m is None:
             if len(self._maps) >= _MAP_CACHE_SIZE:
@@ -352,7 +415,6 @@ class SceneBatch:
         for b, sc, ctrl in zip(slots, scenarios, controlled):
             self._load_slot(b, sc, ctrl)
         rows = np.asarray(slots)
-        self._load_blocks(rows)
         self._load_controlled(rows)
         # The nearest-segment candidates and route start at the first step are fixed per scene: cached.
         keys = [self._prepared_key(sc, ctrl) for sc, ctrl in zip(scenarios, controlled)]
@@ -394,14 +456,15 @@ class SceneBatch:
             self.predictor.reset_slots(self, slots, cacheable, new_episode)
 
     def _slot_arrays(self) -> list[np.ndarray]:
-        """Every [B,...] array a load writes one row of (the state, paths, map, controlled agents' constants,
-        first-step candidates, route start): a loaded slot's rows of these are its whole episode start."""
+        """Every [B,...] array a load writes one row of (the state, paths, signals, controlled agents' constants,
+        first-step candidates, route start): a loaded slot's rows of these (with its map's place in the atlas) are
+        its whole episode start."""
         st = self.state
         p = self.paths
-        m, sg = self.map, self.signals
+        sg = self.signals
         return [*(getattr(st, name) for name in _STATE_FIELDS), p.xy, p.s, p.count, p.desired_speed,
-                self.idm.path_position, self.idm.speed, *(getattr(m, name) for name in _MAP_FIELDS),
-                sg.xy, sg.group, sg.valid, self.ctrl, self.ctrl_mask, self.active, self.goal_xy, self.goal_given,
+                self.idm.path_position, self.idm.speed, sg.xy, sg.group, sg.valid, self.ctrl, self.ctrl_mask,
+                self.active, self.goal_xy, self.goal_given,
                 *self.ctrl_log.arrays(), *self._start_arrays(), self.route_len, self.progress]
 
     def _slot_bytes(self) -> tuple[tuple, tuple[np.ndarray, ...], np.ndarray] | None:
@@ -424,7 +487,7 @@ class SceneBatch:
         one byte buffer per image (the slot arrays' rows in _slot_arrays order)."""
         layout = self._slot_bytes()
         arrays = self._slot_arrays()
-        shapes = tuple(arr.shape for arr in arrays)
+        shapes = (tuple(arr.shape for arr in arrays), self.map.size)
         for b, key in zip(rows, keys):
             image: np.ndarray | list[np.ndarray] = (np.concatenate([v[b] for v in layout[1]]) if layout is not None
                                                     else [arr[b].copy() for arr in arrays])
@@ -446,11 +509,12 @@ class SceneBatch:
         if any(h is None for h in hits):
             return False
         layout = self._slot_bytes()
-        shapes = layout[0] if layout is not None else tuple(arr.shape for arr in self._slot_arrays())
+        shapes = (layout[0] if layout is not None else tuple(arr.shape for arr in self._slot_arrays()), self.map.size)
         if any(h[0] != shapes or (layout is None and isinstance(h[1], np.ndarray)) for h in hits):
             return False
         for b, sc, (_, image, _) in zip(slots, scenarios, hits):
             self.scenarios[b] = sc
+            self._use_map(b, sc)
             if isinstance(image, np.ndarray):
                 kernels.copy_rows(layout[1], b, image, layout[2])
             else:
@@ -492,15 +556,7 @@ class SceneBatch:
     def _load_slot(self, b: int, sc: Scenario, ctrl: np.ndarray) -> None:
         st = self.state
         self.scenarios[b] = sc
-        m = self._scene_map(sc)
-        self.map.a = put_padded(self.map.a, b, m.seg_a)
-        self.map.b = put_padded(self.map.b, b, m.seg_b)
-        self.map.type = put_padded(self.map.type, b, m.seg_type)
-        self.map.mask = put_padded(self.map.mask, b, np.ones(len(m.seg_type), bool))
-        # The map's segments prepared for the candidate search (padding: a zero-length segment at the origin).
-        # [B,5,S]: ax, ay, abx, aby, ab2 (cl.Segments' fields) packed, so that a refresh copies one row block.
-        self.map.table = put_padded(self.map.table, b, m.prepared, (1,))
-        np.maximum(self.map.table[:, 4], 1e-12, out=self.map.table[:, 4])  # padding (also grown into other rows)
+        m = self._use_map(b, sc)
         self.signals.xy = put_padded(self.signals.xy, b, m.signal_xy)
         self.signals.group = put_padded(self.signals.group, b, m.signal_group, (0, 1))
         self.signals.valid = put_padded(self.signals.valid, b, m.signal_valid, (0, 1))
@@ -514,15 +570,28 @@ class SceneBatch:
         self.goal_xy[b] = take(st.log_xy[b : b + 1], idx)[0][np.arange(self.A), last]
         self.goal_given[b] = False
 
-    def _load_blocks(self, rows: np.ndarray) -> None:
-        """The segment blocks' bounding boxes of the maps of `rows` (of every row when the map padding changed)."""
-        nb = -(-self.map.table.shape[2] // kernels.SEGMENT_BLOCK)
-        if self.map.block_box.shape[1] != nb:
-            self.map.block_box = np.zeros((self.B, nb, 4))
-            self.map.block_count = np.zeros((self.B, nb), np.int64)
-            rows = np.arange(self.B)
-        kernels.segment_blocks(self.map.table, self.map.mask, np.asarray(rows, np.int64), self.map.block_box,
-                               self.map.block_count)
+    def _use_map(self, b: int, sc: Scenario) -> SceneMap:
+        """Point slot b at the map of `sc` in the atlas (placed there if new; the atlas rebuilt with only the
+        cached and loaded maps when it outgrows _ATLAS_BYTES); returns the map."""
+        key = self._map_key(sc)
+        m = self._scene_map(sc)
+        atlas = self.map
+        if key not in atlas.where and (atlas.used + len(m.seg_type)) * _ATLAS_SEGMENT_BYTES > _ATLAS_BYTES:
+            keep = dict(x for x in self._slot_maps if x is not None)
+            room = _ATLAS_BYTES // (2 * _ATLAS_SEGMENT_BYTES) - sum(len(x.seg_type) for x in keep.values())
+            for other, om in reversed(self._maps.items()):  # then the most recently cached, up to half the budget
+                room -= len(om.seg_type)
+                if room < 0:
+                    break
+                keep.setdefault(other, om)
+            atlas.compact(keep)
+            for slot, x in enumerate(self._slot_maps):
+                if x is not None:
+                    atlas.offset[slot], atlas.length[slot] = atlas.where[x[0]]
+        atlas.offset[b], atlas.length[b] = atlas.place(key, m)
+        atlas.size = max(atlas.size, len(m.seg_type))
+        self._slot_maps[b] = (key, m)
+        return m
 
     def _load_controlled(self, rows: np.ndarray) -> None:
         """The per-episode constants of the controlled agents of `rows` (all rows when the padding changed)."""
@@ -584,7 +653,7 @@ class SceneBatch:
         force = np.zeros((self.B, self.A), bool)
         if force_rows is not None:
             force[force_rows] = True
-        p = min(self.cfg.max_road_segments, self.map.table.shape[2])
+        p = min(self.cfg.max_road_segments, self.map.size)
         # Agents done in a multi-agent episode (not `active`) keep their candidates until their slot is reloaded.
         if kernels.refresh_candidates(xy, self.active, force, self.map.kernel_arrays(), IS_LANE, IS_ROAD_EDGE, p,
                                       self.candidates.kernel_arrays()):

@@ -156,15 +156,19 @@ def agent_rows(pose: ControlledPose, idx: np.ndarray, mask: np.ndarray, agents: 
 
 
 class MapArrays(NamedTuple):
-    """batch.MapSegments' arrays, as the kernels take them (numba reads a NamedTuple of arrays, not a dataclass)."""
+    """batch.MapAtlas' arrays, as the kernels take them (numba reads a NamedTuple of arrays, not a dataclass): every
+    map's segments one after another, scene b's map the `length[b]` from `offset[b]` (a multiple of SEGMENT_BLOCK),
+    each seen as if padded to `size` segments (zero-length segments at the origin of type 0, ab2 1e-12)."""
 
-    table: np.ndarray
-    mask: np.ndarray
-    a: np.ndarray
-    b: np.ndarray
-    type: np.ndarray
-    block_box: np.ndarray
-    block_count: np.ndarray
+    table: np.ndarray  # [5,S] ax, ay, abx, aby, ab2
+    a: np.ndarray  # [S,2]
+    b: np.ndarray  # [S,2]
+    type: np.ndarray  # [S] int64
+    block_box: np.ndarray  # [S / SEGMENT_BLOCK, 4]
+    block_count: np.ndarray  # [S / SEGMENT_BLOCK] int64
+    offset: np.ndarray  # [B] int64
+    length: np.ndarray  # [B] int64
+    size: int
 
 
 class CandidateArrays(NamedTuple):
@@ -399,16 +403,17 @@ def refresh_candidates(xy: np.ndarray, ctrl_mask: np.ndarray, force: np.ndarray,
     Only the blocks of segments (road.block_box, road.block_count: segment_blocks) that may lie within a radius
     holding C + 1 segments are measured; the others' keys are left out (their segments are all farther than the
     C + 1 nearest, so the C nearest, the C-th distance and everything derived from them are unchanged)."""
-    map_seg, seg_mask, seg_a, seg_b, seg_type, boxes, counts = road
+    map_seg, seg_a, seg_b, seg_type, boxes, counts, offsets, lengths, s_count = road
     cand, cand_mask, cand_center, cand_reach, cand_a, cand_b, cand_type, cand_lane, cand_edge, fields = out
     c_count = cand.shape[2]
-    s_count = map_seg.shape[2]
     keys = np.empty(s_count)
     scratch = np.empty(max(s_count, c_count))
-    lower, upper = np.empty(boxes.shape[1]), np.empty(boxes.shape[1])
+    lower, upper = np.empty(-(-s_count // SEGMENT_BLOCK)), np.empty(-(-s_count // SEGMENT_BLOCK))
     live = np.empty(s_count, np.int64)
     refreshed = 0
     for b in range(xy.shape[0]):
+        o, n_map = offsets[b], lengths[b]
+        first, n_blocks = o // SEGMENT_BLOCK, -(-n_map // SEGMENT_BLOCK)
         for a in range(xy.shape[1]):
             x, y = xy[b, a, 0], xy[b, a, 1]
             dx, dy = x - cand_center[b, a, 0], y - cand_center[b, a, 1]
@@ -417,21 +422,21 @@ def refresh_candidates(xy: np.ndarray, ctrl_mask: np.ndarray, force: np.ndarray,
                 continue
             refreshed += 1
             prune = s_count > c_count
-            radius = _search_radius(x, y, boxes[b], counts[b], c_count + 1, lower, upper) if prune else np.inf
+            radius = (_search_radius(x, y, boxes[first: first + n_blocks], counts[first: first + n_blocks],
+                                     c_count + 1, lower, upper) if prune else np.inf)
             keys[:] = np.inf
             n_live = 0
-            for k in range(boxes.shape[1]):  # the segments measured (index order): those of the blocks in reach
+            for k in range(n_blocks):  # the segments measured (index order): those of the blocks in reach
                 if prune and not lower[k] <= radius + _PRUNE_MARGIN:
                     continue
-                for i in range(k * SEGMENT_BLOCK, min((k + 1) * SEGMENT_BLOCK, s_count)):
-                    if seg_mask[b, i]:
-                        apx, apy = x - map_seg[b, 0, i], y - map_seg[b, 1, i]
-                        abx, aby = map_seg[b, 2, i], map_seg[b, 3, i]
-                        t = min(max((apx * abx + apy * aby) / map_seg[b, 4, i], 0.0), 1.0)
-                        ex, ey = apx - t * abx, apy - t * aby
-                        keys[i] = math.sqrt(ex * ex + ey * ey) + TIE_BREAK * i
-                        live[n_live] = i
-                        n_live += 1
+                for i in range(k * SEGMENT_BLOCK, min((k + 1) * SEGMENT_BLOCK, n_map)):
+                    apx, apy = x - map_seg[0, o + i], y - map_seg[1, o + i]
+                    abx, aby = map_seg[2, o + i], map_seg[3, o + i]
+                    t = min(max((apx * abx + apy * aby) / map_seg[4, o + i], 0.0), 1.0)
+                    ex, ey = apx - t * abx, apy - t * aby
+                    keys[i] = math.sqrt(ex * ex + ey * ey) + TIE_BREAK * i
+                    live[n_live] = i
+                    n_live += 1
             cand[b, a] = 0
             cand_mask[b, a] = False
             if s_count > c_count:
@@ -481,14 +486,21 @@ def refresh_candidates(xy: np.ndarray, ctrl_mask: np.ndarray, force: np.ndarray,
             cand_center[b, a, 0], cand_center[b, a, 1] = x, y
             for j in range(c_count):
                 i = cand[b, a, j]
-                cand_a[b, a, j, 0], cand_a[b, a, j, 1] = seg_a[b, i, 0], seg_a[b, i, 1]
-                cand_b[b, a, j, 0], cand_b[b, a, j, 1] = seg_b[b, i, 0], seg_b[b, i, 1]
-                kind = seg_type[b, i]
+                if i < n_map:
+                    cand_a[b, a, j, 0], cand_a[b, a, j, 1] = seg_a[o + i, 0], seg_a[o + i, 1]
+                    cand_b[b, a, j, 0], cand_b[b, a, j, 1] = seg_b[o + i, 0], seg_b[o + i, 1]
+                    kind = seg_type[o + i]
+                    for f in range(5):
+                        fields[f][b, a, j] = map_seg[f, o + i]
+                else:  # the padding the map's row had: a zero-length segment at the origin, of type 0
+                    cand_a[b, a, j, 0] = cand_a[b, a, j, 1] = cand_b[b, a, j, 0] = cand_b[b, a, j, 1] = 0.0
+                    kind = 0
+                    for f in range(4):
+                        fields[f][b, a, j] = 0.0
+                    fields[4][b, a, j] = 1e-12
                 cand_type[b, a, j] = kind
                 cand_lane[b, a, j] = is_lane[kind]
                 cand_edge[b, a, j] = is_edge[kind]
-                for f in range(5):
-                    fields[f][b, a, j] = map_seg[b, f, i]
     return refreshed
 
 
