@@ -444,14 +444,16 @@ class SceneBatch:
         """What every load ends with: derived [B,A] views, the slots' episode metrics, the forecaster."""
         self._now = {}
         rows = np.asarray(slots)
+        where = int(rows[0]) if rows.size == 1 else rows  # one slot (the usual autoreset): a plain index is cheaper
         for value in self.step_metrics.values():  # a new episode has no step metrics yet (others keep theirs)
-            value[rows] = 0
+            value[where] = 0
         self.ctrl_track = np.maximum(self.ctrl, 0)
         c = self.ctrl_log
         self.controlled_paths = sim_agents.LoggedPaths(c.path_xy, c.path_s, c.path_count,
-                                                       take(self.paths.desired_speed, self.ctrl))
-        self.route_total = gather(c.path_s, np.maximum(c.path_count - 1, 0)[..., None], -1)
-        self.metrics.reset(rows, self.route_len)
+                                                       self.paths.desired_speed[self._scene_of_slot, self.ctrl_track])
+        last = np.maximum(c.path_count - 1, 0)
+        self.route_total = c.path_s[self._scene_of_slot, self._slot_index, last][..., None]
+        self.metrics.reset(where, self.route_len)
         if self.predictor is not None:
             self.predictor.reset_slots(self, slots, cacheable, new_episode)
 
