@@ -23,6 +23,7 @@ from train.mappo import (
     CollisionRate,
     Config,
     HumanAnchor,
+    LogAnchor,
     SharedGroupActor,
     agent_samples,
     constant_velocity,
@@ -338,6 +339,43 @@ def test_mappo_from_a_checkpoint_adds_the_anchor_to_the_loss(tmp_path, one_torch
     rows = [json.loads(line) for line in (tmp_path / "mappo" / "scalars.jsonl").read_text().splitlines()]
     anchored = [r["train/loss_anchor"] for r in rows if "train/loss_anchor" in r]
     assert len(anchored) == 1 and anchored[0] >= 0  # the critic-only warm-up iteration has none
+
+
+def test_torchrl_face_carries_each_vehicles_expert_action_and_passes_check_env_specs():
+    from torchrl.envs.utils import check_env_specs
+
+    env = make_env([staggered_scene()], seed=0, num_scenes=1, max_controlled=3, expert_actions=True, **BLIND)
+    check_env_specs(env)
+    td = env.reset()
+    venv_info = env.venv._info(None)
+    torch.testing.assert_close(td[GROUP, "expert_action"], torch.from_numpy(venv_info["expert_action"]))
+    assert td[GROUP, "expert_action"][td[GROUP, "mask"]].abs().sum() > 0
+    assert (GROUP, "expert_action") not in make_env([staggered_scene()], seed=0, **BLIND).reset().keys(True)
+
+
+def test_log_anchor_is_the_squared_distance_of_the_deterministic_action_from_the_expert():
+    actor, _ = tiny_actor_critic()
+    obs = torch.randn(32, 4)
+    with torch.no_grad():
+        loc = actor.get_dist_params(TensorDict({"ego": obs}, batch_size=[32]))["loc"]
+    anchor = LogAnchor(actor, coeff=3.0)
+    same = TensorDict({"ego": obs, "expert_action": torch.tanh(loc)}, batch_size=[32])
+    assert float(anchor.loss(same)) == pytest.approx(0.0, abs=1e-10)
+    off = torch.tanh(loc) + 0.1
+    loss = anchor.loss(TensorDict({"ego": obs, "expert_action": off}, batch_size=[32]))
+    assert float(loss) == pytest.approx(3.0 * 0.02, rel=1e-5)  # 2 action dims x 0.1^2
+    loss.backward()
+    grads = {name: p.grad for name, p in actor.named_parameters()}
+    assert all(g is not None for name, g in grads.items() if not name.endswith("log_std"))
+    assert all(g is None for name, g in grads.items() if name.endswith("log_std"))  # the mean's term, not the spread's
+
+
+def test_mappo_with_a_log_anchor_collects_expert_actions_and_adds_the_term(tmp_path, one_torch_thread):
+    cfg = Config(**TINY, out=str(tmp_path / "mappo"), kind="mlp", max_iters=2, log_anchor=1.0, eval_every=100)
+    run(cfg)
+    rows = [json.loads(line) for line in (tmp_path / "mappo" / "scalars.jsonl").read_text().splitlines()]
+    terms = [r["train/loss_log_anchor"] for r in rows if "train/loss_log_anchor" in r]
+    assert len(terms) == 2 and all(t > 0 for t in terms)
 
 
 def test_collision_rate_pools_the_vehicles_finished_over_its_window():

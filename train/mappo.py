@@ -84,6 +84,7 @@ class Config(PPOSettings, SceneSplitSettings):
     critic_warmup_iters: int = 2  # with --init: iterations fitting only the critic
     init_log_std: float = 0.0  # with --init, if < 0: the actor's log-std set to this (BC's own spread is wide)
     anchor_kl: float = 0.5  # with --init: weight of KL(policy || the initial policy) in the loss (HumanAnchor)
+    log_anchor: float = 0.0  # weight of the closed-loop imitation term toward each vehicle's log (LogAnchor)
     eval_every: int = 10  # iterations between evaluations
     width: int = 64  # policy encoder width (without --init)
     num_blocks: int = 2  # policy encoder blocks (without --init)
@@ -203,7 +204,7 @@ def make_gae(gamma: float, lmbda: float, group: str = GROUP) -> Any:
     return gae
 
 
-SAMPLE_KEYS = ("action", "action_log_prob", "advantage", "value_target", "state_value")
+SAMPLE_KEYS = ("action", "action_log_prob", "advantage", "value_target", "state_value", "expert_action")
 
 
 def agent_samples(data: TensorDictBase, group: str = GROUP) -> TensorDict:
@@ -359,9 +360,11 @@ def run(cfg: Config) -> dict[str, Any]:
     blind_env = evaluation_env(eval_scenes, **{**kwargs, "predictor": None, "observation": {"prediction": False}})
     num_scenes = min(cfg.num_scenes, len(train_ids))
 
+    train_kwargs = {**kwargs, "expert_actions": True} if cfg.log_anchor > 0 else kwargs  # LogAnchor's labels
+
     def env_fn(worker: int) -> Callable[[], Any]:
         return functools.partial(make_train_env, str(store.path), tuple(train_ids), num_scenes,
-                                 cfg.seed + 1000 * worker, cfg.device, kwargs)
+                                 cfg.seed + 1000 * worker, cfg.device, train_kwargs)
 
     def run_eval(it: int, tag: str = "eval") -> dict[str, float]:
         metrics = evaluate_batched(eval_env, actor_controller(actor, cfg.device), eval_ids, cfg.eval_steps)
@@ -383,7 +386,9 @@ def run(cfg: Config) -> dict[str, Any]:
     loss_module = ppo_loss(cfg, actor, critic)
     optim = torch.optim.Adam(actor_critic_groups(cfg, actor, critic))
     warmup = cfg.critic_warmup_iters if cfg.init else 0
-    anchor = HumanAnchor(actor, cfg.anchor_kl) if cfg.init and cfg.anchor_kl > 0 else None
+    anchors = [HumanAnchor(actor, cfg.anchor_kl)] if cfg.init and cfg.anchor_kl > 0 else []
+    if cfg.log_anchor > 0:
+        anchors.append(LogAnchor(actor, cfg.log_anchor))
     start, frames, agent_frames, it = time.time(), 0, 0, 0
     collect_total = 0.0
     # The training collision rate over about two episodes' worth of iterations (episodes are ~80 steps long).
@@ -400,7 +405,7 @@ def run(cfg: Config) -> dict[str, Any]:
             advantage(data)
         samples = agent_samples(data)
         agent_frames += samples.numel()
-        stats = ppo_update(loss_module, optim, samples, cfg, critic_only=it <= warmup, anchor=anchor)
+        stats = ppo_update(loss_module, optim, samples, cfg, critic_only=it <= warmup, anchors=anchors)
         collector.update_policy_weights_()
         elapsed = time.time() - start
         scalars = {f"train/{k}": v for k, v in stats.items()}
@@ -527,6 +532,7 @@ class HumanAnchor:
         import copy
 
         self.coeff = coeff
+        self.stat = "loss_anchor"
         self.max_rows = max_rows  # of each (shuffled) minibatch: an unbiased estimate at a quarter of the cost
         self.actor = actor
         self.reference = copy.deepcopy(actor).requires_grad_(False)
@@ -540,10 +546,31 @@ class HumanAnchor:
         return self.coeff * gaussian_kl(cur["loc"], cur["scale"], ref["loc"], ref["scale"]).mean()
 
 
+class LogAnchor:
+    """Closed-loop imitation of the log beside PPO (BC-SAC's idea, Lu et al. 2022, with PPO): `coeff` x the squared
+    distance of the policy's deterministic action from the expert action at every visited state, the action that takes
+    the vehicle back toward its log from where self-play put it (DAgger's labels; the env's `expert_actions`). Unlike
+    HumanAnchor, whose teacher is the behaviour-cloned policy with its own compounding errors, this teacher is the
+    log itself, which (expert in every vehicle) collides at 0.015 on the held-out scenes."""
+
+    def __init__(self, actor: TensorDictModuleBase, coeff: float, max_rows: int = 512):
+        self.coeff = coeff
+        self.stat = "loss_log_anchor"
+        self.max_rows = max_rows  # of each (shuffled) minibatch
+        self.actor = actor
+
+    def loss(self, batch: TensorDictBase) -> torch.Tensor:
+        """coeff x mean over the batch's first `max_rows` agent-steps of |tanh(loc) - expert action|^2 (in action
+        space, so that a saturated expert action does not dominate as its atanh would)."""
+        batch = batch[: self.max_rows]
+        cur = self.actor.get_dist_params(batch.select(*self.actor.in_keys).clone(False))
+        return self.coeff * ((torch.tanh(cur["loc"]) - batch.get("expert_action")) ** 2).sum(-1).mean()
+
+
 def ppo_update(loss_module: Any, optim: torch.optim.Optimizer, samples: TensorDict, cfg: Config,
-               critic_only: bool = False, anchor: HumanAnchor | None = None) -> dict[str, float]:
-    """`cfg.epochs` passes of clipped PPO over shuffled minibatches of live agent-steps (plus the anchor's KL to the
-    initial policy, when given); mean loss statistics."""
+               critic_only: bool = False, anchors: Sequence[Any] = ()) -> dict[str, float]:
+    """`cfg.epochs` passes of clipped PPO over shuffled minibatches of live agent-steps (plus each anchor's term:
+    HumanAnchor's KL to the initial policy, LogAnchor's pull toward the log); mean loss statistics."""
     stats: dict[str, list[float]] = {}
     params = list(loss_module.parameters())
     for _ in range(cfg.epochs):
@@ -554,10 +581,10 @@ def ppo_update(loss_module: Any, optim: torch.optim.Optimizer, samples: TensorDi
             loss = losses["loss_critic"]
             if not critic_only:
                 loss = loss + losses["loss_objective"] + losses.get("loss_entropy", torch.zeros(()))
-                if anchor is not None:
+                for anchor in anchors:
                     anchor_loss = anchor.loss(batch)
                     loss = loss + anchor_loss
-                    stats.setdefault("loss_anchor", []).append(float(anchor_loss.detach()))
+                    stats.setdefault(anchor.stat, []).append(float(anchor_loss.detach()))
             optim.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)

@@ -141,7 +141,9 @@ class MPPMultiAgentTorchEnv(EnvBase):
     (live vehicles: True where the slot's vehicle acts at this step), (vehicle, action), (vehicle, reward),
     (vehicle, done / terminated / truncated) (per slot; done stays True once its vehicle finished, and for empty
     slots), (vehicle, info, metric_<name>) (the vehicle's episode so far) and the scene's done / terminated /
-    truncated at the root: True when every vehicle of the scene finished, and only then is a scene reset.
+    truncated at the root: True when every vehicle of the scene finished, and only then is a scene reset. With
+    `expert_actions=True`, (vehicle, expert_action) is the action that takes each vehicle back toward its log from
+    where it is now (the label of train.mappo's log anchor).
     """
 
     def __init__(self, num_scenes: int = 16, max_controlled: int = 32, device: Any = "cpu", seed: int | None = None,
@@ -156,8 +158,10 @@ class MPPMultiAgentTorchEnv(EnvBase):
         group_obs = Composite(observation=spec_from_space(self.venv.single_observation_space, (b, a), device),
                               mask=Categorical(2, shape=slots, dtype=torch.bool, device=device), info=info,
                               shape=slots, device=device)
-        self.observation_spec = Composite({GROUP: group_obs}, shape=scene, device=device)
         adim = int(self.venv.single_action_space.shape[0])
+        if self.venv.expert_actions:
+            group_obs["expert_action"] = Bounded(-1.0, 1.0, shape=(b, a, adim), dtype=torch.float32, device=device)
+        self.observation_spec = Composite({GROUP: group_obs}, shape=scene, device=device)
         self.action_spec = Composite({GROUP: Composite(
             action=Bounded(-1.0, 1.0, shape=(b, a, adim), dtype=torch.float32, device=device), shape=slots,
             device=device)}, shape=scene, device=device)
@@ -175,9 +179,12 @@ class MPPMultiAgentTorchEnv(EnvBase):
         self._loaded = False
 
     def _group_td(self, obs: dict[str, Any], info: dict[str, Any]) -> dict[str, Any]:
-        return {"observation": _as_tensors(obs), "mask": torch.from_numpy(self.venv.mask.copy()),
-                "info": {f"metric_{m}": torch.from_numpy(np.asarray(info[f"metric_{m}"], np.float32))
-                         for m in AGENT_METRICS}}
+        group = {"observation": _as_tensors(obs), "mask": torch.from_numpy(self.venv.mask.copy()),
+                 "info": {f"metric_{m}": torch.from_numpy(np.asarray(info[f"metric_{m}"], np.float32))
+                          for m in AGENT_METRICS}}
+        if self.venv.expert_actions:
+            group["expert_action"] = torch.from_numpy(np.asarray(info["expert_action"], np.float32))
+        return group
 
     # ---- EnvBase ------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
