@@ -12,9 +12,10 @@ into reward terms (clipped, zero for inactive agents and for NaN) and the reward
 | log_divergence | metres from the logged position | [0, 100] |
 | comfort | abs(jerk), m/s^3 | at most 50 |
 | goal | 1 on the step the goal is first reached | |
-| ttc | 1 on a step without an overlap where, all agents going on at their current velocity, the box would overlap another agent's within 1.5 s (checked at TTC_SAMPLES; nuPlan's time-to-collision test) | |
+| ttc | 1 on a step without an overlap that would overlap within 1.5 s at constant velocities (below) | |
 
-`ttc` is the collision's early warning: a dense cost a self-play policy can learn to brake from long before the
+`ttc` projects every agent on at its current velocity and tests the boxes at TTC_SAMPLES seconds ahead (nuPlan's
+time-to-collision test). It is the collision's early warning: a dense cost a self-play policy can learn to brake from long before the
 collision ends its episode. Its default weight is 0 (the engine does not compute it then).
 """
 
