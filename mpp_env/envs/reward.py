@@ -15,8 +15,8 @@ into reward terms (clipped, zero for inactive agents and for NaN) and the reward
 | ttc | 1 on a step without an overlap that would overlap within 1.5 s at constant velocities (below) | |
 
 `ttc` projects every agent on at its current velocity and tests the boxes at TTC_SAMPLES seconds ahead (nuPlan's
-time-to-collision test). It is the collision's early warning: a dense cost a self-play policy can learn to brake from long before the
-collision ends its episode. Its default weight is 0 (the engine does not compute it then).
+time-to-collision test). It is the collision's early warning: a dense cost a self-play policy can learn to brake
+from long before the collision ends its episode. Its default weight is 0 (the engine does not compute it then).
 """
 
 from __future__ import annotations
