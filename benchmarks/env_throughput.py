@@ -10,6 +10,7 @@ predictor's alone (features + forward) on the same rows, and each env's memory.
     python benchmarks/env_throughput.py --modes off --batches 16 --data default   # only: no prediction, 16 scenes
     python benchmarks/env_throughput.py --thread-rounds 6   # only: the predictor-thread comparison below
     python benchmarks/env_throughput.py --profile 8         # only: where a forecasting step's CPU goes
+    python benchmarks/env_throughput.py --profile-off 8     # only: where a no-prediction step's CPU goes
     python benchmarks/env_throughput.py --aware-blind 3     # only: aware vs blind benchmark episode cost
 
 `--thread-rounds N` measures instead `mpp_env.make_vec(16)` exactly as the README shows (default data and
@@ -346,6 +347,77 @@ def profile(seconds: float, warmup: float, terminate: bool, prefill: bool = True
           f"{network / cpu:.0%} of the step")
 
 
+def profile_off(seconds: float, warmup: float) -> None:
+    """CPU per vector step of each part of a no-prediction step: make_vec(16, predictor=None) on the default data,
+    every scenario loaded first, random actions, default terminations (autoresets included). Thread CPU time of
+    the vector env's, the engine's and the kernels' calls; nested parts are included in their callers' figures."""
+    from collections import defaultdict
+
+    import mpp_env
+    from mpp_env.envs import batch, kernels, vector
+
+    spent: dict[str, float] = defaultdict(float)
+
+    def timed(owner: object, name: str, label: str) -> None:
+        inner = getattr(owner, name)
+
+        def wrapper(*a: object, **k: object) -> object:
+            start = time.thread_time()
+            try:
+                return inner(*a, **k)
+            finally:
+                spent[label] += time.thread_time() - start
+
+        setattr(owner, name, wrapper)
+
+    parts = {
+        "engine step (dynamics, log replay, measures, reward)": (batch.SceneBatch, "step"),
+        "  refresh_candidates (kernel)": (kernels, "refresh_candidates"),
+        "  advance_log (kernel)": (kernels, "advance_log"),
+        "  collisions + offroad + step_measures (kernels)": None,
+        "autoreset: vector _load (draw, controlled agent, engine load)": (vector.MPPVectorEnv, "_load"),
+        "  engine load from images": (batch.SceneBatch, "_load_images"),
+        "    copy_rows (kernel: the image bytes)": (kernels, "copy_rows"),
+        "  engine _after_load": (batch.SceneBatch, "_after_load"),
+        "autoreset: cached first observation / info spliced in": (vector.MPPVectorEnv, "_after_autoreset"),
+        "observation (all parts)": (vector.MPPVectorEnv, "_observation"),
+        "  road_rows (kernel)": (kernels, "road_rows"),
+        "  nearest_agents + agent/ego/route/traffic-light rows (kernels)": None,
+        "info (expert action, metrics, terms)": (vector.MPPVectorEnv, "_info"),
+    }
+    small = {"  collisions + offroad + step_measures (kernels)": ("collisions", "offroad", "step_measures"),
+             "  nearest_agents + agent/ego/route/traffic-light rows (kernels)": (
+                 "nearest_agents", "agent_rows", "ego_rows", "route_rows", "traffic_light_rows")}
+    for label, where in parts.items():
+        if where is not None:
+            timed(*where, label)
+        else:
+            for name in small[label]:
+                timed(kernels, name, label)
+    env = mpp_env.make_vec(16, predictor=None)
+    load_every_scenario(env)
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    start = time.perf_counter()
+    while time.perf_counter() - start < warmup:
+        env.step(env.action_space.sample())
+    spent.clear()
+    steps, resets, cpu0, start = 0, 0, time.thread_time(), time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        steps += 1
+        resets += int((term | trunc).sum())
+    cpu = time.thread_time() - cpu0
+    print(f"make_vec(16) without prediction, default terminations, every scenario loaded first; load "
+          f"{os.getloadavg()[0]:.2f}; {steps} steps: {1e3 * cpu / steps:.3f} ms CPU per vector step (timers "
+          f"included), {resets / steps:.2f} scene resets per step")
+    for label in parts:
+        print(f"  {label:<66} {1e3 * spent[label] / steps:6.3f} ms")
+    top = sum(spent[k] for k in parts if not k.startswith(" "))
+    print(f"  {'the rest of MPPVectorEnv.step (its own numpy, final_obs, dicts)':<66} "
+          f"{1e3 * (cpu - top) / steps:6.3f} ms")
+
+
 def aware_blind(rounds: int, scenarios: int) -> None:
     """The closed-loop benchmark's episodes of the shipped aware policy and its blind twin (`mpp bench agents
     --agents policy policy_blind`: default data, `scenarios` held-out scenarios, seed 0, log sim agents), each
@@ -394,6 +466,8 @@ def main() -> None:
     parser.add_argument("--profile", type=float, default=0.0, metavar="SECONDS",
                         help="only: where a forecasting step's CPU goes (16 scenes, every step), this many seconds "
                              "with and without terminations")
+    parser.add_argument("--profile-off", type=float, default=0.0, metavar="SECONDS",
+                        help="only: where a no-prediction step's CPU goes (16 scenes, default data), this many seconds")
     parser.add_argument("--aware-blind", type=int, default=0, metavar="ROUNDS",
                         help="only: the aware and blind policies' benchmark episode cost, this many rounds")
     parser.add_argument("--thread-rounds", type=int, default=0,
@@ -401,6 +475,9 @@ def main() -> None:
     args = parser.parse_args()
     if args.thread_rounds:
         thread_rounds(args.thread_rounds, args.seconds, args.warmup)
+        return
+    if args.profile_off:
+        profile_off(args.profile_off, max(args.warmup, 4.0))
         return
     if args.aware_blind:
         aware_blind(args.aware_blind, 20)
