@@ -359,7 +359,9 @@ def profile_off(seconds: float, warmup: float) -> None:
     spent: dict[str, float] = defaultdict(float)
 
     def timed(owner: object, name: str, label: str) -> None:
-        inner = getattr(owner, name)
+        inner = getattr(owner, name, None)
+        if inner is None:  # not in this version of the engine (its figure stays 0)
+            return
 
         def wrapper(*a: object, **k: object) -> object:
             start = time.thread_time()
