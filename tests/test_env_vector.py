@@ -226,3 +226,65 @@ def test_controlled_agent_choice_is_choose_controlled(scenes, agent):
         vec._load(slots, scenarios)
         for b, w in zip(slots, want):
             np.testing.assert_array_equal(vec.engine.ctrl[b, : len(w)], w)
+
+
+def _served_numpy(f, engine, idx: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Forecaster.observe's means and covariances before kernels.served_forecasts: its numpy formulas (stored
+    steps still ahead with the last held, to_frame, rotate_covariance, sqrt / clip, finite_observation)."""
+    from mpp_env.envs.batch import to_frame
+    from mpp_env.envs.observation import finite_observation
+    from mpp_env.envs.prediction import rotate_covariance
+
+    st = engine.state
+    age = np.clip(st.step - f.refresh_step, 0, None)
+    bidx = np.arange(engine.B)[:, None, None]
+    pmask = mask & f.has_forecast[bidx, idx]
+    bi, ai = np.nonzero(pmask.any(-1))
+    row_mask = pmask[bi, ai]
+    t = np.minimum(age[bi][:, None] + np.arange(f.horizon), f.stored - 1)  # [n,H]
+    agent = idx[bi, ai]  # [n,K]
+    means = f.means[bi[:, None, None, None], agent[:, :, None, None], np.arange(f.means.shape[2])[:, None],
+                    t[:, None, None]]  # [n,K,M,H,2]
+    covs = f.covs[bi[:, None, None, None], agent[:, :, None, None], np.arange(f.covs.shape[2])[:, None],
+                  t[:, None, None]]
+    xy, heading, _ = engine.ctrl_pose()
+    hd = heading[bi, ai]
+    means = to_frame(means[:, None], xy[bi, ai][:, None], hd[:, None])[:, 0]
+    c = np.cos(-hd)[:, None, None, None]
+    s = np.sin(-hd)[:, None, None, None]
+    var = rotate_covariance(covs[..., 0], covs[..., 1], covs[..., 2], c, s)
+    sx = np.sqrt(np.maximum(var[..., 0], 1e-12))
+    sy = np.sqrt(np.maximum(var[..., 2], 1e-12))
+    rho = np.clip(var[..., 1] / (sx * sy), -0.999, 0.999)
+
+    def served(rows: np.ndarray) -> np.ndarray:
+        full = np.zeros(pmask.shape + rows.shape[2:], np.float32)
+        full[bi, ai] = finite_observation(rows, row_mask)
+        return full
+
+    return served(means), served(np.stack([sx, sy, rho], -1))
+
+
+@pytest.mark.parametrize("every", [1, 3])
+def test_served_forecasts_equal_the_numpy_formulas(scenes, every):
+    """The `prediction` means / covariances (one kernel) equal Forecaster.observe's numpy formulas before it, bit
+    for bit, on steps that refresh and steps that serve older forecasts (the steps already past dropped)."""
+    from mpp_env.envs.observation import nearest_agents
+    from mpp_env.predictor import MultiPathPP, PredictorConfig
+
+    cfg = dataclasses.replace(PredictorConfig.preset("small"), num_heads=1, num_anchors=6, aggregation="topk",
+                              horizon=10)
+    vec = mpp_env.make_vec(3, data=scenes, predictor=MultiPathPP(cfg).eval(), forecast_horizon=8,
+                           forecast_every=every, max_agents=4)
+    obs, _ = vec.reset(seed=1)
+    rng = np.random.default_rng(1)
+    served = 0
+    for _ in range(25):
+        obs, *_ = vec.step(rng.uniform(-1, 1, vec.action_space.shape))
+        idx, mask = nearest_agents(vec.engine, vec.cfg.max_agents)
+        want_means, want_covs = _served_numpy(vec.forecaster, vec.engine, idx, mask)
+        got = vec.forecaster.observe(vec.engine, idx, mask)
+        np.testing.assert_array_equal(got["means"], want_means)
+        np.testing.assert_array_equal(got["covariances"], want_covs)
+        served += int(got["mask"].sum())
+    assert served > 0

@@ -337,6 +337,55 @@ def traffic_light_rows(pose: ControlledPose, signal_xy: np.ndarray, signal_group
                 row[7] = 1.0
 
 
+@njit(cache=True, inline="always")
+def _maximum(x: float, low: float) -> float:
+    """np.maximum(x, low) of one value: NaN stays NaN."""
+    return x if x != x or x >= low else low
+
+
+@njit(cache=True)
+def served_forecasts(means: np.ndarray, covs: np.ndarray, idx: np.ndarray, mask: np.ndarray, age: np.ndarray,
+                     pose: ControlledPose, out_means: np.ndarray, out_covs: np.ndarray) -> None:
+    """The `prediction` observation's means [B,A,K,M,H,2] and covariances [B,A,K,M,H,3] (sigma_x, sigma_y, rho) as
+    float32, from the stored scene-frame forecasts means [B,N,M,S,2], covs [B,N,M,S,3] (var_x, cov_xy, var_y) of
+    the agents idx [B,A,K] where `mask`, made age [B] steps ago (step h shows stored step min(age + h, S - 1)),
+    in each controlled agent's frame; zero elsewhere. Forecaster.observe's numpy formulas (to_frame,
+    rotate_covariance, the sqrt / clip, finite_observation) value for value."""
+    xy, heading = pose.xy, pose.heading
+    m_count, h_count = out_means.shape[3], out_means.shape[4]
+    last = means.shape[3] - 1
+    out_means[:] = 0.0
+    out_covs[:] = 0.0
+    for b in range(idx.shape[0]):
+        for a in range(idx.shape[1]):
+            ox, oy, hd = xy[b, a, 0], xy[b, a, 1], heading[b, a]
+            c, s = math.cos(hd), math.sin(hd)
+            rc, rs = math.cos(-hd), math.sin(-hd)
+            cc, ss, cs = rc * rc, rs * rs, rc * rs
+            for k in range(idx.shape[2]):
+                if not mask[b, a, k]:
+                    continue
+                o = idx[b, a, k]
+                for m in range(m_count):
+                    for h in range(h_count):
+                        t = min(age[b] + h, last)
+                        dx, dy = means[b, o, m, t, 0] - ox, means[b, o, m, t, 1] - oy
+                        out_means[b, a, k, m, h, 0] = _finite32(c * dx + s * dy)
+                        out_means[b, a, k, m, h, 1] = _finite32(-s * dx + c * dy)
+                        vxx, vxy, vyy = covs[b, o, m, t, 0], covs[b, o, m, t, 1], covs[b, o, m, t, 2]
+                        rxx = cc * vxx - 2 * cs * vxy + ss * vyy
+                        rxy = cs * (vxx - vyy) + (cc - ss) * vxy
+                        ryy = ss * vxx + 2 * cs * vxy + cc * vyy
+                        sx = math.sqrt(_maximum(rxx, 1e-12))
+                        sy = math.sqrt(_maximum(ryy, 1e-12))
+                        rho = rxy / (sx * sy)
+                        if rho == rho:
+                            rho = min(max(rho, -0.999), 0.999)
+                        out_covs[b, a, k, m, h, 0] = _finite32(sx)
+                        out_covs[b, a, k, m, h, 1] = _finite32(sy)
+                        out_covs[b, a, k, m, h, 2] = _finite32(rho)
+
+
 @njit(cache=True)
 def segment_blocks(map_seg: np.ndarray, seg_mask: np.ndarray, rows: np.ndarray, boxes: np.ndarray,
                    counts: np.ndarray) -> None:

@@ -22,7 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from mpp_env.envs.batch import SceneBatch, take, to_frame
+from mpp_env.envs import kernels
+from mpp_env.envs.batch import SceneBatch, take
 from mpp_env.envs.config import DEFAULT_FORECAST_HORIZON, EnvConfig
 from mpp_env.sim.arrays import gather
 
@@ -444,57 +445,23 @@ class Forecaster:
         age = np.clip(st.step - self.refresh_step, 0, None)
         bidx = np.arange(engine.B)[:, None, None]
         pmask = mask & self.has_forecast[bidx, idx]
-        # Only the rows with a forecast to show are served (in a multi-agent batch most slots may be empty or done):
-        # the others stay zero, as masked entries are.
-        bi, ai = np.nonzero(pmask.any(-1))
-        row_mask = pmask[bi, ai]  # [n,K]
-        means, covs = self._served_window(bi[:, None], idx[bi, ai], age[bi])  # [n,K,M,H,2], [n,K,M,H,3]
-        xy, heading, _ = engine.ctrl_pose()
-        hd = heading[bi, ai]
-        means = to_frame(means[:, None], xy[bi, ai][:, None], hd[:, None])[:, 0]
-        c = np.cos(-hd)[:, None, None, None]
-        s = np.sin(-hd)[:, None, None, None]
-        var = rotate_covariance(covs[..., 0], covs[..., 1], covs[..., 2], c, s)
-        vxx, vxy, vyy = var[..., 0], var[..., 1], var[..., 2]
-        sx = np.sqrt(np.maximum(vxx, 1e-12))
-        sy = np.sqrt(np.maximum(vyy, 1e-12))
-        rho = np.clip(vxy / (sx * sy), -0.999, 0.999)
-
-        def served(rows: np.ndarray) -> np.ndarray:
-            full = np.zeros(pmask.shape + rows.shape[2:], np.float32)
-            full[bi, ai] = finite_observation(rows, row_mask)
-            return full
-
+        xy, heading, speed = engine.ctrl_pose()
+        m, h = self.means.shape[2], self.horizon
+        means = np.empty(idx.shape + (m, h, 2), np.float32)
+        covs = np.empty(idx.shape + (m, h, 3), np.float32)
+        # One kernel: the stored steps still ahead (the last held), into each controlled frame, as (sigma_x, sigma_y,
+        # rho); zero where no forecast is shown.
+        kernels.served_forecasts(self.means, self.covs, idx, pmask, age, kernels.ControlledPose(xy, heading, speed),
+                                 means, covs)
         emb = take(self.embedding, engine.ctrl)
         emb_ok = take(self.has[..., None], engine.ctrl)[..., 0] & engine.active
         return {
             "embedding": finite_observation(emb, emb_ok),
-            "means": served(means),
-            "covariances": served(np.stack([sx, sy, rho], -1)),
+            "means": means,
+            "covariances": covs,
             "probs": finite_observation(self.probs[bidx, idx], pmask),
             "mask": pmask.astype(np.int8),
         }
-
-    def _served_window(self, slot: np.ndarray, agent: np.ndarray, age: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Means [n,K,M,H,2] and covariances [n,K,M,H,3] (scene frame) of agents (slot [n,1], agent [n,K]) from
-        forecasts made `age` [n] steps ago: the steps already past dropped, the last one held. Whole table rows are
-        gathered (contiguous blocks, ~30x faster here than one gather of every [n,K,M,H] entry), then each distinct
-        age's steps sliced."""
-        h, last = self.horizon, self.stored - 1
-        means, covs = self.means[slot, agent], self.covs[slot, agent]
-        if h == self.stored and not age.any():  # forecasts of this step, every stored step shown
-            return means, covs
-        first = int(age[0]) if age.size else 0
-        if (age == first).all() and first + h <= self.stored:  # one age, no step held (the usual case): a view
-            return means[:, :, :, first: first + h], covs[:, :, :, first: first + h]
-        out_m = np.empty(means.shape[:3] + (h, 2))
-        out_c = np.empty(covs.shape[:3] + (h, 3))
-        for a in np.unique(age):
-            rows = np.flatnonzero(age == a)
-            t = np.minimum(a + np.arange(h), last)
-            out_m[rows] = means[rows][:, :, :, t]
-            out_c[rows] = covs[rows][:, :, :, t]
-        return out_m, out_c
 
     def scene_forecasts(self, engine: SceneBatch, b: int, agents: np.ndarray) -> dict[str, np.ndarray]:
         """Forecasts of `agents` in scene b's frame (for rendering): means [K,M,H,2], covariances, probs, mask."""
