@@ -288,3 +288,46 @@ def test_served_forecasts_equal_the_numpy_formulas(scenes, every):
         np.testing.assert_array_equal(got["covariances"], want_covs)
         served += int(got["mask"].sum())
     assert served > 0
+
+
+@pytest.mark.parametrize("short", [False, True])
+def test_stored_forecasts_equal_the_numpy_formulas(scenes, short):
+    """Forecaster._store_forecasts (one kernel) writes the scene-frame tables its numpy formulas wrote (rotation and
+    shift of the means, R Sigma R^T, a shorter model horizon's last step held), bit for bit."""
+    import types
+
+    import torch
+
+    from mpp_env.envs.prediction import rotate_covariance
+    from mpp_env.predictor import MultiPathPP, PredictorConfig
+
+    cfg = dataclasses.replace(PredictorConfig.preset("small"), num_heads=1, num_anchors=6, aggregation="topk",
+                              horizon=10)
+    vec = mpp_env.make_vec(3, data=scenes, predictor=MultiPathPP(cfg).eval(), forecast_horizon=8, max_agents=4)
+    vec.reset(seed=2)
+    vec.step(np.zeros(vec.action_space.shape))
+    f, st = vec.forecaster, vec.engine.state
+    gen = torch.Generator().manual_seed(0)
+    n, m, h = 7, f.means.shape[2], f.stored - 3 if short else f.stored + 2
+    slot = np.array([0, 0, 1, 2, 2, 1, 0])
+    agent = np.array([0, 1, 2, 1, 3, 0, 2])
+    out = types.SimpleNamespace(means=torch.randn(n, m, h, 2, generator=gen) * 20,
+                                sigma_x=torch.rand(n, m, h, generator=gen) * 3 + 0.1,
+                                sigma_y=torch.rand(n, m, h, generator=gen) * 3 + 0.1,
+                                rho=torch.rand(n, m, h, generator=gen) * 1.8 - 0.9,
+                                log_probs=torch.log_softmax(torch.randn(n, m, generator=gen), -1))
+    f._store_forecasts(st, slot, agent, out)
+    # The numpy formulas _store_forecasts had.
+    pos, hd = st.at("xy")[slot, agent], st.at("heading")[slot, agent]
+    c, s = np.cos(hd)[:, None, None], np.sin(hd)[:, None, None]
+    mu = out.means[:, :, : f.stored].double().numpy()
+    means = np.stack([c * mu[..., 0] - s * mu[..., 1], s * mu[..., 0] + c * mu[..., 1]], -1) + pos[:, None, None]
+    sx, sy = out.sigma_x[:, :, : f.stored].double().numpy(), out.sigma_y[:, :, : f.stored].double().numpy()
+    rho = out.rho[:, :, : f.stored].double().numpy()
+    cov = rotate_covariance(sx**2, rho * sx * sy, sy**2, np.cos(hd)[:, None, None], np.sin(hd)[:, None, None])
+    if means.shape[2] < f.stored:
+        pad = ((0, 0), (0, 0), (0, f.stored - means.shape[2]))
+        means = np.pad(means, pad + ((0, 0),), mode="edge")
+        cov = np.pad(cov, pad + ((0, 0),), mode="edge")
+    np.testing.assert_array_equal(f.means[slot, agent], means)
+    np.testing.assert_array_equal(f.covs[slot, agent], cov)

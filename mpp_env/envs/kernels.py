@@ -387,6 +387,33 @@ def served_forecasts(means: np.ndarray, covs: np.ndarray, idx: np.ndarray, mask:
 
 
 @njit(cache=True)
+def store_forecasts(rows: tuple[np.ndarray, np.ndarray], pos: np.ndarray, heading: np.ndarray, mu: np.ndarray,
+                    sigma: tuple[np.ndarray, np.ndarray, np.ndarray], means: np.ndarray, covs: np.ndarray) -> None:
+    """Forecaster._store_forecasts' numpy formulas, value for value: forecasts in each row's agent frame (mu
+    [n,M,h,2]; sigma = sigma_x, sigma_y, rho [n,M,h]) moved to the scene frame (rotated by the agent's heading
+    [n], shifted by its position [n,2]) into the tables means [B,N,M,S,2] and covs [B,N,M,S,3] (var_x, cov_xy,
+    var_y) at rows = (slot [n], agent [n]); steps past h hold the last."""
+    slot, agent = rows
+    sigma_x, sigma_y, rho = sigma
+    h_have, stored = mu.shape[2], means.shape[3]
+    for r in range(slot.shape[0]):
+        b, i = slot[r], agent[r]
+        c, s = math.cos(heading[r]), math.sin(heading[r])
+        cc, ss, cs = c * c, s * s, c * s
+        for m in range(mu.shape[1]):
+            for t in range(stored):
+                h = min(t, h_have - 1)
+                mx, my = mu[r, m, h, 0], mu[r, m, h, 1]
+                means[b, i, m, t, 0] = c * mx - s * my + pos[r, 0]
+                means[b, i, m, t, 1] = s * mx + c * my + pos[r, 1]
+                sx, sy = sigma_x[r, m, h], sigma_y[r, m, h]
+                vxx, vxy, vyy = sx * sx, rho[r, m, h] * sx * sy, sy * sy
+                covs[b, i, m, t, 0] = cc * vxx - 2 * cs * vxy + ss * vyy
+                covs[b, i, m, t, 1] = cs * (vxx - vyy) + (cc - ss) * vxy
+                covs[b, i, m, t, 2] = ss * vxx + 2 * cs * vxy + cc * vyy
+
+
+@njit(cache=True)
 def segment_blocks(map_seg: np.ndarray, seg_mask: np.ndarray, rows: np.ndarray, boxes: np.ndarray,
                    counts: np.ndarray) -> None:
     """Bounding boxes [B,NB,4] (x_lo, y_lo, x_hi, y_hi) and real-segment counts [B,NB] of the map's consecutive

@@ -353,22 +353,16 @@ class Forecaster:
     def _store_forecasts(self, st: Any, slot: np.ndarray, agent: np.ndarray, out: Any) -> None:
         """Forecasts `out` (rows = (slot, agent)) moved to the scene frame, into the tables."""
         # Agent frame at the step -> scene frame: rotate by the agent's heading, shift by its position.
-        pos = st.at("xy")[slot, agent]
-        hd = st.at("heading")[slot, agent]
-        c, s = np.cos(hd)[:, None, None], np.sin(hd)[:, None, None]
-        mu = out.means[:, :, : self.stored].double().numpy()
-        means = np.stack([c * mu[..., 0] - s * mu[..., 1], s * mu[..., 0] + c * mu[..., 1]], -1) + pos[:, None, None]
-        sx, sy = out.sigma_x[:, :, : self.stored].double().numpy(), out.sigma_y[:, :, : self.stored].double().numpy()
-        rho = out.rho[:, :, : self.stored].double().numpy()
-        # Agent frame -> scene frame: Sigma' = R Sigma R^T with R the rotation by the agent's heading.
-        cov = rotate_covariance(sx**2, rho * sx * sy, sy**2, np.cos(hd)[:, None, None], np.sin(hd)[:, None, None])
-        h_have = means.shape[2]
-        if h_have < self.stored:  # a shorter model horizon: hold the last step
-            pad = ((0, 0), (0, 0), (0, self.stored - h_have))
-            means = np.pad(means, pad + ((0, 0),), mode="edge")
-            cov = np.pad(cov, pad + ((0, 0),), mode="edge")
-        self.means[slot, agent] = means
-        self.covs[slot, agent] = cov
+        pos = np.ascontiguousarray(st.at("xy")[slot, agent])
+        hd = np.ascontiguousarray(st.at("heading")[slot, agent])
+
+        def table(x: Any) -> np.ndarray:
+            return np.ascontiguousarray(x[:, :, : self.stored].double().numpy())
+
+        # Agent frame -> scene frame (means rotated and shifted; Sigma' = R Sigma R^T, R the rotation by the agent's
+        # heading), a shorter model horizon holding its last step: one kernel writing the tables' rows.
+        kernels.store_forecasts((np.asarray(slot, np.int64), np.asarray(agent, np.int64)), pos, hd, table(out.means),
+                                (table(out.sigma_x), table(out.sigma_y), table(out.rho)), self.means, self.covs)
         self.probs[slot, agent] = out.log_probs.double().exp().numpy()
         self.has_forecast[slot, agent] = True
 
