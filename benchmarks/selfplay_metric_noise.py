@@ -17,6 +17,10 @@ With `--by-uncontrolled` it prints the held-out collision rate of the policy at 
 vehicle) split by how many of the scene's tracks are not controlled (not eligible: they replay their log and do not
 react to the controlled vehicles).
 
+With `--by-kind` it prints the held-out collision rate by scene kind and, for each collision, whom it is with (the
+nearest valid agent: a controlled vehicle, an uncontrolled one, a late entrant); `--init expert` drives every vehicle
+with the expert action toward its log (the floor the log itself sets).
+
 With `--compare LABEL=RUN_DIR ...` it draws the held-out collision rate of finished `train.mappo` runs over minutes,
 one line each, with each run's fitted trend (`train.mappo.eval_trend`) in the legend, into `--png`.
 """
@@ -42,10 +46,15 @@ def main() -> None:
     parser.add_argument("--compare", nargs="+", default=[], metavar="LABEL=RUN_DIR", help="plot these runs' curves")
     parser.add_argument("--png", default="runs/selfplay_heldout.png", help="where --compare writes its figure")
     parser.add_argument("--by-uncontrolled", action="store_true", help="collision rate by uncontrolled tracks")
+    parser.add_argument("--by-kind", action="store_true",
+                        help="collision rate by scene kind and whom each collision is with (--init expert: the log)")
     parser.add_argument("--sim-agents", default="log", help="what drives the uncontrolled tracks (--by-uncontrolled)")
     parser.add_argument("--late-entrants", default="replay", choices=("replay", "remove"),
                         help="tracks entering after the first step (--by-uncontrolled, --heldout)")
     args = parser.parse_args()
+    if args.by_kind:
+        collisions_by_kind(args.init, args.late_entrants)
+        return
     if args.by_uncontrolled:
         collisions_by_uncontrolled(args.init, args.sim_agents, args.late_entrants)
         return
@@ -135,6 +144,64 @@ def collisions_by_uncontrolled(init: str, sim_agents: str = "log", late_entrants
         print(f"scenes with {label} uncontrolled tracks ({sim_agents}): {sel.sum()} scenes, {v.sum()} vehicles, "
               f"collision {rate:.3f}")
     print(f"all: {vehicles.sum()} vehicles, collision {collided[vehicles].mean():.3f}")
+
+
+def collisions_by_kind(init: str, late_entrants: str = "replay") -> None:
+    """Held-out collision rate per vehicle by scene kind (the default data's ids name it), and for each new collision
+    its nearest valid agent at that step: another controlled vehicle, an uncontrolled one valid at the start, or a
+    late entrant (none valid: the other party left the scene in the same step). `init="expert"` drives every
+    vehicle with the env's expert action toward its own log instead of a policy."""
+    import collections
+
+    from mpp_env.data.store import ScenarioStore
+    from train.common import observation_to_td, split_store
+    from train.mappo import Config, actor_controller, env_kwargs, evaluation_env
+
+    torch.set_num_threads(1)
+    cfg = Config(predictor="none", late_entrants=late_entrants)
+    store = ScenarioStore(cfg.data)
+    _, eval_ids = split_store(store, cfg.holdout_fraction)
+    scenes = [store.get(i) for i in eval_ids]
+    expert = init == "expert"
+    if expert:
+        act, use_prediction = None, False
+    else:
+        from policies import load_policy
+
+        actor, _, _ = load_policy(init)
+        act, use_prediction = actor_controller(actor), actor.policy_config.use_prediction
+    env = evaluation_env(scenes, **env_kwargs(cfg, use_prediction), expert_actions=expert)
+    obs, info = env.reset(options={"scenarios": list(eval_ids)})
+    vehicles, collided = info["mask"].copy(), np.zeros(info["mask"].shape, bool)
+    partners: collections.Counter = collections.Counter()
+    e = env.engine
+    while env.mask.any():
+        live = env.mask.copy()
+        actions = np.zeros(env.action_space.shape, np.float32)
+        if expert:
+            actions[live] = info["expert_action"][live]
+        else:
+            actions[live] = act(observation_to_td(obs, live.shape)[torch.from_numpy(live)])
+        obs, _, _, _, info = env.step(actions)
+        new = live & (info["metric_collision"] > 0) & ~collided
+        collided |= new
+        st = e.state
+        for b, a in zip(*np.nonzero(new)):  # few rows: the collisions of this step
+            t, me, sc = st.step[b], e.ctrl[b, a], scenes[b]
+            dist = np.linalg.norm(st.xy[b, :, t] - st.xy[b, me, t], axis=-1)
+            dist[~st.valid[b, :, t]] = np.inf
+            dist[me] = np.inf
+            j = int(np.argmin(dist))
+            partners["none valid" if not np.isfinite(dist[j]) else "controlled" if j in e.ctrl[b] else
+                     "uncontrolled, valid at the start" if sc.valid[j, sc.current_index] else "late entrant"] += 1
+    kinds = np.array([sid.split("-")[2] if sid.startswith("highway-env-") else "other" for sid in eval_ids])
+    label = "expert (every vehicle toward its log)" if expert else init
+    for kind in dict.fromkeys(kinds):
+        v = vehicles[kinds == kind]
+        print(f"{label}, late_entrants={late_entrants}, {kind}: {v.sum()} vehicles, collision "
+              f"{collided[kinds == kind][v].mean():.3f}")
+    print(f"all: {vehicles.sum()} vehicles, collision {collided[vehicles].mean():.3f}; each collision's nearest "
+          f"valid agent: {dict(partners)}")
 
 
 def compare_runs(runs: dict[str, str], png: str) -> None:

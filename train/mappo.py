@@ -551,7 +551,12 @@ class LogAnchor:
     distance of the policy's deterministic action from the expert action at every visited state, the action that takes
     the vehicle back toward its log from where self-play put it (DAgger's labels; the env's `expert_actions`). Unlike
     HumanAnchor, whose teacher is the behaviour-cloned policy with its own compounding errors, this teacher is the
-    log itself, which (expert in every vehicle) collides at 0.015 on the held-out scenes."""
+    log itself, which (expert in every vehicle) collides at 0.015 on the held-out scenes.
+
+    Measured (docs/BENCHMARKS.md, runs N and O): off by default, and harmful as it stands. The expert returns the
+    vehicle to its TIMED log position, so a policy a few metres behind or ahead of its log gets saturated labels
+    (full throttle or full brake: the BC policy's squared action error from them is ~1.0 after ten steps against
+    0.04 at the first), and self-play with coefficient 1 or 10 left the road at 0.66-0.73 within ten iterations."""
 
     def __init__(self, actor: TensorDictModuleBase, coeff: float, max_rows: int = 512):
         self.coeff = coeff
