@@ -164,7 +164,7 @@ def test_options_run(scenes, sim_agents, dynamics):
         if terminated or truncated:
             break
     assert truncated and total == scenes[0].num_steps - 1 - scenes[0].current_index
-    assert set(info["terms"]) == {"progress", "collision", "offroad", "log_divergence", "comfort", "goal"}
+    assert set(info["terms"]) == {"progress", "collision", "offroad", "log_divergence", "comfort", "goal", "ttc"}
     assert info["metrics"]["log_divergence"] < 0.5
 
 
