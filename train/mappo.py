@@ -553,10 +553,11 @@ class LogAnchor:
     HumanAnchor, whose teacher is the behaviour-cloned policy with its own compounding errors, this teacher is the
     log itself, which (expert in every vehicle) collides at 0.015 on the held-out scenes.
 
-    Measured (docs/BENCHMARKS.md, runs N and O): off by default, and harmful as it stands. The expert returns the
-    vehicle to its TIMED log position, so a policy a few metres behind or ahead of its log gets saturated labels
-    (full throttle or full brake: the BC policy's squared action error from them is ~1.0 after ten steps against
-    0.04 at the first), and self-play with coefficient 1 or 10 left the road at 0.66-0.73 within ten iterations."""
+    Measured (docs/BENCHMARKS.md, runs N and O): off by default, and harmful as it stands. The expert is a one-step
+    deadbeat tracker of the timed log (all of the position error within 0.1 s), so a vehicle half a metre off its
+    log gets saturated labels (full throttle or full brake: the BC policy's squared action error from them is ~1.0
+    after ten steps against 0.04 at the first), and self-play with coefficient 1 or 10 left the road at 0.66-0.73
+    within ten iterations. A smooth tracker (log speed over ~1 s, pure pursuit of the path) is the teacher to try."""
 
     def __init__(self, actor: TensorDictModuleBase, coeff: float, max_rows: int = 512):
         self.coeff = coeff
