@@ -340,3 +340,54 @@ def test_ttc_term_flags_the_steps_whose_constant_velocity_projection_overlaps(sc
         np.testing.assert_allclose(reward - plain_reward, -info["term_ttc"], atol=1e-5)
         flagged += int(want[live].sum())
     assert flagged > 0
+
+
+def straight_log(b: int = 1, a: int = 3, t: int = 40, v: float = 10.0, dt: float = 0.1):
+    """Logs [b,a,t] of vehicles driving along +x at speed v, 5 m apart in y."""
+    x = np.arange(t) * v * dt
+    log_xy = np.zeros((b, a, t, 2))
+    log_xy[..., 0] = x
+    log_xy[..., 1] = 5.0 * np.arange(a)[None, :, None]
+    return log_xy, np.full((b, a, t), v), np.ones((b, a, t), bool)
+
+
+def test_tracking_expert_asks_nothing_on_its_log_and_steers_and_speeds_back_off_it():
+    from mpp_env.envs.batch import tracking_action
+    from mpp_env.sim.dynamics import BicycleModel, PoseArrays, valid_index
+
+    limits = BicycleModel().limits
+    log_xy, log_speed, log_valid = straight_log()
+    step = np.array([12])
+    xy = log_xy[:, :, 12].copy()
+    speed = np.full((1, 3), 10.0)
+    heading = np.zeros((1, 3))
+    on = tracking_action(PoseArrays(xy, heading, speed), log_xy, log_speed, log_valid, valid_index(log_valid), step,
+                         limits)
+    np.testing.assert_allclose(on, 0.0, atol=1e-12)
+    xy[0, 1, 1] += 1.0  # vehicle 1 a metre left of its log
+    speed[0, 2] = 7.0  # vehicle 2 3 m/s slow
+    off = tracking_action(PoseArrays(xy, heading, speed), log_xy, log_speed, log_valid, valid_index(log_valid), step,
+                          limits)
+    assert off[0, 1, 1] < 0 and abs(off[0, 1, 0]) < 1e-12  # steers right, keeps its speed
+    np.testing.assert_allclose(off[0, 2], [3.0 / limits.max_accel, 0.0], atol=1e-12)  # closes 3 m/s over 1 s
+    assert np.abs(off).max() < 1.0  # nothing saturates this near the log
+
+
+def test_tracking_expert_actions_in_the_env_drive_every_vehicle_close_to_its_log(scenes):
+    """Every vehicle driven by the tracking expert stays within a few metres of its (timed) log, far closer than
+    at constant velocity (zero actions)."""
+    def median_divergence(use_expert: bool) -> float:
+        env = mpp_env.make_multi_agent_vec(len(scenes), 16, data=scenes, autoreset_mode="disabled",
+                                           expert_actions="track", terminate_on=(), **BLIND)
+        _, info = env.reset(options={"scenarios": [sc.scenario_id for sc in scenes]})
+        divergence = []
+        while env.mask.any():
+            live = env.mask.copy()
+            _, _, _, _, info = env.step(info["expert_action"] if use_expert else np.zeros((len(scenes), 16, 2)))
+            divergence.append(env.engine.step_metrics["log_divergence"][live])
+        return float(np.median(np.concatenate(divergence)))
+
+    tracked, constant = median_divergence(True), median_divergence(False)
+    assert tracked < 2.0 and tracked < constant / 2, (tracked, constant)
+    with pytest.raises(ValueError, match="expert_actions must be"):
+        mpp_env.make_multi_agent_vec(1, 2, data=scenes, expert_actions="path", **BLIND)

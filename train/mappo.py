@@ -85,6 +85,7 @@ class Config(PPOSettings, SceneSplitSettings):
     init_log_std: float = 0.0  # with --init, if < 0: the actor's log-std set to this (BC's own spread is wide)
     anchor_kl: float = 0.5  # with --init: weight of KL(policy || the initial policy) in the loss (HumanAnchor)
     log_anchor: float = 0.0  # weight of the closed-loop imitation term toward each vehicle's log (LogAnchor)
+    log_anchor_target: str = "track"  # its teacher: the smooth tracker (track) or the inverse-dynamics expert (time)
     eval_every: int = 10  # iterations between evaluations
     width: int = 64  # policy encoder width (without --init)
     num_blocks: int = 2  # policy encoder blocks (without --init)
@@ -360,7 +361,7 @@ def run(cfg: Config) -> dict[str, Any]:
     blind_env = evaluation_env(eval_scenes, **{**kwargs, "predictor": None, "observation": {"prediction": False}})
     num_scenes = min(cfg.num_scenes, len(train_ids))
 
-    train_kwargs = {**kwargs, "expert_actions": True} if cfg.log_anchor > 0 else kwargs  # LogAnchor's labels
+    train_kwargs = {**kwargs, "expert_actions": cfg.log_anchor_target} if cfg.log_anchor > 0 else kwargs  # labels
 
     def env_fn(worker: int) -> Callable[[], Any]:
         return functools.partial(make_train_env, str(store.path), tuple(train_ids), num_scenes,

@@ -275,6 +275,41 @@ class IdmState:
         return IdmState(np.zeros((b, n)), np.zeros((b, n)))
 
 
+# The tracking expert: log steps searched either side of the scene's step for the logged point nearest the vehicle
+# (a roundabout's log passes near its own earlier points), the time over which it closes a speed error, and how far
+# ahead in the log (steps) it steers to (pure pursuit).
+TRACK_WINDOW = 30
+TRACK_SPEED_TIME = 1.0  # s
+TRACK_LOOKAHEAD = 10
+
+
+def tracking_action(pose: PoseArrays, log_xy: np.ndarray, log_speed: np.ndarray, log_valid: np.ndarray,
+                    index: tuple[np.ndarray, np.ndarray], step: np.ndarray, limits: Any) -> np.ndarray:
+    """[B,A,2] bicycle actions of a smooth tracker of each vehicle's log ([B,A,T] arrays, `index` valid_index's):
+    from the valid logged point nearest the vehicle (within TRACK_WINDOW steps of the scene's step [B]), close the
+    gap to the logged speed there over TRACK_SPEED_TIME and steer by pure pursuit to the logged point
+    TRACK_LOOKAHEAD steps further on. Unlike the inverse-dynamics expert it asks for little where the vehicle is a
+    little off its log, so its actions label off-log states (a DAgger teacher)."""
+    xy, heading, speed = pose
+    b, a, t = log_valid.shape
+    first_at_or_after, last_valid = index
+    window = np.clip(step[:, None] + np.arange(-TRACK_WINDOW, TRACK_WINDOW + 1)[None], 0, t - 1)  # [B,W]
+    bi, ai = np.arange(b)[:, None, None], np.arange(a)[None, :, None]
+    near = window[:, None, :]
+    dist = np.where(log_valid[bi, ai, near], np.linalg.norm(log_xy[bi, ai, near] - xy[:, :, None], axis=-1), np.inf)
+    nearest = np.take_along_axis(np.broadcast_to(near, dist.shape), np.argmin(dist, -1)[..., None], -1)[..., 0]
+    bi, ai = bi[..., 0], ai[..., 0]
+    accel = (log_speed[bi, ai, nearest] - speed) / TRACK_SPEED_TIME
+    ahead = first_at_or_after[bi, ai, np.minimum(nearest + TRACK_LOOKAHEAD, t - 1)]
+    ahead = np.where(ahead >= t, last_valid, ahead)
+    rel = log_xy[bi, ai, ahead] - xy
+    cos, sin = np.cos(heading), np.sin(heading)
+    lateral = -sin * rel[..., 0] + cos * rel[..., 1]
+    curvature = 2.0 * lateral / np.maximum((rel ** 2).sum(-1), 1.0)
+    return np.stack([np.clip(accel / limits.max_accel, -1.0, 1.0),
+                     np.clip(curvature / limits.max_curvature, -1.0, 1.0)], -1)
+
+
 class SceneBatch:
     """B scene slots with A controlled-agent slots each; `load` a scenario into a slot, `step` all at once."""
 
@@ -662,11 +697,22 @@ class SceneBatch:
             self._now.pop("cand_distance", None)
 
     # ---- stepping -----------------------------------------------------------------------
-    def expert_action(self) -> np.ndarray:
-        """[B,A,action_dim] the expert's action from the current simulated state toward the log."""
+    def expert_action(self, target: str = "time") -> np.ndarray:
+        """[B,A,action_dim] the expert's action from the current simulated state toward the log: `time` (the
+        inverse-dynamics expert, to where the log is at the next steps: exact on the log, saturated half a metre off
+        it) or `track` (a smooth tracker of the logged path at the logged speed, tracking_action; bicycle only)."""
         st = self.state
         xy, heading, speed = self.ctrl_pose()
         c = self.ctrl_log
+        if target == "track":
+            if not isinstance(self.dynamics, BicycleModel):
+                raise ValueError("the tracking expert drives the bicycle model only")
+            log_speed = st.log_speed[self._scene_of_slot, self.ctrl_track]  # [B,A,T]
+            act = tracking_action(PoseArrays(xy, heading, speed), c.log_xy, log_speed, c.log_valid,
+                                  (c.next_valid, c.last_valid), st.step, self.dynamics.limits)
+            return np.where(self.active[..., None], act, 0.0).astype(np.float32)
+        if target != "time":
+            raise ValueError(f"expert target must be 'time' or 'track', got {target!r}")
         if isinstance(self.dynamics, BicycleModel):  # one kernel call (what expert_action does, bit for bit)
             out = np.empty((self.B, self.A, 2), np.float32)
             bicycle_expert_rows(PoseArrays(xy, heading, speed), c.log_xy, (c.next_valid, c.last_valid), st.step,

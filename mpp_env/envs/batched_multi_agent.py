@@ -64,7 +64,8 @@ class MPPMultiAgentVectorEnv:
     (actions of the other slots are ignored). A slot's terminated/truncated is True only on the step its
     vehicle finishes. Per step `info` also holds `scene_done [B]`, `scenario_index [B]`, `step [B]`,
     `agent_index [B, A]` (track index, -1 for empty slots), `metric_<name> [B, A]` (its episode so far),
-    `term_<name> [B, A]` (this step's reward terms) and, with `expert_actions=True`, `expert_action [B, A, 2]`.
+    `term_<name> [B, A]` (this step's reward terms) and, with `expert_actions=True`, `expert_action [B, A, 2]`
+    (`expert_actions="track"`: the smooth tracker's instead, SceneBatch.expert_action).
     `autoreset_mode`: `same_step` (default: a finished scene draws its next scenario inside the step; its last
     observation and info are in `info["final_obs"]` / `info["final_info"]`, the scenes in `info["_final"]`) or
     `disabled` (finished scenes stay done until `reset(options={"reset_mask": ...})`).
@@ -89,7 +90,10 @@ class MPPMultiAgentVectorEnv:
         self.num_scenes, self.max_controlled = num_scenes, max_controlled
         self.render_mode = render_mode
         self.autoreset_mode = autoreset_mode
+        if expert_actions not in (False, True, "time", "track"):
+            raise ValueError(f"expert_actions must be False, True (= 'time') or 'track', got {expert_actions!r}")
         self.expert_actions = bool(expert_actions)
+        self.expert_target = "track" if expert_actions == "track" else "time"
         self.source = ScenarioSource(data)
         self.forecaster = make_forecaster(self.cfg, predictor)
         self.engine = SceneBatch(self.cfg, num_scenes, max_controlled, self.forecaster)
@@ -173,7 +177,7 @@ class MPPMultiAgentVectorEnv:
                                 "scenario_index": self.scenario_index.copy(), "step": e.state.step.copy(),
                                 "agent_index": e.ctrl.copy()}
         if self.expert_actions:
-            info["expert_action"] = e.expert_action()
+            info["expert_action"] = e.expert_action(self.expert_target)
         info.update({f"metric_{k}": v for k, v in e.metrics.result().items()})
         if out is None:
             info.update({f"term_{k}": np.zeros(self.mask.shape) for k in REWARD_TERMS})
