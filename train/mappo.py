@@ -558,7 +558,9 @@ class LogAnchor:
     deadbeat tracker of the timed log (all of the position error within 0.1 s), so a vehicle half a metre off its
     log gets saturated labels (full throttle or full brake: the BC policy's squared action error from them is ~1.0
     after ten steps against 0.04 at the first), and self-play with coefficient 1 or 10 left the road at 0.66-0.73
-    within ten iterations. A smooth tracker (log speed over ~1 s, pure pursuit of the path) is the teacher to try."""
+    within ten iterations. With the smooth tracker as the teacher (`log_anchor_target="track"`, the default: labels
+    that stay small off the log) the vehicles came closer to their logs and faster but left the road at 0.16-0.25,
+    also at lr 3e-5 (runs Q and R): no fall in collisions either."""
 
     def __init__(self, actor: TensorDictModuleBase, coeff: float, max_rows: int = 512):
         self.coeff = coeff
