@@ -183,6 +183,17 @@ class VecRun:
         return 0.0 if f is None or self.wall == 0 else (f.rows - self.rows0) / self.wall
 
 
+def warm_up(env: object, seconds: float, prefill: bool) -> None:
+    """Load every scenario once (when `prefill`), reset with seed 0 and step random actions for `seconds`."""
+    if prefill:
+        load_every_scenario(env)
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        env.step(env.action_space.sample())
+
+
 def step_rows(env: object) -> tuple[list, list[np.ndarray], list[int]]:
     """The rows a forecasting step of `env` sends to the predictor now, as the predictor's public inputs: per scene
     its simulated history window (`simulated_scenario`), the agents (the K nearest of the controlled agent and the
@@ -321,13 +332,7 @@ def profile(seconds: float, warmup: float, terminate: bool, prefill: bool = True
     }
     for label, (owner, name) in parts.items():
         timed(owner, name, label)
-    if prefill:
-        load_every_scenario(env)
-    env.reset(seed=0)
-    env.action_space.seed(0)
-    start = time.perf_counter()
-    while time.perf_counter() - start < warmup:
-        env.step(env.action_space.sample())
+    warm_up(env, warmup, prefill)
     spent.clear()
     steps, rows, calls, cpu0, start = 0, f.rows, f.calls, time.thread_time(), time.perf_counter()
     while time.perf_counter() - start < seconds:
@@ -397,12 +402,7 @@ def profile_off(seconds: float, warmup: float) -> None:
             for name in small[label]:
                 timed(kernels, name, label)
     env = mpp_env.make_vec(16, predictor=None)
-    load_every_scenario(env)
-    env.reset(seed=0)
-    env.action_space.seed(0)
-    start = time.perf_counter()
-    while time.perf_counter() - start < warmup:
-        env.step(env.action_space.sample())
+    warm_up(env, warmup, True)
     spent.clear()
     steps, resets, cpu0, start = 0, 0, time.thread_time(), time.perf_counter()
     while time.perf_counter() - start < seconds:
