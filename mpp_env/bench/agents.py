@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from mpp_env.sim.agents import IDMParams, LoggedPaths, path_position
+from mpp_env.sim.dynamics import pure_pursuit_curvature
 
 Controller = Callable[[Any, dict[str, Any], dict[str, Any]], np.ndarray]
 BUILTIN = ("expert", "constant_velocity", "idm")
@@ -212,11 +213,8 @@ class IDMController:
         # Lateral: pure pursuit of the path point one lookahead distance ahead.
         look = np.maximum(self.min_lookahead, self.lookahead_time * v)
         target, _ = path_position(path, (s_now + look)[..., None])
-        d = target[..., 0, :] - xy
+        curvature = pure_pursuit_curvature(xy, heading, target[..., 0, :], 1e-3)
         c, s = np.cos(heading), np.sin(heading)
-        lateral = -d[..., 0] * s + d[..., 1] * c
-        dist = np.maximum(np.hypot(d[..., 0], d[..., 1]), 1e-3)
-        curvature = 2.0 * lateral / dist**2
         # Longitudinal: IDM toward the nearest agent on the path ahead.
         spacing = p.lookahead / self.samples
         ahead = spacing * np.arange(1, self.samples + 1)

@@ -28,6 +28,7 @@ from mpp_env.sim.dynamics import (
     bicycle_step_rows,
     expert_action,
     make_dynamics,
+    pure_pursuit_curvature,
     valid_index,
 )
 from mpp_env.sim.state import SimState, put_scene, remove_late_entrants, single_scene, stack_scenes
@@ -302,10 +303,7 @@ def tracking_action(pose: PoseArrays, log_xy: np.ndarray, log_speed: np.ndarray,
     accel = (log_speed[bi, ai, nearest] - speed) / TRACK_SPEED_TIME
     ahead = first_at_or_after[bi, ai, np.minimum(nearest + TRACK_LOOKAHEAD, t - 1)]
     ahead = np.where(ahead >= t, last_valid, ahead)
-    rel = log_xy[bi, ai, ahead] - xy
-    cos, sin = np.cos(heading), np.sin(heading)
-    lateral = -sin * rel[..., 0] + cos * rel[..., 1]
-    curvature = 2.0 * lateral / np.maximum((rel ** 2).sum(-1), 1.0)
+    curvature = pure_pursuit_curvature(xy, heading, log_xy[bi, ai, ahead], 1.0)
     return np.stack([np.clip(accel / limits.max_accel, -1.0, 1.0),
                      np.clip(curvature / limits.max_curvature, -1.0, 1.0)], -1)
 

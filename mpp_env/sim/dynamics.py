@@ -189,6 +189,16 @@ class DeltaModel:
 Dynamics = BicycleModel | DeltaModel
 
 
+def pure_pursuit_curvature(xy: np.ndarray, heading: np.ndarray, target: np.ndarray, min_distance: float
+                           ) -> np.ndarray:
+    """Curvature [...] of the circle from pose (xy [...,2], heading [...]) through `target [...,2]`: 2 x its lateral
+    offset / its squared distance (the distance floored at `min_distance`): pure pursuit's steering law."""
+    d = target - xy
+    c, s = np.cos(heading), np.sin(heading)
+    lateral = -d[..., 0] * s + d[..., 1] * c
+    return 2.0 * lateral / np.maximum(np.hypot(d[..., 0], d[..., 1]), min_distance) ** 2
+
+
 def make_dynamics(name: str | Dynamics, dt: float = 0.1) -> Dynamics:
     """A dynamics model by name (`bicycle`, `delta`) or an instance passed through."""
     if isinstance(name, BicycleModel | DeltaModel):
