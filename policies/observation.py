@@ -154,4 +154,6 @@ def leading_shape(tensor: torch.Tensor, feature_shape: tuple[int, ...]) -> torch
 
 def symlog(x: torch.Tensor) -> torch.Tensor:
     """sign(x) log(1 + |x|): squashes metres and m/s of any magnitude into a range MLPs train well on."""
-    return torch.sign(x) * torch.log1p(x.abs())
+    if x.requires_grad:
+        return torch.sign(x) * torch.log1p(x.abs())
+    return x.abs().log1p_().copysign_(x)  # the same values in one buffer: the update's largest elementwise cost

@@ -288,3 +288,19 @@ def test_the_predictor_embedding_is_read_only_when_asked(read_embedding):
     other["prediction", "embedding"] = observation_td(seed=3)["prediction", "embedding"]
     same = torch.allclose(loc_of(actor, td), loc_of(actor, other))
     assert same != read_embedding
+
+
+def test_symlog_is_sign_times_log1p_with_and_without_grad():
+    from policies.observation import symlog
+
+    x = torch.tensor([-1e6, -3.5, -1e-7, -0.0, 0.0, 2e-9, 0.7, 42.0, 1e30])
+    expected = torch.sign(x) * torch.log1p(x.abs())
+    assert torch.equal(symlog(x.clone()), expected)
+    y = x.clone().requires_grad_(True)
+    out = symlog(y)
+    out.sum().backward()
+    assert torch.equal(out.detach(), expected)
+    z = x.clone().requires_grad_(True)
+    (torch.sign(z) * torch.log1p(z.abs())).sum().backward()
+    assert torch.equal(y.grad, z.grad)
+    assert torch.equal(x, torch.tensor([-1e6, -3.5, -1e-7, -0.0, 0.0, 2e-9, 0.7, 42.0, 1e30]))  # input untouched

@@ -383,6 +383,7 @@ def run(cfg: Config) -> dict[str, Any]:
     policy = SharedGroupActor(actor)
     frames_per_batch = workers * num_scenes * cfg.rollout_steps
     collector = make_group_collector(cfg, env_fn, policy, frames_per_batch)
+    torch.set_num_threads(cfg.threads)  # an in-process env set 1 for its own steps; the update takes cfg's threads
     advantage = make_gae(cfg.gamma, cfg.gae_lambda)
     loss_module = ppo_loss(cfg, actor, critic)
     optim = torch.optim.Adam(actor_critic_groups(cfg, actor, critic))
