@@ -181,3 +181,25 @@ def test_the_model_does_not_know_its_fast_path():
     imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
     assert "mpp_env.predictor.fused" not in imported
     assert not hasattr(MultiPathPP, "fused")
+
+
+def test_normalisation_kernel_is_the_torch_formula_bit_for_bit(one_torch_thread):
+    """fused_kernels.normalise_rows (the fused path's float32 normalisation) against MultiPathPP.normalize's torch
+    formula on every input of a batch, with values beyond the clip range and invalid rows: equal bit for bit."""
+    model, batch = _model("small")
+    batch = dict(batch)
+    gen = torch.Generator().manual_seed(0)
+    for name in ("history", "neighbors", "road"):  # push some entries past the statistics' clip range
+        x = batch[name].clone()
+        x.view(-1)[torch.randint(0, x.numel(), (x.numel() // 7,), generator=gen)] *= 1e4
+        batch[name] = x
+    assert not bool(batch["neighbors_valid"].all()) and not bool(batch["road_mask"].all())  # invalid rows too
+    fused = FusedPredictor.from_model(model)
+    assert set(fused._norm_arrays) == {"history", "history_diff", "neighbors", "av", "road"}
+    with torch.inference_mode():
+        plain = model.normalize(batch)
+        for name, valid in (("history", "history_valid"), ("history_diff", "history_valid"),
+                            ("neighbors", "neighbors_valid"), ("av", "av_valid"), ("road", "road_mask")):
+            got = fused._normalised(batch, name, valid)
+            assert got.shape == plain[name].shape and got.dtype == torch.float32
+            assert torch.equal(got, plain[name]), name

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -107,6 +108,10 @@ class FusedPredictor:
             cfg = model.cfg
             self.norm = {name: tuple(getattr(model, f"norm_{name}_{stat}") for stat in ("mean", "std", "low", "high"))
                          for name in ("history", "history_diff", "neighbors", "av", "road")}
+            # float32 CPU statistics as numpy (mean, std, low, high) for the normalisation kernel
+            self._norm_arrays = {name: tuple(np.ascontiguousarray(t.detach().numpy()) for t in stats)
+                                 for name, stats in self.norm.items()
+                                 if all(t.dtype == torch.float32 and t.device.type == "cpu" for t in stats)}
             hist = model.history_encoder
             self.history = hist
             self.point_set = _PooledMCG(hist.point_set) if hist.use_mcg else None
@@ -132,11 +137,20 @@ class FusedPredictor:
 
     # ---- encoders ------------------------------------------------------------------------
     def _normalised(self, batch: dict[str, torch.Tensor], name: str, valid_key: str) -> torch.Tensor:
-        """valid * (clip(x, low, high) - mean) / std, the same operations as MultiPathPP.normalize (in place after
-        the first)."""
+        """valid * (clip(x, low, high) - mean) / std, the same operations as MultiPathPP.normalize: float32 CPU
+        inputs through one kernel pass (fused_kernels.normalise_rows, bit-identical), others in place in torch."""
         mean, std, low, high = self.norm[name]
-        x = torch.clamp(batch[name].to(mean.dtype), low, high)
-        return x.sub_(mean).div_(std).mul_(batch[valid_key].unsqueeze(-1).to(x.dtype))
+        x, valid = batch[name], batch[valid_key]
+        stats = self._norm_arrays.get(name)
+        if stats is not None and x.dtype == torch.float32 and x.device.type == "cpu" and valid.dtype == torch.bool:
+            from mpp_env.predictor.fused_kernels import normalise_rows
+
+            width = x.shape[-1]
+            out = normalise_rows(x.detach().contiguous().numpy().reshape(-1, width),
+                                 valid.contiguous().numpy().reshape(-1), *stats)
+            return torch.from_numpy(out).view(x.shape)
+        x = torch.clamp(x.to(mean.dtype), low, high)
+        return x.sub_(mean).div_(std).mul_(valid.unsqueeze(-1).to(x.dtype))
 
     def state(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """The history encoder's state embedding [B, S] of a raw (unnormalised) batch."""
