@@ -203,3 +203,23 @@ def test_normalisation_kernel_is_the_torch_formula_bit_for_bit(one_torch_thread)
             got = fused._normalised(batch, name, valid)
             assert got.shape == plain[name].shape and got.dtype == torch.float32
             assert torch.equal(got, plain[name]), name
+
+
+def test_padded_decoder_output_layer_gives_the_unpadded_columns(one_torch_thread):
+    """The fused decoder's output layer is padded with zero rows to a multiple of 8 outputs (a faster GEMM): its
+    parameters and logits equal, bit for bit, those of the unpadded layer."""
+    from torch.nn import functional as F
+
+    for name in ("small", "small-e5-l64", "small-traj-raw"):
+        model, batch = _model(name)
+        fused = FusedPredictor.from_model(model)
+        with torch.inference_mode():
+            embedding, _ = fused.encode(batch)
+            params, logits = fused.decode(embedding)
+            outs = []
+            for (anchors, element, context, w1, b1, _, _), out in zip(fused.decoder, model.decoder.outs):
+                s_sum = (element * context(embedding).unsqueeze(1)).add_(anchors)
+                outs.append(F.linear(F.linear(s_sum, w1, b1).relu_(), out[2].weight, out[2].bias))
+            raw = torch.stack(outs, 1)
+        assert fused.decoder[0][5].shape[0] % 8 == 0 and fused.decoder_outputs == raw.shape[-1]
+        assert torch.equal(params, raw[..., :-1]) and torch.equal(logits, raw[..., -1]), name

@@ -131,9 +131,17 @@ class FusedPredictor:
                     # The anchors' element MLP is the same for every row; s_avg = (a + e * g) / 2: the 1/2 goes
                     # into the output MLP's first weight (exact: a power of two).
                     element = block.element_mlp(anchors[head]).detach()
+                    # The output layer's P + 1 rows padded with zero rows to a multiple of 8: MKL's GEMM is ~20%
+                    # faster at 152 outputs than at 151 here, and the real columns come out bit for bit the same.
+                    w2, b2 = out[2].weight.detach(), out[2].bias.detach()
+                    pad = -w2.shape[0] % 8
+                    if pad:
+                        w2 = torch.cat([w2, w2.new_zeros(pad, w2.shape[1])])
+                        b2 = torch.cat([b2, b2.new_zeros(pad)])
                     heads.append((anchors[head], element, block.context_mlp[0], out[0].weight.detach() * 0.5,
-                                  out[0].bias.detach(), out[2].weight.detach(), out[2].bias.detach()))
+                                  out[0].bias.detach(), w2, b2))
                 self.decoder = heads
+                self.decoder_outputs = dec.outs[0][2].out_features  # P + 1 (the rest is padding)
 
     # ---- encoders ------------------------------------------------------------------------
     def _normalised(self, batch: dict[str, torch.Tensor], name: str, valid_key: str) -> torch.Tensor:
@@ -200,8 +208,9 @@ class FusedPredictor:
         for anchors, element, context, w1, b1, w2, b2 in self.decoder:
             s_sum = (element * context(embedding).unsqueeze(1)).add_(anchors)  # [B, L, W]
             outs.append(F.linear(F.linear(s_sum, w1, b1).relu_(), w2, b2))
-        raw = torch.stack(outs, 1)  # [B, E, L, P + 1]: later stages are fastest on this layout
-        return raw[..., :-1], raw[..., -1]
+        raw = torch.stack(outs, 1)  # [B, E, L, P + 1 + padding]: later stages are fastest on this layout
+        last = self.decoder_outputs - 1
+        return raw[..., :last], raw[..., last]
 
 
 class FastPredictor:
