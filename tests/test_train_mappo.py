@@ -31,6 +31,7 @@ from train.mappo import (
     eval_trend,
     evaluate_batched,
     evaluation_env,
+    explained_variance,
     fill_values,
     gaussian_kl,
     main,
@@ -480,3 +481,28 @@ def test_fill_values_reuses_the_next_steps_value_and_matches_evaluating_every_ne
     torch.testing.assert_close(data[GROUP, "state_value"][live], now)
     torch.testing.assert_close(data["next", GROUP, "state_value"][live], after)
     assert (data["next", GROUP, "state_value"][~live] == 0).all()
+
+
+def test_gradient_clip_is_per_group_so_a_large_critic_gradient_leaves_the_actor_step_alone():
+    from train.common import clip_grad_norm_per_group
+
+    actor_w, critic_w = torch.zeros(3, requires_grad=True), torch.zeros(4, requires_grad=True)
+    optim = torch.optim.Adam([{"params": [actor_w]}, {"params": [critic_w]}])
+    actor_w.grad = torch.tensor([0.3, 0.0, 0.4])  # norm 0.5: at the clip, untouched
+    critic_w.grad = torch.full((4,), 50.0)  # norm 100: clipped to 0.5 on its own
+    norms = clip_grad_norm_per_group(optim, 0.5)
+    assert norms == pytest.approx([0.5, 100.0])
+    assert torch.allclose(actor_w.grad, torch.tensor([0.3, 0.0, 0.4]))
+    assert float(critic_w.grad.norm()) == pytest.approx(0.5, rel=1e-5)
+
+
+def test_explained_variance_of_the_live_agent_steps():
+    mask = torch.tensor([[True, True, True, False]])
+    target = torch.tensor([[[1.0], [2.0], [3.0], [100.0]]])
+    data = TensorDict({GROUP: TensorDict({"mask": mask, "value_target": target,
+                                          "state_value": target.clone()}, batch_size=(1, 4))}, batch_size=(1,))
+    assert explained_variance(data) == pytest.approx(1.0)  # the masked slot's 100 is not counted
+    data.set((GROUP, "state_value"), torch.full_like(target, 2.0))  # the mean of the live targets
+    assert explained_variance(data) == pytest.approx(0.0)
+    data.set((GROUP, "state_value"), torch.tensor([[[3.0], [2.0], [1.0], [0.0]]]))
+    assert explained_variance(data) == pytest.approx(-3.0)

@@ -84,6 +84,13 @@ def actor_critic_groups(cfg: PPOSettings, actor: torch.nn.Module, critic: torch.
             {"params": list(critic.parameters()), "lr": cfg.critic_lr}]
 
 
+def clip_grad_norm_per_group(optim: torch.optim.Optimizer, max_norm: float) -> list[float]:
+    """Clip each parameter group's gradient to `max_norm` on its own (MAPPO's separate actor and critic clips), so
+    that the critic's gradient, large on batches with costly collisions, does not shrink the actor's step on exactly
+    those batches, as one joint clip does; returns each group's norm before clipping."""
+    return [float(torch.nn.utils.clip_grad_norm_(group["params"], max_norm)) for group in optim.param_groups]
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)

@@ -46,7 +46,14 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from train.common import PPOSettings, SceneSplitSettings, actor_critic_groups, format_metrics, ppo_loss
+from train.common import (
+    PPOSettings,
+    SceneSplitSettings,
+    actor_critic_groups,
+    clip_grad_norm_per_group,
+    format_metrics,
+    ppo_loss,
+)
 from train.torchrl_env import GROUP  # "vehicle"
 
 # Self-play reward, after GPUDrive / PufferDrive: the goal (the end of the vehicle's log, reached within goal_radius)
@@ -86,6 +93,8 @@ class Config(PPOSettings, SceneSplitSettings):
     anchor_kl: float = 0.5  # with --init: weight of KL(policy || the initial policy) in the loss (HumanAnchor)
     log_anchor: float = 0.0  # weight of the closed-loop imitation term toward each vehicle's log (LogAnchor)
     log_anchor_target: str = "track"  # its teacher: the smooth tracker (track) or the inverse-dynamics expert (time)
+    reward_scale: float = 1.0  # the critic's targets are the scaled reward's returns (the actor's advantages are
+    # normalised, so only the critic's fit sees it); the logged rewards stay in the env's units
     eval_every: int = 10  # iterations between evaluations
     width: int = 64  # policy encoder width (without --init)
     num_blocks: int = 2  # policy encoder blocks (without --init)
@@ -218,6 +227,16 @@ def agent_samples(data: TensorDictBase, group: str = GROUP) -> TensorDict:
         if key in g.keys():
             flat.set(key, g.get(key))
     return flat[g.get("mask")]
+
+
+def explained_variance(data: TensorDictBase, group: str = GROUP) -> float:
+    """1 - Var(value target - value) / Var(value target) over the live agent-steps: how much of the returns the
+    critic predicts (1 perfect, 0 no better than their mean, negative worse)."""
+    live = data.get((group, "mask"))
+    target = data.get((group, "value_target"))[live]
+    value = data.get((group, "state_value"))[live]
+    spread = float(target.var()) if target.numel() > 1 else 0.0
+    return 1.0 - float((target - value).var()) / spread if spread > 0 else float("nan")
 
 
 def episode_stats(data: TensorDictBase, group: str = GROUP) -> dict[str, float]:
@@ -402,9 +421,14 @@ def run(cfg: Config) -> dict[str, Any]:
         update_start = time.time()
         collect_total += update_start - collected
         frames += data.numel()
+        episode = episode_stats(data)  # in the env's reward units, before any scaling
         with torch.no_grad():
+            if cfg.reward_scale != 1.0:
+                reward_key = ("next", GROUP, "reward")
+                data.set(reward_key, data.get(reward_key) * cfg.reward_scale)
             fill_values(critic, data)
             advantage(data)
+        fitted = explained_variance(data)
         samples = agent_samples(data)
         agent_frames += samples.numel()
         stats = ppo_update(loss_module, optim, samples, cfg, critic_only=it <= warmup, anchors=anchors)
@@ -413,7 +437,8 @@ def run(cfg: Config) -> dict[str, Any]:
         scalars = {f"train/{k}": v for k, v in stats.items()}
         scalars.update({"train/collect_seconds": update_start - collected,
                         "train/update_seconds": time.time() - update_start})
-        scalars.update(episode_stats(data))
+        scalars.update(episode)
+        scalars["train/explained_variance"] = fitted
         scalars["train/collision_rate"] = collision_rate.update(scalars)
         scalars.update({"train/fps": frames / elapsed, "train/agent_fps": agent_frames / elapsed,
                         "train/collect_agent_fps": agent_frames / collect_total,
@@ -423,6 +448,7 @@ def run(cfg: Config) -> dict[str, Any]:
         print(f"mappo: iter {it} frames {frames} (agent-steps {agent_frames}) fps {frames / elapsed:.1f} "
               f"agent-fps {agent_frames / elapsed:.1f} (collecting {agent_frames / collect_total:.0f}) reward "
               f"{scalars['train/reward']:.3f} collision rate {scalars['train/collision_rate']:.3f} "
+              f"explained variance {fitted:.2f} "
               f"(collect {scalars['train/collect_seconds']:.1f} s, update {scalars['train/update_seconds']:.1f} s, "
               f"load average {scalars['train/load_average']:.1f})"
               f"{' (critic warm-up)' if it <= warmup else ''}", flush=True)
@@ -582,7 +608,6 @@ def ppo_update(loss_module: Any, optim: torch.optim.Optimizer, samples: TensorDi
     """`cfg.epochs` passes of clipped PPO over shuffled minibatches of live agent-steps (plus each anchor's term:
     HumanAnchor's KL to the initial policy, LogAnchor's pull toward the log); mean loss statistics."""
     stats: dict[str, list[float]] = {}
-    params = list(loss_module.parameters())
     for _ in range(cfg.epochs):
         perm = torch.randperm(samples.numel())
         for i in range(0, samples.numel(), cfg.minibatch_size):
@@ -597,8 +622,10 @@ def ppo_update(loss_module: Any, optim: torch.optim.Optimizer, samples: TensorDi
                     stats.setdefault(anchor.stat, []).append(float(anchor_loss.detach()))
             optim.zero_grad()
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+            actor_norm, critic_norm = clip_grad_norm_per_group(optim, cfg.max_grad_norm)
             optim.step()
+            stats.setdefault("grad_norm_actor", []).append(actor_norm)
+            stats.setdefault("grad_norm_critic", []).append(critic_norm)
             for k in ("loss_objective", "loss_critic", "entropy", "kl_approx", "clip_fraction"):
                 if k in losses.keys():
                     stats.setdefault(k, []).append(float(losses[k].detach().mean()))
