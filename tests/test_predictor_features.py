@@ -290,3 +290,36 @@ def test_numba_candidate_search_equals_the_numpy_passes():
         slow = reference_closest(pos, scene, batch, p_count, 200.0)
         np.testing.assert_array_equal(fast[0], slow[0])
         np.testing.assert_array_equal(fast[1].view(np.uint32), slow[1].view(np.uint32))
+
+
+def test_state_rows_kernel_equals_the_numpy_state_features(monkeypatch):
+    """features._state_features' kernel pass (fused_kernels.state_rows) against its numpy reference: the same
+    float32 rows bit for bit, signed zeros included, for history-, neighbour- and AV-shaped rows with and without
+    masked rows; and build_features with the kernel equals build_features with the numpy path."""
+    from mpp_env.predictor import features as feat
+
+    scenes = [random_scenario(seed, num_tracks=n, num_steps=40, num_map_points=300, num_polylines=6) for seed, n in
+              ((0, 30), (1, 6), (2, 12))]
+    steps = np.array([sc.current_index for sc in scenes]) - np.array([0, 7, 3])
+    tracks = feat._stack_tracks(scenes, steps, 10)
+    rng = np.random.default_rng(0)
+    n_rows = tracks["packed"].shape[0]
+    b = 9
+    x0, y0 = rng.normal(size=b) * 20, rng.normal(size=b) * 20
+    h0 = rng.uniform(-np.pi, np.pi, b)
+    c0, s0 = np.cos(h0), np.sin(h0)
+    for rows, keep in ((rng.integers(0, n_rows, b), None), (rng.integers(0, n_rows, (b, 5)), None),
+                       (rng.integers(0, n_rows, (b, 5)), rng.random((b, 5)) > 0.3), (rng.integers(0, n_rows, b),
+                                                                                      rng.random(b) > 0.5)):
+        frame = tuple(v.reshape((b,) + (1,) * rows.ndim) for v in (x0, y0, c0, s0))
+        got = feat._state_features(tracks, rows, keep, frame)
+        want = feat._state_features_numpy(tracks, rows, keep, frame)
+        assert got.dtype == want.dtype and got.shape == want.shape
+        assert np.array_equal(got.view(np.uint32), want.view(np.uint32))  # bit for bit, signs of zeros too
+    agents = [np.flatnonzero(sc.valid[:, st])[:6] for sc, st in zip(scenes, steps)]
+    cfg = FeatureConfig(history_steps=10, num_neighbors=16, num_road_segments=16)
+    fast = build_features(scenes, agents, steps, cfg, cache=RoadCache())
+    monkeypatch.setattr(feat, "_state_features", feat._state_features_numpy)
+    slow = build_features(scenes, agents, steps, cfg, cache=RoadCache())
+    for key in slow:
+        assert torch.equal(fast[key], slow[key]), key

@@ -187,7 +187,24 @@ def _state_features(tracks: dict[str, np.ndarray], rows: np.ndarray, keep: np.nd
                     frame: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
     """[..., W, STATE_DIM] states of the stacked tracks `rows` (flat scene * Nmax + track indices) in the frames
     (x0, y0, cos0, sin0) broadcast over the leading axes; rows where `keep` is False are all zero. One gather of
-    the packed rows, then columns 0-5 (position, velocity, heading in the frame) written in place."""
+    the packed rows, then columns 0-5 (position, velocity, heading in the frame) written in place; rows [B] or
+    [B, K] with frames [B, 1(, 1)] (what `_features` passes) in one kernel pass."""
+    if rows.ndim in (1, 2) and all(v.shape == rows.shape[:1] + (1,) * rows.ndim for v in frame):
+        # one kernel pass (fused_kernels.state_rows, bit-identical to the numpy below)
+        from mpp_env.predictor.fused_kernels import state_rows
+
+        rows2 = rows.reshape(rows.shape[0], -1)
+        keep2 = np.ones(rows2.shape, bool) if keep is None else keep.reshape(rows2.shape)
+        out = state_rows(np.ascontiguousarray(tracks["packed"]), np.ascontiguousarray(tracks["kinematics"]),
+                         np.ascontiguousarray(rows2, np.int64), np.ascontiguousarray(keep2),
+                         *(np.ascontiguousarray(v.reshape(-1), np.float64) for v in frame))
+        return out.reshape(rows.shape + out.shape[2:])
+    return _state_features_numpy(tracks, rows, keep, frame)
+
+
+def _state_features_numpy(tracks: dict[str, np.ndarray], rows: np.ndarray, keep: np.ndarray | None,
+                          frame: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    """`_state_features` in numpy, for any row and frame shapes (the kernel's reference)."""
     x0, y0, c0, s0 = frame
     out = tracks["packed"].take(rows, axis=0)
     if keep is not None:
