@@ -223,3 +223,46 @@ def test_padded_decoder_output_layer_gives_the_unpadded_columns(one_torch_thread
             raw = torch.stack(outs, 1)
         assert fused.decoder[0][5].shape[0] % 8 == 0 and fused.decoder_outputs == raw.shape[-1]
         assert torch.equal(params, raw[..., :-1]) and torch.equal(logits, raw[..., -1]), name
+
+
+def _padded_interaction(fused, batch, state):
+    """The interaction encoding over every neighbour slot, masked ones filled (the fused path before compaction)."""
+    from torch.nn import functional as F
+
+    from mpp_env.predictor.fused import _last_hidden
+
+    inter = fused.interaction
+    first, second = inter.neighbor_in[0], inter.neighbor_in[2]
+    mean, std, low, high = fused.norm["neighbors"]
+    x = torch.clamp(batch["neighbors"], low, high)
+    nb = x.sub_(mean).div_(std).mul_(batch["neighbors_valid"].unsqueeze(-1).to(x.dtype))
+    b, k, t, f = nb.shape
+    elems = F.linear(F.linear(nb.view(b, k, t * f), first.weight, first.bias).relu_(), second.weight, second.bias)
+    context = torch.cat([state, _last_hidden(inter.av_lstm, fused._normalised(batch, "av", "av_valid"))], -1)
+    return fused.interaction_set(elems, batch["neighbors_mask"], context)
+
+
+@pytest.mark.parametrize("name", ["small", "small-mcg5"])
+def test_interaction_on_valid_neighbours_only_equals_the_padded_sets(name, one_torch_thread):
+    """The fused interaction encoder runs the neighbour MLP and its set function's element work on the valid
+    neighbour slots only (FusedPredictor.interaction_encoding, _PooledMCG.compact): the encoding equals, bit for
+    bit, that over every slot with masked ones filled, also with rows without neighbours and masks that are not
+    a prefix; below 4 valid slots it takes the padded path."""
+    model, batch = _model(name)
+    fused = FusedPredictor.from_model(model)
+    gen = torch.Generator().manual_seed(1)
+    variants = [batch["neighbors_mask"]]
+    holes = batch["neighbors_mask"] & (torch.rand(batch["neighbors_mask"].shape, generator=gen) > 0.4)
+    holes[:2] = False  # rows without any neighbour
+    variants.append(holes)
+    few = torch.zeros_like(holes)
+    few[3, :2] = True  # 2 valid slots: the padded path
+    variants.append(few)
+    with torch.inference_mode():
+        state = fused.state(batch)
+        for mask in variants:
+            b = dict(batch, neighbors_mask=mask)
+            assert 0 < int(mask.sum()) < mask.numel()
+            got = fused.interaction_encoding(b, state)
+            want = _padded_interaction(fused, b, state)
+            assert torch.equal(got, want)

@@ -86,6 +86,31 @@ class _PooledMCG:
             c_in = c_sum * (1.0 / (k + 2))
         return c_in
 
+    def compact(self, s: torch.Tensor, row: torch.Tensor, fill: torch.Tensor, keep: torch.Tensor | None,
+                c: torch.Tensor) -> torch.Tensor:
+        """`self(padded, mask, c)` from the valid elements alone: s [V, D] (left unchanged), row [V] the set of each,
+        fill [B, N] the index into s of each slot (masked slots: a valid element of the same set, any row where
+        none), keep [B, 1] (0 for sets without elements) or None. Element-wise work and the element Linears run on
+        the V valid elements only; each pooling reads them back into the [B, N] layout (`s[fill]`), which holds
+        the same values as the padded call's filled elements: the same pooled output."""
+        c_sum = self.proj(c) if self.proj is not None else c
+        s_sum, c_in, last = s, c, len(self.blocks) - 1
+        for k, (weight, bias, scale, context) in enumerate(self.blocks):
+            g = context(c_in)
+            e = F.linear(s_sum if scale is None else s_sum * scale, weight, bias)
+            if k == last:
+                spread = e[fill]  # [B, N, D]
+                pooled = torch.where(g >= 0, g * spread.amax(1), g * spread.amin(1))
+            else:
+                gated = e.mul_(g.index_select(0, row))
+                pooled = gated[fill].amax(1)
+                s_sum = gated.add_(s_sum)
+            if keep is not None:
+                pooled = pooled * keep
+            c_sum = c_sum + pooled
+            c_in = c_sum * (1.0 / (k + 2))
+        return c_in
+
 
 class FusedPredictor:
     """The fused inference path of one MultiPathPP's weights: `encode(batch)` and `decode(embedding)`."""
@@ -174,12 +199,28 @@ class FusedPredictor:
     def interaction_encoding(self, batch: dict[str, torch.Tensor], state: torch.Tensor) -> torch.Tensor:
         """InteractionEncoder.forward on the raw batch."""
         inter = self.interaction
-        nb = self._normalised(batch, "neighbors", "neighbors_valid")
-        b, k, t, f = nb.shape
         first, second = inter.neighbor_in[0], inter.neighbor_in[2]
-        elems = F.linear(F.linear(nb.view(b, k, t * f), first.weight, first.bias).relu_(), second.weight, second.bias)
         context = torch.cat([state, _last_hidden(inter.av_lstm, self._normalised(batch, "av", "av_valid"))], -1)
-        return self.interaction_set(elems, batch["neighbors_mask"], context)
+        mask = batch["neighbors_mask"]
+        b, k, t, f = batch["neighbors"].shape
+        flat = mask.reshape(-1)
+        valid = flat.nonzero().squeeze(1)
+        # Masked neighbour slots only ever repeat a valid one (the pooling cannot tell): the neighbour MLP and the
+        # set function's element work run on the valid slots alone (~30% of the slots are empty on the default
+        # data). Not below 4 valid rows, where MKL's GEMM takes another path whose rows round differently.
+        if 4 <= valid.numel() < flat.numel():
+            sub = {"neighbors": batch["neighbors"].reshape(b * k, t, f).index_select(0, valid),
+                   "neighbors_valid": batch["neighbors_valid"].reshape(b * k, t).index_select(0, valid)}
+            nb = self._normalised(sub, "neighbors", "neighbors_valid").view(-1, t * f)
+            elems = F.linear(F.linear(nb, first.weight, first.bias).relu_(), second.weight, second.bias)
+            slot = (flat.cumsum(0) - 1).view(b, k)  # the index in `valid` of each valid slot
+            first_valid = slot.gather(1, mask.to(torch.uint8).argmax(1, keepdim=True)).clamp_(min=0)
+            fill = torch.where(mask, slot, first_valid)
+            keep = mask.any(1, keepdim=True).to(elems.dtype)
+            return self.interaction_set.compact(elems, valid // k, fill, keep, context)
+        nb = self._normalised(batch, "neighbors", "neighbors_valid")
+        elems = F.linear(F.linear(nb.view(b, k, t * f), first.weight, first.bias).relu_(), second.weight, second.bias)
+        return self.interaction_set(elems, mask, context)
 
     def road_encoding(self, batch: dict[str, torch.Tensor], state: torch.Tensor) -> torch.Tensor:
         """RoadEncoder.forward on the raw batch: road encodings [B, W]."""
