@@ -9,6 +9,8 @@ an idle 2-core machine), so figures on a loaded machine can be read relative to 
 With `--breakdown` it also prints milliseconds per batch of each stage (features with and without road,
 each encoder (with its inputs' normalisation on the fused inference path forward takes; a separate normalisation
 row otherwise), decoder, trajectory, aggregation), fastest of repeated calls.
+With `--reference` the two networks are measured in `--rounds` (3) alternating rounds, each figure the best of
+its rounds, and the ratio of their totals is printed.
 Run: `python benchmarks/predictor_throughput.py [--threads 1 2] [--data STORE] [--reference] [--breakdown]`.
 """
 
@@ -139,11 +141,14 @@ def breakdown(model: MultiPathPP, scenes: list[Scenario], agents: list[np.ndarra
 
 def run(config: str = "small", threads: int = 2, shapes: tuple[tuple[int, int], ...] = ((16, 8), (16, 32)),
         scenes_fn: Callable[[int, int], list[Scenario]] | None = None, checkpoint: str | None = None,
-        reference: bool = False, verbose: bool = True, show_breakdown: bool = False) -> dict[str, dict[str, float]]:
+        reference: bool = False, verbose: bool = True, show_breakdown: bool = False, rounds: int = 1
+        ) -> dict[str, dict[str, float]]:
     """Agents per second for each (scenes, agents) shape; prints a table when verbose.
 
     Keys of the result: "<config> SxA" (and "reference SxA" with reference=True), each a dict of
-    features, model, total, features_cached, model_cached, total_cached (agents/s) and rows.
+    features, model, total, features_cached, model_cached, total_cached (agents/s) and rows. With `rounds` > 1
+    the models are measured in that many alternating rounds (the order reversed every other round) and each
+    figure is the best of its rounds, so that a phase of load on a shared machine hits both sides alike.
     """
     torch.set_num_threads(threads)
     model = MultiPathPP.from_pretrained(checkpoint) if checkpoint else MultiPathPP(PredictorConfig.preset(config))
@@ -152,12 +157,15 @@ def run(config: str = "small", threads: int = 2, shapes: tuple[tuple[int, int], 
     if reference:
         models["reference"] = MultiPathPP(PredictorConfig.preset("small", **REFERENCE_OVERRIDES)).eval()
     scenes_fn = scenes_fn or highway_like_scenes
-    results = {}
+    results: dict[str, dict[str, float]] = {}
     for s, a in shapes:
         scenes = scenes_fn(s, a)
         agents = pick_agents(scenes, a)
-        for name, m in models.items():
-            results[f"{name} {s}x{a}"] = measure(m, scenes, agents)
+        for r in range(max(rounds, 1)):
+            for name, m in (list(models.items()) if r % 2 == 0 else list(models.items())[::-1]):
+                got = measure(m, scenes, agents)
+                key = f"{name} {s}x{a}"
+                results[key] = {k: max(v, results.get(key, {}).get(k, 0.0)) for k, v in got.items()}
     if verbose:
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
         kind = "CPU" if clock is CLOCK["cpu"] else "wall"
@@ -170,6 +178,12 @@ def run(config: str = "small", threads: int = 2, shapes: tuple[tuple[int, int], 
         print(f"{'batch':>18} " + " ".join(f"{c:>15}" for c in cols))
         for key, r in results.items():
             print(f"{key:>18} " + " ".join(f"{r[c]:15,.0f}" for c in cols))
+        if reference:
+            for s, a in shapes:
+                mine, ref = results[f"{model.cfg.name} {s}x{a}"], results[f"reference {s}x{a}"]
+                print(f"  {model.cfg.name} / reference at {s}x{a}, {threads} thread(s), {max(rounds, 1)} alternating "
+                      f"round(s): total {mine['total'] / ref['total']:.2f}x, cached "
+                      f"{mine['total_cached'] / ref['total_cached']:.2f}x (issue 16's target: >= 3x)")
     if show_breakdown:
         s, a = shapes[0]
         scenes = scenes_fn(s, a)
@@ -188,6 +202,8 @@ def main() -> None:
     parser.add_argument("--data", default=None, help="a ScenarioStore to draw scenes from (default: random scenes)")
     parser.add_argument("--reference", action="store_true", help="also time the issue's straightforward network")
     parser.add_argument("--breakdown", action="store_true", help="also print ms per batch of each stage")
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="alternating rounds of the models (with --reference), each figure the best of them")
     parser.add_argument("--clock", choices=sorted(CLOCK), default="wall",
                         help="wall time, or process CPU time (with --threads 1: an idle core's time under load)")
     args = parser.parse_args()
@@ -204,7 +220,7 @@ def main() -> None:
 
     for threads in args.threads:
         run(args.config, threads, scenes_fn=scenes_fn, checkpoint=args.checkpoint, reference=args.reference,
-            show_breakdown=args.breakdown)
+            show_breakdown=args.breakdown, rounds=args.rounds if args.reference else 1)
 
 
 if __name__ == "__main__":
