@@ -323,3 +323,29 @@ def test_state_rows_kernel_equals_the_numpy_state_features(monkeypatch):
     slow = build_features(scenes, agents, steps, cfg, cache=RoadCache())
     for key in slow:
         assert torch.equal(fast[key], slow[key]), key
+
+
+def test_window_rows_kernel_equals_the_numpy_simulated_windows():
+    """features.simulated_windows' kernel pass (fused_kernels.window_rows) against its numpy reference on
+    engine-like arrays: every stacked array bit for bit, with steps before the full history (clamped windows),
+    scenes with fewer tracks than the widest, invalid steps holding NaN, and int8 track types."""
+    from mpp_env.predictor import features as feat
+
+    rng = np.random.default_rng(3)
+    b, n, t, history = 5, 9, 30, 10
+    xy = rng.normal(size=(b, n, t, 2)) * 30
+    heading = rng.uniform(-4, 4, (b, n, t))
+    speed = rng.normal(size=(b, n, t)) * 8
+    valid = rng.random((b, n, t)) > 0.2
+    xy[~valid] = np.nan
+    heading[~valid] = np.nan
+    object_type = rng.integers(0, 3, (b, n)).astype(np.int8)
+    rows = np.array([4, 0, 2, 1])
+    steps = np.array([12, 3, 0, 29])
+    sizes = [rng.random((k, t, 3)).astype(np.float32) for k in (9, 4, 6, 1)]
+    got = feat.simulated_windows(xy, heading, speed, valid, object_type, rows, steps, sizes, history)
+    want = feat._simulated_windows_numpy(xy, heading, speed, valid, object_type, rows, steps, sizes, history)
+    assert set(got) == set(want)
+    for key in want:
+        assert got[key].dtype == want[key].dtype and got[key].shape == want[key].shape, key
+        assert np.array_equal(got[key].view(np.uint8), want[key].view(np.uint8)), key

@@ -160,6 +160,34 @@ def simulated_windows(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, va
     s_count, w = len(rows), history + 1
     n_max = max(sz.shape[0] for sz in sizes)
     shape = (s_count, n_max, w)
+    arrays = (xy, heading, speed, valid)
+    if (all(a.flags.c_contiguous for a in arrays) and xy.dtype == heading.dtype == speed.dtype == np.float64
+            and valid.dtype == np.bool_):
+        # one kernel pass (fused_kernels.window_rows, bit-identical to the numpy below); sizes copied per scene
+        from mpp_env.predictor.fused_kernels import window_rows
+
+        pos, hd, kin = np.empty(shape + (2,)), np.empty(shape), np.empty((6,) + shape)
+        win_valid = np.empty(shape, bool)
+        packed = np.empty(shape + (STATE_DIM,), np.float32)  # the kernel writes every entry but the sizes
+        offsets = np.arange(-history, 1)
+        for i, (st, sz) in enumerate(zip(steps, sizes)):
+            win = slice(st - history, st + 1) if st >= history else np.maximum(st + offsets, 0)
+            packed[i, : sz.shape[0], :, 6:8] = sz[:, win, :2]
+        types = object_type[rows, :n_max].astype(np.int64)
+        window_rows(xy, heading, speed, valid, types, np.asarray(rows, np.int64), np.asarray(steps, np.int64),
+                    np.array([sz.shape[0] for sz in sizes], np.int64), history, packed, kin, pos, hd, win_valid)
+        return {"xy": pos, "heading": hd, "valid": win_valid, "type": types, "kinematics": kin.reshape(
+            6, s_count * n_max, w), "packed": packed.reshape(s_count * n_max, w, STATE_DIM)}
+    return _simulated_windows_numpy(xy, heading, speed, valid, object_type, rows, steps, sizes, history)
+
+
+def _simulated_windows_numpy(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, valid: np.ndarray,
+                             object_type: np.ndarray, rows: np.ndarray, steps: np.ndarray,
+                             sizes: Sequence[np.ndarray], history: int) -> dict[str, np.ndarray]:
+    """`simulated_windows` in numpy (the kernel's reference)."""
+    s_count, w = len(rows), history + 1
+    n_max = max(sz.shape[0] for sz in sizes)
+    shape = (s_count, n_max, w)
     pos, hd, sp = np.zeros(shape + (2,)), np.zeros(shape), np.zeros(shape)
     win_valid = np.zeros(shape, bool)
     packed = np.zeros(shape + (STATE_DIM,), np.float32)
