@@ -95,15 +95,16 @@ class _PooledMCG:
         the same values as the padded call's filled elements: the same pooled output."""
         c_sum = self.proj(c) if self.proj is not None else c
         s_sum, c_in, last = s, c, len(self.blocks) - 1
+        flat, shape = fill.reshape(-1), fill.shape + (s.shape[-1],)
         for k, (weight, bias, scale, context) in enumerate(self.blocks):
             g = context(c_in)
             e = F.linear(s_sum if scale is None else s_sum * scale, weight, bias)
             if k == last:
-                spread = e[fill]  # [B, N, D]
+                spread = e.index_select(0, flat).view(shape)  # [B, N, D]
                 pooled = torch.where(g >= 0, g * spread.amax(1), g * spread.amin(1))
             else:
                 gated = e.mul_(g.index_select(0, row))
-                pooled = gated[fill].amax(1)
+                pooled = gated.index_select(0, flat).view(shape).amax(1)
                 s_sum = gated.add_(s_sum)
             if keep is not None:
                 pooled = pooled * keep
