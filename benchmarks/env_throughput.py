@@ -69,13 +69,14 @@ class HighwayFast:
         self.sim_per_step = 1.0 / self.env.unwrapped.config["policy_frequency"]
 
     def sim_rate(self, seconds: float) -> float:
-        """Simulated seconds per wall-clock second over `seconds`."""
-        steps, start = 0, time.perf_counter()
+        """Simulated seconds per wall-clock second over `seconds` (per thread-CPU second in `cpu_rate`)."""
+        steps, start, cpu = 0, time.perf_counter(), time.thread_time()
         while time.perf_counter() - start < seconds:
             _, _, terminated, truncated, _ = self.env.step(self.env.action_space.sample())
             steps += 1
             if terminated or truncated:
                 self.env.reset()
+        self.cpu_rate = steps * self.sim_per_step / max(time.thread_time() - cpu, 1e-9)
         return steps * self.sim_per_step / (time.perf_counter() - start)
 
 
@@ -166,13 +167,15 @@ class VecRun:
         self.memory = rss_mb() - before
 
     def sim_rate(self, seconds: float) -> float:
-        """Simulated seconds per wall-clock second over `seconds` (every scene's steps)."""
-        steps, start = 0, time.perf_counter()
+        """Simulated seconds per wall-clock second over `seconds` (every scene's steps; per thread-CPU second of
+        this thread, where the env and its predictor calls run, in `cpu_rate`)."""
+        steps, start, cpu = 0, time.perf_counter(), time.thread_time()
         while time.perf_counter() - start < seconds:
             _, _, term, trunc, _ = self.env.step(self.env.action_space.sample())
             steps += 1
             self.resets += int((term | trunc).sum())
         wall = time.perf_counter() - start
+        self.cpu_rate = steps * self.env.num_envs * self.dt / max(time.thread_time() - cpu, 1e-9)
         self.steps += steps
         self.wall += wall
         return steps * self.env.num_envs * self.dt / wall
@@ -245,14 +248,15 @@ def alternating_table(groups: dict, batches: list[int], modes: dict, rounds: int
     order reversed every other round); prints each mode's median ratio to highway-fast-v0 over the rounds."""
     import gc
 
-    header = (f"{'data':<11} {'scenes':>6} {'prediction':<12} {'x highway':>9} {'(rounds)':>13} {'sim s/s':>8} "
-              f"{'scene st/s':>10} {'resets':>6} {'env MB':>7} {'peak MB':>8} {'load':>5}")
+    header = (f"{'data':<11} {'scenes':>6} {'prediction':<12} {'x highway':>9} {'(rounds)':>13} {'x hw CPU':>8} "
+              f"{'sim s/s':>8} {'scene st/s':>10} {'resets':>6} {'env MB':>7} {'peak MB':>8} {'load':>5}")
     print(header)
     print("-" * len(header))
     for dname, (data, dt) in groups.items():
         for b in batches:
             runs = {mode: VecRun(b, data, dt, kwargs, warmup, prefill) for mode, kwargs in modes.items()}
             ratios: dict[str, list[float]] = {m: [] for m in modes}
+            cpu_ratios: dict[str, list[float]] = {m: [] for m in modes}
             rates: dict[str, list[float]] = {m: [] for m in modes}
             share_rounds: list[tuple[float, float]] = []
             for r in range(rounds):
@@ -261,6 +265,7 @@ def alternating_table(groups: dict, batches: list[int], modes: dict, rounds: int
                     rate = runs[mode].sim_rate(seconds)
                     rates[mode].append(rate)
                     ratios[mode].append(rate / hw_rate)
+                    cpu_ratios[mode].append(runs[mode].cpu_rate / hw.cpu_rate)
                 if share and b == max(batches) and dname == next(iter(groups)) and "every step" in runs:
                     env_run = runs["every step"]
                     rows0, wall0 = env_run.env.forecaster.rows, env_run.wall
@@ -271,7 +276,8 @@ def alternating_table(groups: dict, batches: list[int], modes: dict, rounds: int
             for mode, run in runs.items():
                 v = ratios[mode]
                 print(f"{dname:<11} {b:>6} {mode:<12} {np.median(v):>8.2f}x {min(v):>6.2f}-{max(v):<6.2f} "
-                      f"{np.median(rates[mode]):>8.1f} {run.steps * b / run.wall:>10.1f} {run.resets:>6} "
+                      f"{np.median(cpu_ratios[mode]):>7.2f}x {np.median(rates[mode]):>8.1f} "
+                      f"{run.steps * b / run.wall:>10.1f} {run.resets:>6} "
                       f"{run.memory:>7.0f} {peak_rss_mb():>8.0f} {load:>5.2f}", flush=True)
             if share_rounds:
                 env_rows = [e for e, _ in share_rounds]
@@ -521,6 +527,8 @@ def main() -> None:
           "womd-sized = random_scenario(num_tracks=100, num_map_points=30000) x 16")
     print(f"{args.rounds} rounds per row group, each highway-fast-v0 for {args.seconds:g} s then every mode for "
           f"{args.seconds:g} s (order reversed every other round); ratios are to that round's highway-fast-v0. "
+          "x hw CPU: the same ratio in simulated seconds per thread-CPU second of each side (median of the rounds; "
+          "time-slicing by other processes does not enter it, cache and memory contention do). "
           "env MB: resident memory the env added (built and warmed); peak MB: the process's max RSS so far")
     print("caches: " + ("cold (--cold): each env starts with empty per-scenario caches\n" if args.cold else
                         "each env first loads every scenario once (the per-scenario caches of a long run; --cold: "
