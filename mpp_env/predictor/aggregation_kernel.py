@@ -25,9 +25,7 @@ _LOG_2PI = math.log(2.0 * math.pi)
 _FAST = {"reassoc", "contract", "nsz"}
 
 
-# error_model="numpy": IEEE division without a zero check per division (the checks kept loops scalar); no division
-# here meets a zero (every divisor is clamped or a sum of positive terms), so the results are the same.
-@njit(cache=True, fastmath=_FAST, error_model="numpy")
+@njit(cache=True, fastmath=_FAST)
 def aggregate_rows(mu, sx, sy, rho, logw, heads, has_heads, m, tau, em_iters):
     """Greedy coverage + EM per row: mu [B,n,H,2], sx/sy/rho/heads [B,n,H], logw [B,n] (float32) -> the
     aggregated mixture (means [B,m,H,2], sigma_x, sigma_y, rho [B,m,H], log_weights [B,m], headings [B,m,H])
@@ -39,42 +37,10 @@ def aggregate_rows(mu, sx, sy, rho, logw, heads, has_heads, m, tau, em_iters):
     out_rho = np.empty((nb, m, h), dtype=np.float32)
     out_logw = np.empty((nb, m), dtype=np.float32)
     out_heads = np.zeros((nb, m, h), dtype=np.float32)
-    n = mu.shape[1]
-    # Work arrays allocated once for every row (an allocation per array per row cost about a third of the kernel's
-    # time); the ones a row accumulates into are zeroed where the row starts using them.
-    p = np.empty(n)
-    x = np.empty((n, h))
-    y = np.empty((n, h))
-    cx = np.empty(h)
-    cy = np.empty(h)
-    cxx = np.empty((n, h))
-    cxy = np.empty((n, h))
-    cyy = np.empty((n, h))
-    within = np.empty((n, n), dtype=np.bool_)
-    free = np.empty(n)
-    taken = np.empty(n, dtype=np.bool_)
-    picks = np.empty(m, dtype=np.int64)
-    gains = np.empty(m)
-    mx = np.empty((m, h))
-    my = np.empty((m, h))
-    vxx = np.empty((m, h))
-    vxy = np.empty((m, h))
-    vyy = np.empty((m, h))
-    log_q = np.empty(m)
-    wn = np.empty((n, m))
-    a = np.empty(m)
-    pxx = np.empty((m, h))
-    pxy = np.empty((m, h))
-    pyy = np.empty((m, h))
-    logdet = np.empty(m)
-    q = np.empty(m)
-    sx_ = np.empty(h)
-    sy_ = np.empty(h)
-    axx = np.empty(h)
-    axy = np.empty(h)
-    ayy = np.empty(h)
     for row in range(nb):
+        n = mu.shape[1]
         # weights: softmax in float64
+        p = np.empty(n)
         top = -np.inf
         for i in range(n):
             top = max(top, np.float64(logw[row, i]))
@@ -85,8 +51,10 @@ def aggregate_rows(mu, sx, sy, rho, logw, heads, has_heads, m, tau, em_iters):
         for i in range(n):
             p[i] /= total
         # positions relative to the mixture's centre per step (float64)
-        cx[:] = 0.0
-        cy[:] = 0.0
+        x = np.empty((n, h))
+        y = np.empty((n, h))
+        cx = np.zeros(h)
+        cy = np.zeros(h)
         for i in range(n):
             for t in range(h):
                 cx[t] += np.float64(mu[row, i, t, 0])
@@ -99,15 +67,18 @@ def aggregate_rows(mu, sx, sy, rho, logw, heads, has_heads, m, tau, em_iters):
                 x[i, t] = np.float64(mu[row, i, t, 0]) - cx[t]
                 y[i, t] = np.float64(mu[row, i, t, 1]) - cy[t]
         # input covariances, formed in float32 as the torch version does
+        cxx = np.empty((n, h))
+        cxy = np.empty((n, h))
+        cyy = np.empty((n, h))
         for i in range(n):
             for t in range(h):
-                sa, sb, r = sx[row, i, t], sy[row, i, t], rho[row, i, t]
-                cxx[i, t] = np.float64(sa * sa)
-                cxy[i, t] = np.float64(r * sa * sb)
-                cyy[i, t] = np.float64(sb * sb)
+                a, b, r = sx[row, i, t], sy[row, i, t], rho[row, i, t]
+                cxx[i, t] = np.float64(a * a)
+                cxy[i, t] = np.float64(r * a * b)
+                cyy[i, t] = np.float64(b * b)
         # greedy selection: within[i, c] when the mean squared distance over steps is <= tau^2
         limit = tau * tau * h
-        within[:, :] = False
+        within = np.zeros((n, n), dtype=np.bool_)
         for i in range(n):
             within[i, i] = True
             for c in range(i + 1, n):
@@ -119,8 +90,10 @@ def aggregate_rows(mu, sx, sy, rho, logw, heads, has_heads, m, tau, em_iters):
                 if d2 <= limit:
                     within[i, c] = True
                     within[c, i] = True
-        free[:] = p
-        taken[:] = False
+        free = p.copy()
+        taken = np.zeros(n, dtype=np.bool_)
+        picks = np.empty(m, dtype=np.int64)
+        gains = np.empty(m)
         for k in range(m):
             best, best_c = -np.inf, 0
             for c in range(n):
@@ -139,20 +112,31 @@ def aggregate_rows(mu, sx, sy, rho, logw, heads, has_heads, m, tau, em_iters):
                 if within[i, best_c]:
                     free[i] = 0.0
         # initial components: the picked modes
+        mx = np.empty((m, h))
+        my = np.empty((m, h))
+        vxx = np.empty((m, h))
+        vxy = np.empty((m, h))
+        vyy = np.empty((m, h))
         for j in range(m):
             c = picks[j]
             for t in range(h):
                 mx[j, t], my[j, t] = x[c, t], y[c, t]
                 vxx[j, t], vxy[j, t], vyy[j, t] = cxx[c, t], cxy[c, t], cyy[c, t]
+        log_q = np.empty(m)
         gsum = 0.0
         for j in range(m):
             gsum += max(gains[j], 1e-6)
         for j in range(m):
             log_q[j] = math.log(max(gains[j], 1e-6) / gsum)
-        wn[:, :] = 0.0
+        wn = np.zeros((n, m))
         const0 = 2 * h * _LOG_2PI
+        a = np.empty(m)
         for _ in range(em_iters):
             # E-step: responsibilities from the log-likelihood of each input mean under each component
+            pxx = np.empty((m, h))
+            pxy = np.empty((m, h))
+            pyy = np.empty((m, h))
+            logdet = np.empty(m)
             for j in range(m):
                 s = 0.0
                 for t in range(h):
@@ -161,7 +145,7 @@ def aggregate_rows(mu, sx, sy, rho, logw, heads, has_heads, m, tau, em_iters):
                     pxx[j, t], pxy[j, t], pyy[j, t] = vyy[j, t] * inv, -vxy[j, t] * inv, vxx[j, t] * inv
                     s += math.log(det)
                 logdet[j] = s
-            q[:] = 0.0
+            q = np.zeros(m)
             for i in range(n):
                 amax = -np.inf
                 for j in range(m):
@@ -187,16 +171,16 @@ def aggregate_rows(mu, sx, sy, rho, logw, heads, has_heads, m, tau, em_iters):
             for j in range(m):
                 for i in range(n):
                     wn[i, j] /= q[j]
-                sx_[:] = 0.0
-                sy_[:] = 0.0
+                sx_ = np.zeros(h)
+                sy_ = np.zeros(h)
                 for i in range(n):
                     w = wn[i, j]
                     for t in range(h):
                         sx_[t] += w * x[i, t]
                         sy_[t] += w * y[i, t]
-                axx[:] = 0.0
-                axy[:] = 0.0
-                ayy[:] = 0.0
+                axx = np.zeros(h)
+                axy = np.zeros(h)
+                ayy = np.zeros(h)
                 for i in range(n):
                     w = wn[i, j]
                     for t in range(h):
