@@ -98,6 +98,12 @@ def test_the_kernel_list_resolves() -> None:
         assert [encode_type(t) for t in argtypes] == spec
 
 
+def test_the_cache_check_covers_every_module_of_the_kernel_list() -> None:
+    """A listed kernel in a module that KERNEL_MODULES leaves out would never make the cache look cold, so a
+    checkout with the other kernels cached would compile it inside the demo instead of in the helper."""
+    assert {module for module, _, _, _ in KERNELS} <= set(demo.KERNEL_MODULES)
+
+
 def test_processes_sharing_claims_compile_each_kernel_once(tmp_path) -> None:
     """compile_kernels takes only unclaimed entries; stale ones (gone, or the wrong types) are skipped."""
     from mpp_env.sim import arrays

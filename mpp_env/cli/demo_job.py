@@ -176,7 +176,8 @@ def make_env(data: str = "default", use_prediction: bool = True) -> tuple[Any | 
 
 # Modules whose numba kernels a demo episode compiles (their cache decides whether a helper warms them).
 KERNEL_MODULES = ("mpp_env.envs.kernels", "mpp_env.sim.dynamics", "mpp_env.sim.agents", "mpp_env.metrics.closed_loop",
-                  "mpp_env.predictor.road_kernels", "mpp_env.predictor.aggregation_kernel")
+                  "mpp_env.predictor.road_kernels", "mpp_env.predictor.aggregation_kernel",
+                  "mpp_env.predictor.fused_kernels")
 
 
 def no_kernel_cache_at_all() -> bool:
