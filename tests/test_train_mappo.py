@@ -506,3 +506,38 @@ def test_explained_variance_of_the_live_agent_steps():
     assert explained_variance(data) == pytest.approx(0.0)
     data.set((GROUP, "state_value"), torch.tensor([[[3.0], [2.0], [1.0], [0.0]]]))
     assert explained_variance(data) == pytest.approx(-3.0)
+
+
+def test_reward_scale_reaches_the_critics_targets_only(tmp_path, one_torch_thread):
+    def first_iteration(name: str, scale: float) -> dict:
+        run(Config(**{**TINY, "max_eval_scenarios": 1}, out=str(tmp_path / name), seed=3, max_iters=1,
+                   eval_every=100, reward_scale=scale))
+        rows = [json.loads(line) for line in (tmp_path / name / "scalars.jsonl").read_text().splitlines()]
+        return next(r for r in rows if "train/loss_objective" in r)
+
+    plain, scaled = first_iteration("plain", 1.0), first_iteration("scaled", 0.1)
+    assert plain["train/reward"] == scaled["train/reward"]  # logged in the env's units, the same batch
+    assert plain["train/loss_critic"] != scaled["train/loss_critic"]
+    assert "train/explained_variance" in scaled
+
+
+def test_lr_annealing_falls_linearly_over_the_budget():
+    from train.mappo import budget_left, set_lr_fraction
+
+    by_iters = Config(**TINY, max_iters=4)
+    assert [budget_left(by_iters, it, 0.0) for it in (1, 2, 3, 4, 5)] == [1.0, 0.75, 0.5, 0.25, 0.0]
+    by_clock = Config(**TINY, minutes=2.0)
+    assert budget_left(by_clock, 9, 30.0) == pytest.approx(0.75) and budget_left(by_clock, 9, 500.0) == 0.0
+    w = torch.zeros(1, requires_grad=True)
+    optim = torch.optim.Adam([{"params": [w], "lr": 3e-4}, {"params": [torch.zeros(1, requires_grad=True)],
+                                                             "lr": 5e-4}])
+    set_lr_fraction(optim, [3e-4, 5e-4], 0.5)
+    assert [g["lr"] for g in optim.param_groups] == pytest.approx([1.5e-4, 2.5e-4])
+
+
+def test_mappo_with_lr_annealing_logs_the_falling_rate(tmp_path, one_torch_thread):
+    out = tmp_path / "anneal"
+    run(Config(**{**TINY, "max_eval_scenarios": 1}, out=str(out), max_iters=2, eval_every=100, anneal_lr=True,
+               lr=1e-3))
+    rows = [json.loads(line) for line in (out / "scalars.jsonl").read_text().splitlines()]
+    assert [r["train/lr"] for r in rows if "train/lr" in r] == pytest.approx([1e-3, 5e-4])

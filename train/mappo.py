@@ -93,8 +93,10 @@ class Config(PPOSettings, SceneSplitSettings):
     anchor_kl: float = 0.5  # with --init: weight of KL(policy || the initial policy) in the loss (HumanAnchor)
     log_anchor: float = 0.0  # weight of the closed-loop imitation term toward each vehicle's log (LogAnchor)
     log_anchor_target: str = "track"  # its teacher: the smooth tracker (track) or the inverse-dynamics expert (time)
-    reward_scale: float = 1.0  # the critic's targets are the scaled reward's returns (the actor's advantages are
-    # normalised, so only the critic's fit sees it); the logged rewards stay in the env's units
+    anneal_lr: bool = False  # both learning rates fall linearly to 0 over the budget (minutes, or max_iters if set)
+    reward_scale: float = 0.02  # the critic's targets are the scaled reward's returns (the actor's advantages are
+    # normalised, so only the critic's fit sees it): at 0.02 the self-play returns are O(1), which Adam's steps fit
+    # within ~10 iterations (explained variance 0.5-0.85; unscaled ~0 for the first ~8); logged rewards stay unscaled
     eval_every: int = 10  # iterations between evaluations
     width: int = 64  # policy encoder width (without --init)
     num_blocks: int = 2  # policy encoder blocks (without --init)
@@ -406,6 +408,7 @@ def run(cfg: Config) -> dict[str, Any]:
     advantage = make_gae(cfg.gamma, cfg.gae_lambda)
     loss_module = ppo_loss(cfg, actor, critic)
     optim = torch.optim.Adam(actor_critic_groups(cfg, actor, critic))
+    base_lrs = [group["lr"] for group in optim.param_groups]
     warmup = cfg.critic_warmup_iters if cfg.init else 0
     anchors = [HumanAnchor(actor, cfg.anchor_kl)] if cfg.init and cfg.anchor_kl > 0 else []
     if cfg.log_anchor > 0:
@@ -431,6 +434,8 @@ def run(cfg: Config) -> dict[str, Any]:
         fitted = explained_variance(data)
         samples = agent_samples(data)
         agent_frames += samples.numel()
+        if cfg.anneal_lr:
+            set_lr_fraction(optim, base_lrs, budget_left(cfg, it, time.time() - start))
         stats = ppo_update(loss_module, optim, samples, cfg, critic_only=it <= warmup, anchors=anchors)
         collector.update_policy_weights_()
         elapsed = time.time() - start
@@ -443,7 +448,8 @@ def run(cfg: Config) -> dict[str, Any]:
         scalars.update({"train/fps": frames / elapsed, "train/agent_fps": agent_frames / elapsed,
                         "train/collect_agent_fps": agent_frames / collect_total,
                         "train/frames": frames, "train/agent_frames": agent_frames,
-                        "train/critic_only": float(it <= warmup), "train/load_average": os.getloadavg()[0]})
+                        "train/critic_only": float(it <= warmup), "train/load_average": os.getloadavg()[0],
+                        "train/lr": optim.param_groups[0]["lr"]})
         logger.log(it, scalars)
         print(f"mappo: iter {it} frames {frames} (agent-steps {agent_frames}) fps {frames / elapsed:.1f} "
               f"agent-fps {agent_frames / elapsed:.1f} (collecting {agent_frames / collect_total:.0f}) reward "
@@ -601,6 +607,20 @@ class LogAnchor:
         batch = batch[: self.max_rows]
         cur = self.actor.get_dist_params(batch.select(*self.actor.in_keys).clone(False))
         return self.coeff * ((torch.tanh(cur["loc"]) - batch.get("expert_action")) ** 2).sum(-1).mean()
+
+
+def budget_left(cfg: Config, it: int, elapsed: float) -> float:
+    """The fraction of the run's budget still ahead at iteration `it` (1-based): by iterations when `max_iters` is
+    set, else by the wall clock; never below 0."""
+    if cfg.max_iters:
+        return max(0.0, 1.0 - (it - 1) / cfg.max_iters)
+    return max(0.0, 1.0 - elapsed / (cfg.minutes * 60.0))
+
+
+def set_lr_fraction(optim: torch.optim.Optimizer, base_lrs: Sequence[float], fraction: float) -> None:
+    """Each parameter group's learning rate set to `fraction` of its base (PPO's linear annealing)."""
+    for group, base in zip(optim.param_groups, base_lrs):
+        group["lr"] = base * fraction
 
 
 def ppo_update(loss_module: Any, optim: torch.optim.Optimizer, samples: TensorDict, cfg: Config,
