@@ -93,9 +93,9 @@ class Config(PPOSettings, SceneSplitSettings):
     anchor_kl: float = 0.5  # with --init: weight of KL(policy || the initial policy) in the loss (HumanAnchor)
     log_anchor: float = 0.0  # weight of the closed-loop imitation term toward each vehicle's log (LogAnchor)
     log_anchor_target: str = "track"  # its teacher: the smooth tracker (track) or the inverse-dynamics expert (time)
-    anneal_lr: bool = True  # both learning rates fall linearly to 0 over the budget (minutes, or max_iters if set):
-    # from scratch, two seeds each, the held-out collision rate over the last 5 evaluations 0.083 / 0.086 with it,
-    # 0.112 / 0.117 without (docs/BENCHMARKS.md, runs WA0, WA1, W, W2)
+    anneal_lr: bool = False  # both learning rates fall linearly to 0 over the budget (minutes, or max_iters if set);
+    # from scratch, three seeds each, the held-out collision over the last 5 evaluations 0.083 / 0.086 / 0.130 with
+    # it, 0.112 / 0.117 / 0.098 without: no clear difference (docs/BENCHMARKS.md, runs WA0-WA2, W-W3)
     reward_scale: float = 0.02  # the critic's targets are the scaled reward's returns (the actor's advantages are
     # normalised, so only the critic's fit sees it): at 0.02 the self-play returns are O(1), which Adam's steps fit
     # within ~10 iterations (explained variance 0.5-0.85; unscaled ~0 for the first ~8); logged rewards stay unscaled
