@@ -46,6 +46,16 @@ def _power_of_two(x: float) -> bool:
     return math.frexp(x)[0] == 0.5
 
 
+def _accumulate(c_sum: torch.Tensor, pooled: torch.Tensor, keep: torch.Tensor | None, k: int
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """One MCG block's context update, shared by the padded and the compact layouts: the pooled set (zeroed for
+    empty sets by `keep`) added to the running sum, and the running mean over the k + 2 contexts so far."""
+    if keep is not None:
+        pooled = pooled * keep
+    c_sum = c_sum + pooled
+    return c_sum, c_sum * (1.0 / (k + 2))
+
+
 class _PooledMCG:
     """Pooled output of a max-pooling MCG whose CG MLPs are single Linears."""
 
@@ -80,10 +90,7 @@ class _PooledMCG:
                 gated = e.mul_(g.unsqueeze(1))
                 pooled = gated.amax(1)
                 s_sum = gated.add_(s_sum)
-            if keep is not None:
-                pooled = pooled * keep
-            c_sum = c_sum + pooled
-            c_in = c_sum * (1.0 / (k + 2))
+            c_sum, c_in = _accumulate(c_sum, pooled, keep, k)
         return c_in
 
     def compact(self, s: torch.Tensor, row: torch.Tensor, fill: torch.Tensor, keep: torch.Tensor | None,
@@ -106,10 +113,7 @@ class _PooledMCG:
                 gated = e.mul_(g.index_select(0, row))
                 pooled = gated.index_select(0, flat).view(shape).amax(1)
                 s_sum = gated.add_(s_sum)
-            if keep is not None:
-                pooled = pooled * keep
-            c_sum = c_sum + pooled
-            c_in = c_sum * (1.0 / (k + 2))
+            c_sum, c_in = _accumulate(c_sum, pooled, keep, k)
         return c_in
 
 
