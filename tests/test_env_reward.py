@@ -55,3 +55,33 @@ def test_the_env_reports_the_terms_it_sums():
                                       for k in reward.REWARD_TERMS), abs=1e-9)
         if term or trunc:
             break
+
+
+def test_the_engine_kernel_gives_the_numpy_terms_and_sum_bit_for_bit():
+    """kernels.reward_rows (what the engine runs) against reward_terms + total_reward on random measures with NaN,
+    infinities, inactive agents, the ttc flag and random weights."""
+    from mpp_env.envs import kernels
+
+    rng = np.random.default_rng(3)
+    b, a = 7, 5
+    values = rng.normal(0, 60, (6, b, a))
+    values[rng.random(values.shape) < 0.1] = np.nan
+    values[rng.random(values.shape) < 0.05] = np.inf
+    values[rng.random(values.shape) < 0.05] = -np.inf
+    flags = rng.random((5, b, a)) < 0.4
+    active = rng.random((b, a)) < 0.7
+    near = rng.random((b, a)) < 0.3
+    clips = np.array([reward.TERM_CLIPS[k] for k in ("progress", "log_divergence", "comfort")])
+    for trial in range(3):
+        weights = dict(zip(reward.REWARD_TERMS, rng.normal(0, 3, len(reward.REWARD_TERMS)).tolist()))
+        if trial == 0:
+            weights = reward.DEFAULT_REWARD
+        want = reward.reward_terms(progress=values[5], collision=flags[0], offroad=flags[1],
+                                   log_divergence=values[1], jerk=values[2], goal_first=flags[4], active=active,
+                                   near_collision=near)
+        terms, total = np.empty((7, b, a)), np.empty((b, a))
+        kernels.reward_rows(values, flags, active, near, clips,
+                            np.array([weights[k] for k in reward.REWARD_TERMS]), terms, total)
+        for i, name in enumerate(reward.REWARD_TERMS):
+            np.testing.assert_array_equal(terms[i], want[name], err_msg=name)
+        assert np.array_equal(total, reward.total_reward(want, weights)), trial

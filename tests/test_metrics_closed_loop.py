@@ -147,6 +147,33 @@ def test_episode_metrics_accumulate_and_reset():
     assert em.result()["steps"].tolist() == [[0], [1]]
 
 
+def test_episode_metrics_result_is_the_numpy_formula_bit_for_bit():
+    """EpisodeMetrics.result's kernel against the numpy formulas it replaced, on random accumulated episodes (routes
+    under half a metre, agents never active) and with its arrays fresh on every call."""
+    rng = np.random.default_rng(5)
+    shape = (6, 3)
+    em = cl.EpisodeMetrics(shape)
+    em.reset(route_length=rng.choice([0.2, 0.7, 30.0], shape))
+    for _ in range(9):
+        step = {k: rng.random(shape) < 0.3 for k in ("collision", "offroad", "goal_reached", "infeasible")}
+        step.update(progress=rng.normal(5, 3, shape), log_divergence=rng.exponential(2, shape),
+                    jerk=rng.normal(0, 4, shape))
+        em.update(step, rng.random(shape) < 0.8)
+    f, flags = em._f, em._any
+    steps = np.maximum(f[3], 1)
+    means = f[:3] / steps
+    want = {"collision": flags[0], "offroad": flags[1], "goal_reached": flags[2], "progress": f[5],
+            "progress_ratio": np.where(em._route_length > 0.5, f[5] / em._route_length, 1.0),
+            "log_divergence": means[0], "max_log_divergence": f[4], "infeasible_rate": means[1],
+            "mean_abs_jerk": means[2], "steps": f[3].astype(np.int64)}
+    got = em.result()
+    assert list(got) == list(want)
+    for k, v in want.items():
+        assert got[k].dtype == v.dtype and np.array_equal(got[k], v), k
+    got["steps"][:] = -1
+    assert em.result()["steps"].min() >= 0  # a caller's writes do not reach the accumulators
+
+
 def test_collisions_prefilter_matches_brute_force():
     rng = np.random.default_rng(0)
     b, a, n = 8, 3, 40

@@ -15,7 +15,7 @@ from mpp_env.data.enums import IS_LANE, IS_ROAD_EDGE, ObjectType
 from mpp_env.data.scenario import Scenario, ScenarioError
 from mpp_env.envs import kernels
 from mpp_env.envs.config import EnvConfig
-from mpp_env.envs.reward import TTC_SAMPLES, reward_terms, total_reward
+from mpp_env.envs.reward import REWARD_TERMS, TERM_CLIPS, TTC_SAMPLES
 from mpp_env.envs.road import SceneMap, put_padded, scene_map
 from mpp_env.metrics import closed_loop as cl
 from mpp_env.sim import agents as sim_agents
@@ -43,6 +43,8 @@ _IMAGE_CACHE_BYTES = 256 * 2**20  # loaded-slot images (~0.5 MB each on the defa
 _ATLAS_BYTES = 256 * 2**20
 _ATLAS_SEGMENT_BYTES = 81  # table 40, a 16, b 16, type 8, a block's box and count per segment 1.25
 _KINEMATIC_LIMITS = cl.KinematicLimits()
+# reward_rows' clips [3, 2]: progress, log divergence, comfort (reward.TERM_CLIPS).
+_TERM_CLIPS = np.array([TERM_CLIPS[k] for k in ("progress", "log_divergence", "comfort")], np.float64)
 _CURRENT_FIELDS = ("xy", "heading", "speed", "valid")
 _STATE_FIELDS = tuple(f.name for f in fields(SimState))
 _EXPERT_LOOKAHEAD = (3.0, 10)  # expert_action's default lookahead (metres, steps), as its kernel takes it
@@ -338,6 +340,7 @@ class SceneBatch:
         self.goal_given = np.zeros((b, a), bool)  # the goal reward was given this episode
         self.metrics = cl.EpisodeMetrics((b, a))
         self._reward_weights = cfg.reward_weights
+        self._weight_row = np.array([float(self._reward_weights[k]) for k in REWARD_TERMS])  # in REWARD_TERMS order
         self.step_metrics: dict[str, np.ndarray] = {}
         self.candidates = RoadCandidates.empty(b, a, cfg.road_candidates)
         self.scene_index = np.arange(b)  # [B] 0..B-1, beside per-scene indices
@@ -793,9 +796,10 @@ class SceneBatch:
                                   float(lim.max_curvature * lim.slack), float(lim.min_distance)),
             values, flags)
         near = self._near_collision(xy, heading, speed, collided) if self._reward_weights["ttc"] else None
-        terms = reward_terms(progress=values[5], collision=flags[0], offroad=flags[1], log_divergence=values[1],
-                             jerk=values[2], goal_first=flags[4], active=active, near_collision=near)
-        reward = total_reward(terms, self._reward_weights)
+        term_rows, reward = np.empty((len(REWARD_TERMS), b, a)), np.empty((b, a))
+        kernels.reward_rows(values, flags, active, np.zeros((b, a), bool) if near is None else near, _TERM_CLIPS,
+                            self._weight_row, term_rows, reward)
+        terms = dict(zip(REWARD_TERMS, term_rows))
         step_metrics = {
             "collision": flags[0], "offroad": flags[1], "goal_reached": flags[2], "progress": values[0],
             "log_divergence": values[1], "infeasible": flags[3], "jerk": values[2], "accel": values[3],

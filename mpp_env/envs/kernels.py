@@ -836,6 +836,38 @@ def step_measures(now: StepInputs, sim: SimTracks, csel: np.ndarray, episode: Ep
             flags[4, b, a] = goal_now
 
 
+@njit(cache=True, inline="always")
+def _clipped_term(x: float, low: float, high: float, live: bool) -> float:
+    """reward._clipped of one value: clipped to [low, high]; 0 when not live or NaN."""
+    if not live or x != x:
+        return 0.0
+    return min(max(x, low), high)
+
+
+@njit(cache=True)
+def reward_rows(metrics: np.ndarray, flags: np.ndarray, active: np.ndarray, near: np.ndarray, clips: np.ndarray,
+                weights: np.ndarray, terms: np.ndarray, total: np.ndarray) -> None:
+    """reward.reward_terms and reward.total_reward of step_measures' outputs (metrics [6,B,A], flags [5,B,A]) in one
+    pass: terms [7,B,A] in REWARD_TERMS order (progress = metrics[5], collision, offroad, log divergence =
+    metrics[1], comfort = |jerk| (metrics[2]), goal first, ttc = `near`), each clipped by `clips` [3, 2] (progress,
+    log divergence, comfort) and zero where not `active`; total [B,A] the weighted sum added in term order. The same
+    operations per value as the numpy formulas, bit for bit."""
+    for b in range(active.shape[0]):
+        for a in range(active.shape[1]):
+            live = active[b, a]
+            terms[0, b, a] = _clipped_term(metrics[5, b, a], clips[0, 0], clips[0, 1], live)
+            terms[1, b, a] = 1.0 if flags[0, b, a] and live else 0.0
+            terms[2, b, a] = 1.0 if flags[1, b, a] and live else 0.0
+            terms[3, b, a] = _clipped_term(metrics[1, b, a], clips[1, 0], clips[1, 1], live)
+            terms[4, b, a] = _clipped_term(abs(metrics[2, b, a]), clips[2, 0], clips[2, 1], live)
+            terms[5, b, a] = 1.0 if flags[4, b, a] and live else 0.0
+            terms[6, b, a] = 1.0 if near[b, a] and live else 0.0
+            acc = weights[0] * terms[0, b, a]
+            for k in range(1, terms.shape[0]):
+                acc = acc + weights[k] * terms[k, b, a]
+            total[b, a] = acc
+
+
 class SimHistory(NamedTuple):
     """Every agent's simulated speed, heading and validity [B,N,T], and each scene's clock [B]."""
 

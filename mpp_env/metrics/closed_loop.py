@@ -261,24 +261,44 @@ class EpisodeMetrics:
                         flat(step["infeasible"]), flat(step["jerk"]), flat(step["progress"]), flat(np.asarray(active)))
 
     def result(self) -> dict[str, np.ndarray]:
-        """The episode metrics so far, each [B,A]."""
-        f = self._f
-        steps = np.maximum(f[3], 1)
-        means = f[:3] / steps
-        flags = self._any.copy()
+        """The episode metrics so far, each [B,A] (fresh arrays, filled by one kernel)."""
+        values = np.empty((6, *self.shape))
+        flags = np.empty((3, *self.shape), bool)
+        steps = np.empty(self.shape, np.int64)
+        _episode_result(self._f.reshape(6, -1), self._any.reshape(3, -1), self._route_length.reshape(-1),
+                        values.reshape(6, -1), flags.reshape(3, -1), steps.reshape(-1))
         return {
             "collision": flags[0],
             "offroad": flags[1],
             "goal_reached": flags[2],
-            "progress": f[5].copy(),
+            "progress": values[0],
             # A route shorter than half a metre (a parked vehicle's log) counts as complete.
-            "progress_ratio": np.where(self._route_length > 0.5, f[5] / self._route_length, 1.0),
-            "log_divergence": means[0],
-            "max_log_divergence": f[4].copy(),
-            "infeasible_rate": means[1],
-            "mean_abs_jerk": means[2],
-            "steps": f[3].astype(np.int64),
+            "progress_ratio": values[1],
+            "log_divergence": values[2],
+            "max_log_divergence": values[3],
+            "infeasible_rate": values[4],
+            "mean_abs_jerk": values[5],
+            "steps": steps,
         }
+
+
+@njit(cache=True)
+def _episode_result(f: np.ndarray, flags: np.ndarray, route_length: np.ndarray, values: np.ndarray,
+                    out_flags: np.ndarray, steps: np.ndarray) -> None:
+    """EpisodeMetrics.result on flat [M] entries: values [6,M] = progress, progress ratio (1 for a route under half a
+    metre), mean divergence, max divergence, infeasible rate, mean |jerk| (sums over max(steps, 1)); the flags;
+    the step counts. The numpy formulas' operations per value."""
+    for m in range(f.shape[1]):
+        n = max(f[3, m], 1.0)
+        values[0, m] = f[5, m]
+        values[1, m] = f[5, m] / route_length[m] if route_length[m] > 0.5 else 1.0
+        values[2, m] = f[0, m] / n
+        values[3, m] = f[4, m]
+        values[4, m] = f[1, m] / n
+        values[5, m] = f[2, m] / n
+        for k in range(3):
+            out_flags[k, m] = flags[k, m]
+        steps[m] = np.int64(f[3, m])
 
 
 @njit(cache=True)
