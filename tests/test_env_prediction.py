@@ -114,6 +114,25 @@ def test_predictor_calls_run_at_the_thread_setting_and_restore_the_callers(scene
     assert seen and set(seen) == {3 if setting is None else setting}
 
 
+def test_forecast_tables_are_written_inside_the_thread_setting(scenes, model):
+    """The torch conversions of the forecast tables run at PREDICTOR_THREADS too: at the caller's 2 threads, right
+    after the switch back, torch's thread pool cost ~5 ms of CPU (and ~10 ms wall) per call when the other core was
+    busy (BENCHMARKS.md, session 10)."""
+    seen = []
+    before = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        vec = mpp_env.make_vec(2, data=scenes[:2], predictor=model)
+        f = vec.forecaster
+        store = f._store_forecasts
+        f._store_forecasts = lambda *a, **k: seen.append(torch.get_num_threads()) or store(*a, **k)
+        vec.reset(seed=0)
+        vec.step(vec.action_space.sample())
+    finally:
+        torch.set_num_threads(before)
+    assert seen and set(seen) == {prediction.PREDICTOR_THREADS}
+
+
 def test_default_predictor_threads_is_one():
     """One thread was the fastest setting measured for the env's small predictor batches (BENCHMARKS.md)."""
     assert prediction.PREDICTOR_THREADS == 1

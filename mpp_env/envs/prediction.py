@@ -339,15 +339,18 @@ class Forecaster:
                 out = self.model.decode(embedding, batch["current_speed"], batch["agent_size"])
             elif len(fc):
                 out = self.model.decode(embedding[fc], batch["current_speed"][fc], batch["agent_size"][fc])
+            # Still inside the one-thread block: the tables' torch conversions, outside it at the caller's thread
+            # count (2 by default), woke torch's thread pool every call, and its spin-waits cost up to ~5 ms of this
+            # thread's CPU per call when the other core was busy.
+            self.embedding[row_slot, row_agent] = embedding.numpy()
+            if out is not None:
+                slot, agent = row_slot, row_agent
+                if fc is not None:
+                    slot, agent = slot[fc.numpy()], agent[fc.numpy()]
+                self._store_forecasts(st, slot, agent, out)
         self.calls += 1
         self.rows += row_agent.size
-        self.embedding[row_slot, row_agent] = embedding.numpy()
         self.has[row_slot, row_agent] = True
-        if out is not None:
-            slot, agent = row_slot, row_agent
-            if fc is not None:
-                slot, agent = slot[fc.numpy()], agent[fc.numpy()]
-            self._store_forecasts(st, slot, agent, out)
         self.refresh_step[slots] = st.step[slots]
 
     def _store_forecasts(self, st: Any, slot: np.ndarray, agent: np.ndarray, out: Any) -> None:
