@@ -56,6 +56,21 @@ def womd_sized(count: int) -> list:
     return [random_scenario(i, num_tracks=100, num_map_points=30000) for i in range(count)]
 
 
+class RandomActions:
+    """Random actions drawn once from a seeded action space (256 of them) and served in turn: gymnasium's
+    Box.sample costs ~40 us a call for a [16, 2] box, 4% of a no-prediction step, which is the benchmark's random
+    policy's cost, not the env's (highway-fast-v0's Discrete sample, ~2 us, is drawn the same way)."""
+
+    def __init__(self, space: object, seed: int = 0, count: int = 256) -> None:
+        space.seed(seed)
+        self.actions = [space.sample() for _ in range(count)]
+        self.i = -1
+
+    def __call__(self) -> object:
+        self.i = (self.i + 1) % len(self.actions)
+        return self.actions[self.i]
+
+
 class HighwayFast:
     """One highway-fast-v0 env (default config, random actions) run for a few seconds at a time."""
 
@@ -65,14 +80,14 @@ class HighwayFast:
 
         self.env = gym.make("highway-fast-v0")
         self.env.reset(seed=0)
-        self.env.action_space.seed(0)
+        self.action = RandomActions(self.env.action_space)
         self.sim_per_step = 1.0 / self.env.unwrapped.config["policy_frequency"]
 
     def sim_rate(self, seconds: float) -> float:
         """Simulated seconds per wall-clock second over `seconds` (per thread-CPU second in `cpu_rate`)."""
         steps, start, cpu = 0, time.perf_counter(), time.thread_time()
         while time.perf_counter() - start < seconds:
-            _, _, terminated, truncated, _ = self.env.step(self.env.action_space.sample())
+            _, _, terminated, truncated, _ = self.env.step(self.action())
             steps += 1
             if terminated or truncated:
                 self.env.reset()
@@ -93,15 +108,15 @@ def thread_rounds(rounds: int, seconds: float, warmup: float) -> None:
     vec = mpp_env.make_vec(16)
     dt = float(np.mean([sc.dt for sc in default_scenes(16)[0]]))  # the default data's step
     vec.reset(seed=0)
-    vec.action_space.seed(0)
+    action = RandomActions(vec.action_space)
     start = time.perf_counter()
     while time.perf_counter() - start < warmup:
-        vec.step(vec.action_space.sample())
+        vec.step(action())
 
     def vec_sim_rate() -> float:
         steps, t0 = 0, time.perf_counter()
         while time.perf_counter() - t0 < seconds:
-            vec.step(vec.action_space.sample())
+            vec.step(action())
             steps += 1
         return steps * vec.num_envs * dt / (time.perf_counter() - t0)
 
@@ -154,13 +169,13 @@ class VecRun:
         if prefill:
             load_every_scenario(self.env)
         self.env.reset(seed=0)
-        self.env.action_space.seed(0)
+        self.action = RandomActions(self.env.action_space)
         self.dt, self.steps, self.wall, self.resets = dt, 0, 0.0, 0
         f = self.env.forecaster
         self.rows0 = f.rows if f is not None else 0
         start = time.perf_counter()
         for i in range(1_000_000):  # warm up caches (prepared scenes, maps, first-step forecasts, road encodings)
-            self.env.step(self.env.action_space.sample())
+            self.env.step(self.action())
             if i >= 3 and time.perf_counter() - start > warmup:
                 break
         self.rows0 = f.rows if f is not None else 0
@@ -171,7 +186,7 @@ class VecRun:
         this thread, where the env and its predictor calls run, in `cpu_rate`)."""
         steps, start, cpu = 0, time.perf_counter(), time.thread_time()
         while time.perf_counter() - start < seconds:
-            _, _, term, trunc, _ = self.env.step(self.env.action_space.sample())
+            _, _, term, trunc, _ = self.env.step(self.action())
             steps += 1
             self.resets += int((term | trunc).sum())
         wall = time.perf_counter() - start
@@ -186,15 +201,17 @@ class VecRun:
         return 0.0 if f is None or self.wall == 0 else (f.rows - self.rows0) / self.wall
 
 
-def warm_up(env: object, seconds: float, prefill: bool) -> None:
-    """Load every scenario once (when `prefill`), reset with seed 0 and step random actions for `seconds`."""
+def warm_up(env: object, seconds: float, prefill: bool) -> RandomActions:
+    """Load every scenario once (when `prefill`), reset with seed 0 and step random actions for `seconds`; returns
+    the random actions, to go on with."""
     if prefill:
         load_every_scenario(env)
     env.reset(seed=0)
-    env.action_space.seed(0)
+    action = RandomActions(env.action_space)
     start = time.perf_counter()
     while time.perf_counter() - start < seconds:
-        env.step(env.action_space.sample())
+        env.step(action())
+    return action
 
 
 def step_rows(env: object) -> tuple[list, list[np.ndarray], list[int]]:
@@ -338,11 +355,11 @@ def profile(seconds: float, warmup: float, terminate: bool, prefill: bool = True
     }
     for label, (owner, name) in parts.items():
         timed(owner, name, label)
-    warm_up(env, warmup, prefill)
+    action = warm_up(env, warmup, prefill)
     spent.clear()
     steps, rows, calls, cpu0, start = 0, f.rows, f.calls, time.thread_time(), time.perf_counter()
     while time.perf_counter() - start < seconds:
-        env.step(env.action_space.sample())
+        env.step(action())
         steps += 1
     cpu = time.thread_time() - cpu0
     rows, calls = f.rows - rows, f.calls - calls
@@ -408,11 +425,11 @@ def profile_off(seconds: float, warmup: float) -> None:
             for name in small[label]:
                 timed(kernels, name, label)
     env = mpp_env.make_vec(16, predictor=None)
-    warm_up(env, warmup, True)
+    action = warm_up(env, warmup, True)
     spent.clear()
     steps, resets, cpu0, start = 0, 0, time.thread_time(), time.perf_counter()
     while time.perf_counter() - start < seconds:
-        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        _, _, term, trunc, _ = env.step(action())
         steps += 1
         resets += int((term | trunc).sum())
     cpu = time.thread_time() - cpu0

@@ -134,8 +134,14 @@ def test_cached_first_observations_and_forecasts_equal_built_ones(scenes):
             np.testing.assert_allclose(obs_a[key], obs_b[key], atol=1e-5, err_msg=key)
         for key, value in obs_a["prediction"].items():
             np.testing.assert_allclose(value, obs_b["prediction"][key], atol=1e-4, err_msg=key)
-        np.testing.assert_allclose(info_a["expert_action"], info_b["expert_action"], atol=1e-6)
-        assert (info_a["metric_steps"] == info_b["metric_steps"]).all()
+        assert set(info_a) == set(info_b)
+        for key, value in info_a.items():  # every info array (the spliced info's names, values and dtypes)
+            if not key.startswith(("final_", "_final_")):
+                assert np.asarray(value).dtype == np.asarray(info_b[key]).dtype, key
+                np.testing.assert_allclose(value, info_b[key], atol=1e-6, err_msg=key)
+        if "final_info" in info_a:
+            for key, value in info_a["final_info"].items():
+                np.testing.assert_allclose(value, info_b["final_info"][key], atol=1e-6, err_msg=key)
     assert resets > 5 and envs[0].reset_obs_hits > 0 and envs[0].forecaster.reset_hits > 0
     assert envs[1].reset_obs_hits == 0 and envs[1].forecaster.reset_hits == 0
 

@@ -18,6 +18,7 @@ from mpp_env.envs.observation import OBSERVATION_VERSION, build_observation, obs
 from mpp_env.envs.prediction import make_forecaster
 from mpp_env.envs.rendering import render_scene
 from mpp_env.envs.reward import REWARD_TERMS
+from mpp_env.metrics.closed_loop import EPISODE_METRICS
 
 RESET_OBS_CACHE_SIZE = 512  # first observations kept (about 50 KB each with prediction)
 # Scenarios read from a store, kept (least recently used dropped past this many bytes of arrays): a store read
@@ -25,21 +26,21 @@ RESET_OBS_CACHE_SIZE = 512  # first observations kept (about 50 KB each with pre
 # store's 240 scenes are ~30 MB.
 SCENARIO_CACHE_BYTES = 256 * 2**20
 CONTROLLED_CACHE_SIZE = 4096  # scenarios whose controlled agent is kept (a few hundred bytes each)
+_METRIC_KEYS = tuple(f"metric_{k}" for k in EPISODE_METRICS)  # info's names, in EpisodeMetrics.result's order
+_TERM_KEYS = tuple(f"term_{k}" for k in REWARD_TERMS)
 
 
 def _rows(tree: Any, b: int) -> Any:
     """Row b of a nested dict of arrays (copied)."""
-    if isinstance(tree, dict):
-        return {k: _rows(v, b) for k, v in tree.items()}
-    return tree[b].copy()
+    return {k: _rows(v, b) if isinstance(v, dict) else v[b].copy() for k, v in tree.items()}
 
 
 def _put_rows(tree: Any, b: int, row: Any) -> None:
-    if isinstance(tree, dict):
-        for k in tree:
-            _put_rows(tree[k], b, row[k])
-    else:
-        tree[b] = row
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            _put_rows(v, b, row[k])
+        else:
+            v[b] = row[k]
 
 
 def _first_agent(tree: Any) -> Any:
@@ -161,14 +162,13 @@ class MPPVectorEnv(VectorEnv):
         if all(h is not None for h in hits) and (not self.with_prediction or self.forecaster.serve_reset(self.engine,
                                                                                                           slots)):
             e = self.engine
-            new_info = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in info.items()
-                        if not k.startswith(("term_", "metric_"))}
+            # The finished rows' info stays in `info` (final_info): the arrays written here are copies.
+            new_info = {"scenario_index": self._scenario_index.copy(), "step": e.state.step.copy(),
+                        "expert_action": info["expert_action"].copy()}
             for b, (row, expert) in zip(slots, hits):
                 _put_rows(obs, int(b), row)
                 new_info["expert_action"][b] = expert
-                new_info["scenario_index"][b] = self._scenario_index[b]
-            new_info["step"] = e.state.step.copy()
-            new_info.update({f"metric_{k}": v[:, 0] for k, v in e.metrics.result().items()})
+            new_info.update(zip(_METRIC_KEYS, (v[:, 0] for v in e.metrics.result().values())))
             self.reset_obs_hits += len(slots)
             return obs, new_info
         obs, new_info = self._observation(), self._info(None)
@@ -184,9 +184,11 @@ class MPPVectorEnv(VectorEnv):
             "step": e.state.step.copy(),
             "expert_action": e.expert_action()[:, 0],
         }
-        info.update({f"metric_{k}": v[:, 0] for k, v in e.metrics.result().items()})
-        terms = out["terms"] if out is not None else {k: np.zeros((self.num_envs, 1)) for k in REWARD_TERMS}
-        info.update({f"term_{k}": v[:, 0] for k, v in terms.items()})
+        info.update(zip(_METRIC_KEYS, (v[:, 0] for v in e.metrics.result().values())))
+        if out is None:
+            info.update((k, np.zeros(self.num_envs)) for k in _TERM_KEYS)
+        else:
+            info.update(zip(_TERM_KEYS, (v[:, 0] for v in out["terms"].values())))
         return info
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
@@ -241,7 +243,7 @@ class MPPVectorEnv(VectorEnv):
             self._load(slots, self._draw(len(slots)))
             self._needs_reset[:] = False
             obs, new_info = self._after_autoreset(obs, info, np.asarray(slots))
-            info = {**new_info, **{k: v for k, v in info.items() if k.startswith("term_")}}
+            info = {**new_info, **{k: info[k] for k in _TERM_KEYS}}
             info.update(final_obs=final_obs, _final_obs=done.copy(), final_info=final_info,
                         _final_info=done.copy())
         return obs, reward, terminated, truncated, info

@@ -229,6 +229,11 @@ EPISODE_KEYS = (
 )
 
 
+# EpisodeMetrics.result's names, in its order.
+EPISODE_METRICS = ("collision", "offroad", "goal_reached", "progress", "progress_ratio", "log_divergence",
+                   "max_log_divergence", "infeasible_rate", "mean_abs_jerk", "steps")
+
+
 class EpisodeMetrics:
     """Accumulates per-step metrics of `[B, A]` controlled agents into episode metrics.
 
@@ -267,19 +272,8 @@ class EpisodeMetrics:
         steps = np.empty(self.shape, np.int64)
         _episode_result(self._f.reshape(6, -1), self._any.reshape(3, -1), self._route_length.reshape(-1),
                         values.reshape(6, -1), flags.reshape(3, -1), steps.reshape(-1))
-        return {
-            "collision": flags[0],
-            "offroad": flags[1],
-            "goal_reached": flags[2],
-            "progress": values[0],
-            # A route shorter than half a metre (a parked vehicle's log) counts as complete.
-            "progress_ratio": values[1],
-            "log_divergence": values[2],
-            "max_log_divergence": values[3],
-            "infeasible_rate": values[4],
-            "mean_abs_jerk": values[5],
-            "steps": steps,
-        }
+        # A route shorter than half a metre (a parked vehicle's log) counts as complete (progress_ratio 1).
+        return dict(zip(EPISODE_METRICS, (flags[0], flags[1], flags[2], *values, steps)))
 
 
 @njit(cache=True)
