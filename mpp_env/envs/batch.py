@@ -6,6 +6,7 @@ forecasts; the Gymnasium, vector and PettingZoo envs only translate its `[B, A, 
 
 from __future__ import annotations
 
+import operator
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -47,6 +48,7 @@ _KINEMATIC_LIMITS = cl.KinematicLimits()
 _TERM_CLIPS = np.array([TERM_CLIPS[k] for k in ("progress", "log_divergence", "comfort")], np.float64)
 _CURRENT_FIELDS = ("xy", "heading", "speed", "valid")
 _STATE_FIELDS = tuple(f.name for f in fields(SimState))
+_STATE_ARRAYS = operator.attrgetter(*_STATE_FIELDS)  # a SimState -> its field arrays, in that order
 _EXPERT_LOOKAHEAD = (3.0, 10)  # expert_action's default lookahead (metres, steps), as its kernel takes it
 
 
@@ -395,7 +397,7 @@ class SceneBatch:
 
     @staticmethod
     def _prepared_key(sc: Scenario, ctrl: np.ndarray) -> tuple:
-        return (sc.scenario_id, sc.num_tracks, sc.num_steps, tuple(int(c) for c in ctrl))
+        return (sc.scenario_id, sc.num_tracks, sc.num_steps, tuple(np.asarray(ctrl).tolist()))
 
     def _prepare(self, sc: Scenario, ctrl: np.ndarray, cacheable: bool = True
                  ) -> tuple[dict[str, np.ndarray], tuple[np.ndarray, ...]]:
@@ -500,7 +502,7 @@ class SceneBatch:
         st = self.state
         p = self.paths
         sg = self.signals
-        return [*(getattr(st, name) for name in _STATE_FIELDS), p.xy, p.s, p.count, p.desired_speed,
+        return [*_STATE_ARRAYS(st), p.xy, p.s, p.count, p.desired_speed,
                 self.idm.path_position, self.idm.speed, sg.xy, sg.group, sg.valid, self.ctrl, self.ctrl_mask,
                 self.active, self.goal_xy, self.goal_given,
                 *self.ctrl_log.arrays(), *self._start_arrays(), self.route_len, self.progress]
@@ -510,7 +512,7 @@ class SceneBatch:
         current slot arrays (kept until an array is replaced), or None when one is not C-contiguous."""
         arrays = self._slot_arrays()
         hit = self._bytes
-        if hit is not None and len(hit[0]) == len(arrays) and all(x is y for x, y in zip(hit[0], arrays)):
+        if hit is not None and len(hit[0]) == len(arrays) and all(map(operator.is_, hit[0], arrays)):
             return hit[1]
         if not all(arr.flags.c_contiguous for arr in arrays):
             return None
