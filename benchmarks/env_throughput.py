@@ -12,6 +12,7 @@ predictor's alone (features + forward) on the same rows, and each env's memory.
     python benchmarks/env_throughput.py --profile 8         # only: where a forecasting step's CPU goes
     python benchmarks/env_throughput.py --profile-off 8     # only: where a no-prediction step's CPU goes
     python benchmarks/env_throughput.py --aware-blind 3     # only: aware vs blind benchmark episode cost
+    python benchmarks/env_throughput.py --config-rounds 8   # only: cheaper predictor configs' cost per step
 
 `--thread-rounds N` measures instead `mpp_env.make_vec(16)` exactly as the README shows (default data and
 predictor, forecasts every step, torch left at its default) in N rounds that alternate highway-fast-v0 with the
@@ -473,6 +474,57 @@ def aware_blind(rounds: int, scenarios: int) -> None:
           f"CPU {cpu_text}; target (issue 16) <= 1.5x")
 
 
+# Cheaper variants of the shipped predictor's config, timed with random weights (cost does not depend on the
+# weights; the EM aggregation's iterations are fixed): what a retrained, cheaper default would cost per step.
+CONFIG_VARIANTS = {
+    "1 head, 6 anchors, no aggregation (small-e1-l6)": dict(num_heads=1, num_anchors=6, aggregation="none"),
+    "small-e1-l6, 1-block neighbour and road MCGs": dict(num_heads=1, num_anchors=6, aggregation="none",
+                                                         neighbor_blocks=1, road_blocks=1),
+    "small-e1-l6, 8 neighbours, 32 road segments": "fewer-inputs",
+}
+
+
+def config_rounds(rounds: int, steps: int, every: int) -> None:
+    """make_vec(16) on the default data, forecasts every `every` steps, with the shipped predictor and with
+    random-weight variants of its config (CONFIG_VARIANTS), in alternating rounds of `steps` steps in one process:
+    thread CPU per vector step and its ratio to the shipped predictor's in the same round."""
+    import dataclasses
+
+    import mpp_env
+    from mpp_env.predictor import MultiPathPP
+
+    shipped = MultiPathPP.from_pretrained("default")
+    models = {"shipped checkpoint": shipped}
+    for label, change in CONFIG_VARIANTS.items():
+        if change == "fewer-inputs":
+            features = dataclasses.replace(shipped.cfg.features, num_neighbors=8, num_road_segments=32)
+            change = dict(num_heads=1, num_anchors=6, aggregation="none", features=features)
+        models[label] = MultiPathPP(dataclasses.replace(shipped.cfg, **change)).eval()
+    envs = {label: mpp_env.make_vec(16, predictor=m, forecast_every=every) for label, m in models.items()}
+    actions = {}
+    for label, env in envs.items():
+        env.reset(seed=0)
+        actions[label] = RandomActions(env.action_space)
+        for _ in range(max(steps, 30)):
+            env.step(actions[label]())
+    cpu: dict[str, list[float]] = {label: [] for label in envs}
+    order = list(envs)
+    for r in range(rounds):
+        for label in order if r % 2 == 0 else order[::-1]:
+            env, act, start = envs[label], actions[label], time.thread_time()
+            for _ in range(steps):
+                env.step(act())
+            cpu[label].append((time.thread_time() - start) / steps * 1e3)
+    print(f"make_vec(16), default data, forecasts every {every} step(s); {rounds} alternating rounds of {steps} steps; "
+          f"load {os.getloadavg()[0]:.2f}")
+    base = cpu["shipped checkpoint"]
+    for label, values in cpu.items():
+        rel = [v / b for v, b in zip(values, base)]
+        params = sum(p.numel() for p in models[label].parameters())
+        print(f"  {label:<52} {np.median(values):6.2f} ms CPU per step, x shipped {np.median(rel):.3f} "
+              f"({min(rel):.3f}-{max(rel):.3f}), {params:,} parameters")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=2.0, help="wall time per round and setting")
@@ -497,9 +549,16 @@ def main() -> None:
                         help="only: the aware and blind policies' benchmark episode cost, this many rounds")
     parser.add_argument("--thread-rounds", type=int, default=0,
                         help="only the alternating predictor-thread comparison, this many rounds")
+    parser.add_argument("--config-rounds", type=int, default=0, metavar="ROUNDS",
+                        help="only: CPU per forecasting step of cheaper predictor configs against the shipped one, "
+                             "this many alternating rounds of 25 steps (with --every)")
+    parser.add_argument("--every", type=int, default=1, help="forecast_every for --config-rounds")
     args = parser.parse_args()
     if args.thread_rounds:
         thread_rounds(args.thread_rounds, args.seconds, args.warmup)
+        return
+    if args.config_rounds:
+        config_rounds(args.config_rounds, 25, args.every)
         return
     if args.profile_off:
         profile_off(args.profile_off, max(args.warmup, 4.0))
