@@ -269,6 +269,25 @@ def test_road_cache_keeps_batches_of_recent_scene_lists():
     assert len(cache) == 0 and cache.batch(scenes) is not first
 
 
+def test_batch_road_tables_are_the_scenes_components_in_order():
+    """BatchRoad.build concatenates each scene's cached [9, S] table (a, ab, inv_len2, b, tangent) instead of
+    transposing the concatenation of [S, 9] tables: the same values, in the rows the features and the distance
+    read; the distance table is a contiguous view of the first five rows, the CSR offsets each grid's runs."""
+    from mpp_env.predictor.road_index import DISTANCE_ROWS, BatchRoad
+
+    scenes = [_scene(s) for s in range(3)]
+    cache = RoadCache()
+    segs = [cache.get(sc) for sc in scenes]
+    batch = BatchRoad.build(segs)
+    want = np.concatenate([np.concatenate([sg.a, sg.ab, sg.inv_len2[:, None], sg.b, sg.tangent], 1) for sg in segs])
+    np.testing.assert_array_equal(batch.table, want.T.astype(np.float32))
+    dist = batch.distance_table
+    assert dist.flags["C_CONTIGUOUS"] and np.shares_memory(dist, batch.table)
+    np.testing.assert_array_equal(dist, batch.table[DISTANCE_ROWS])
+    runs = [np.concatenate([np.diff(sg.grid.starts), [sg.grid.long.size]]) for sg in segs]
+    np.testing.assert_array_equal(batch.starts, np.cumsum(np.concatenate([[0]] + runs)))
+
+
 def test_numba_candidate_search_equals_the_numpy_passes():
     """road_kernels.grid_closest (the default) gives bit for bit what the numpy candidate lists, distances and
     keyed partition give, on dense and sparse maps, with off-map points (fallback rows) and ties."""

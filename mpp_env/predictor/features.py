@@ -277,7 +277,7 @@ def _road_features(
     pick, dist = closest_segments(pos, scene, batch, p_count, cfg.road_radius)
     mask = dist <= cfg.road_radius**2  # inf (no segment) is never within
     g = batch.table.take(np.maximum(pick, 0), axis=1)  # [9, B, P]
-    pax, pay, pbx, pby, ptx, pty, abx, aby, inv = g
+    pax, pay, abx, aby, inv, pbx, pby, ptx, pty = g  # road_index.RoadSegments.table's rows
     px, py = pos[:, :1], pos[:, 1:]
     t = np.clip(((px - pax) * abx + (py - pay) * aby) * inv, 0.0, 1.0)
     end = t >= 1.0

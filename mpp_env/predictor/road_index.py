@@ -32,7 +32,7 @@ __all__ = [
 ]
 
 EPS = 1e-6
-DISTANCE_ROWS = [0, 1, 6, 7, 8]  # a, ab, inv_len2 in the [9, S] segment table
+DISTANCE_ROWS = [0, 1, 2, 3, 4]  # a, ab, inv_len2 in the [9, S] segment table: its first rows (a view)
 
 
 @dataclass(frozen=True)
@@ -71,11 +71,13 @@ class RoadSegments:
 
     @property
     def table(self) -> np.ndarray:
-        """[S, 9] float32 rows (a, b, tangent, ab, inv_len2): one gather fetches everything the features use."""
+        """[9, S] float32 rows a, ab, inv_len2 (what the distance reads, first), b, tangent: one gather fetches
+        everything the features use. Components first, so a batch's table is a plain concatenation of its scenes'."""
         table = self.__dict__.get("_table")
         if table is None:
-            table = np.concatenate([self.a, self.b, self.tangent, self.ab, self.inv_len2[:, None]], 1)
-            object.__setattr__(self, "_table", np.ascontiguousarray(table, np.float32))
+            rows = np.concatenate([self.a, self.ab, self.inv_len2[:, None], self.b, self.tangent], 1)
+            table = np.ascontiguousarray(rows.T, np.float32)
+            object.__setattr__(self, "_table", table)
         return table
 
 
@@ -94,6 +96,15 @@ class SegmentGrid:
     starts: np.ndarray  # [nx * ny + 1] CSR offsets into `order`
     order: np.ndarray  # [S_short] segment indices sorted by cell
     long: np.ndarray  # segments longer than cell / 2: candidates of every point
+
+    @property
+    def runs(self) -> np.ndarray:
+        """Segments per cell, then the long ones' count: this grid's part of a batch's CSR offsets (kept)."""
+        runs = self.__dict__.get("_runs")
+        if runs is None:
+            runs = np.concatenate([np.diff(self.starts), [self.long.size]]).astype(np.int64)
+            object.__setattr__(self, "_runs", runs)
+        return runs
 
     @staticmethod
     def build(seg: RoadSegments, cell: float = 16.0, max_cells: int = 250_000) -> SegmentGrid:
@@ -126,7 +137,7 @@ class BatchRoad:
 
     segments: list[RoadSegments]
     seg_offset: np.ndarray  # [scenes] index of each scene's first segment in the concatenation
-    table: np.ndarray  # [9, S_total] float32: a, b, tangent, ab, inv_len2 (components first: contiguous rows)
+    table: np.ndarray  # [9, S_total] float32: a, ab, inv_len2, b, tangent (components first: contiguous rows)
     type: np.ndarray  # [S_total]
     signal_column: np.ndarray  # [S_total]
     origin: np.ndarray  # [scenes, 2]
@@ -145,13 +156,14 @@ class BatchRoad:
         cell_base = np.concatenate([[0], np.cumsum(cells)[:-1]]).astype(np.int64)
         runs, orders = [np.zeros(1, np.int64)], []
         for g, off in zip(grids, seg_offset):
-            per_cell = np.diff(g.starts)
-            runs.append(np.concatenate([per_cell, [g.long.size]]))
+            runs.append(g.runs)
             orders += [g.order + off, g.long + off]
         starts = np.cumsum(np.concatenate(runs)).astype(np.int64)
         cat = np.concatenate
+        # One copy of the scenes' [9, S] tables (built once per scene), not a transpose of their concatenation:
+        # a batch is rebuilt whenever an env slot loads a new scene (~0.5 times a step with autoresets).
         return BatchRoad(
-            segments, seg_offset, np.ascontiguousarray(cat([sg.table for sg in segments]).T),
+            segments, seg_offset, cat([sg.table for sg in segments], 1),
             cat([sg.type for sg in segments]), cat([sg.signal_column for sg in segments]),
             np.array([g.origin for g in grids], np.float64).reshape(-1, 2), np.array([g.cell for g in grids]),
             np.array([g.shape for g in grids], np.int64).reshape(-1, 2), cell_base, starts,
@@ -159,12 +171,9 @@ class BatchRoad:
 
     @property
     def distance_table(self) -> np.ndarray:
-        """[5, S_total] rows a, ab, inv_len2 of `table`: all the distance computation reads."""
-        dt = self.__dict__.get("_distance_table")
-        if dt is None:
-            dt = np.ascontiguousarray(self.table[DISTANCE_ROWS])
-            object.__setattr__(self, "_distance_table", dt)
-        return dt
+        """[5, S_total] rows a, ab, inv_len2 of `table` (its first five: a contiguous view): all the distance
+        computation reads."""
+        return self.table[: len(DISTANCE_ROWS)]
 
     def cells(self, pos: np.ndarray, scene: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The grid cell [n, 2] of points pos [n, 2] of scenes `scene` [n], and the distance [n] within which no
