@@ -64,9 +64,10 @@ RESET_CACHE_SIZE = 512  # first-step forecasts kept (about 0.1 MB each)
 # points) is 1.5 MB, so at most ~375 MB for stores of such maps.
 ROAD_CACHE_SCENES = 256
 # torch intra-op threads for the env's predictor calls (None: whatever torch is set to). The calls are many small
-# batches (tens to hundreds of agents), for which extra threads cost more in hand-off than they save; one thread
-# was the fastest setting measured (docs/BENCHMARKS.md, "Predictor threads"). Only this call is affected: the
-# caller's torch setting is restored when the call returns.
+# batches (tens to hundreds of agents). One thread holds up when other jobs share the cores (two ran ~20x slower
+# there: idle OpenMP threads spin on cores the other jobs need); on an otherwise idle 2-core machine two
+# threads were 1.2x faster (docs/BENCHMARKS.md, "Predictor threads", "Session 10"), their forecasts differing by up
+# to ~3e-4 from one thread's. Only this call is affected: the caller's torch setting is restored when it returns.
 PREDICTOR_THREADS: int | None = 1
 
 
