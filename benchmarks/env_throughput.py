@@ -474,13 +474,14 @@ def aware_blind(rounds: int, scenarios: int) -> None:
           f"CPU {cpu_text}; target (issue 16) <= 1.5x")
 
 
-# Cheaper variants of the shipped predictor's config, timed with random weights (cost does not depend on the
-# weights; the EM aggregation's iterations are fixed): what a retrained, cheaper default would cost per step.
+# Cheaper variants of the shipped predictor's config (changes to it; "features": changes to its FeatureConfig),
+# timed with random weights (cost does not depend on the weights; the EM aggregation's iterations are fixed): what a
+# retrained, cheaper default would cost per step.
+_E1_L6 = dict(num_heads=1, num_anchors=6, aggregation="none")
 CONFIG_VARIANTS = {
-    "1 head, 6 anchors, no aggregation (small-e1-l6)": dict(num_heads=1, num_anchors=6, aggregation="none"),
-    "small-e1-l6, 1-block neighbour and road MCGs": dict(num_heads=1, num_anchors=6, aggregation="none",
-                                                         neighbor_blocks=1, road_blocks=1),
-    "small-e1-l6, 8 neighbours, 32 road segments": "fewer-inputs",
+    "1 head, 6 anchors, no aggregation (small-e1-l6)": _E1_L6,
+    "small-e1-l6, 1-block neighbour and road MCGs": dict(_E1_L6, neighbor_blocks=1, road_blocks=1),
+    "small-e1-l6, 8 neighbours, 32 road segments": dict(_E1_L6, features=dict(num_neighbors=8, num_road_segments=32)),
 }
 
 
@@ -496,9 +497,9 @@ def config_rounds(rounds: int, steps: int, every: int) -> None:
     shipped = MultiPathPP.from_pretrained("default")
     models = {"shipped checkpoint": shipped}
     for label, change in CONFIG_VARIANTS.items():
-        if change == "fewer-inputs":
-            features = dataclasses.replace(shipped.cfg.features, num_neighbors=8, num_road_segments=32)
-            change = dict(num_heads=1, num_anchors=6, aggregation="none", features=features)
+        change = dict(change)
+        if "features" in change:
+            change["features"] = dataclasses.replace(shipped.cfg.features, **change["features"])
         models[label] = MultiPathPP(dataclasses.replace(shipped.cfg, **change)).eval()
     envs = {label: mpp_env.make_vec(16, predictor=m, forecast_every=every) for label, m in models.items()}
     actions = {}

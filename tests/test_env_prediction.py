@@ -134,5 +134,6 @@ def test_forecast_tables_are_written_inside_the_thread_setting(scenes, model):
 
 
 def test_default_predictor_threads_is_one():
-    """One thread was the fastest setting measured for the env's small predictor batches (BENCHMARKS.md)."""
+    """One thread: the setting that holds up when other jobs share the cores (two were ~20x slower there; on an idle
+    machine two are ~1.2x faster but their forecasts differ: BENCHMARKS.md, session 10)."""
     assert prediction.PREDICTOR_THREADS == 1

@@ -1,8 +1,10 @@
 """The reward: its terms, their clips and default weights, and the weighted sum, over the engine's per-step measures.
 
-The engine (kernels.step_terms) measures each controlled agent's step: progress along its logged route, distance
-from the logged position, jerk, collision, offroad, first arrival at the goal. This module turns the measures
-into reward terms (clipped, zero for inactive agents and for NaN) and the reward, sum over terms of weight x term:
+The engine (kernels.step_measures) measures each controlled agent's step: progress along its logged route, distance
+from the logged position, jerk, collision, offroad, first arrival at the goal. This module defines how the measures
+become reward terms (clipped, zero for inactive agents and for NaN) and the reward, sum over terms of weight x term.
+`reward_terms` and `total_reward` are that definition in numpy; the engine runs the same operations in one kernel
+(kernels.reward_rows, tested against them bit for bit):
 
 | term | what it is | clip |
 |---|---|---|

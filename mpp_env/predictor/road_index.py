@@ -32,7 +32,7 @@ __all__ = [
 ]
 
 EPS = 1e-6
-DISTANCE_ROWS = [0, 1, 2, 3, 4]  # a, ab, inv_len2 in the [9, S] segment table: its first rows (a view)
+DISTANCE_ROWS = slice(0, 5)  # a, ab, inv_len2: the [9, S] segment table's first five rows (indexing gives a view)
 
 
 @dataclass(frozen=True)
@@ -173,7 +173,7 @@ class BatchRoad:
     def distance_table(self) -> np.ndarray:
         """[5, S_total] rows a, ab, inv_len2 of `table` (its first five: a contiguous view): all the distance
         computation reads."""
-        return self.table[: len(DISTANCE_ROWS)]
+        return self.table[DISTANCE_ROWS]
 
     def cells(self, pos: np.ndarray, scene: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The grid cell [n, 2] of points pos [n, 2] of scenes `scene` [n], and the distance [n] within which no
