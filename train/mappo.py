@@ -484,8 +484,9 @@ def run(cfg: Config) -> dict[str, Any]:
     plot_curves(out)
     logger.close()
     slope, stderr, n = (result["trend_per_15_min"]["collision"][k] for k in ("slope", "stderr", "evaluations"))
-    print(f"mappo: held-out collision trend {slope:+.4f} per 15 minutes (standard error {stderr:.4f}, "
-          f"{n:.0f} evaluations)", flush=True)
+    trend = (f"{slope:+.4f} per 15 minutes (standard error {stderr:.4f}, {n:.0f} evaluations)" if np.isfinite(slope)
+             else f"not measured ({n:.0f} held-out evaluations; it takes at least 3)")
+    print(f"mappo: held-out collision trend {trend}", flush=True)
     print(f"mappo: {it} iterations, {frames} scene-steps, {agent_frames} agent-steps in {seconds:.0f} s "
           f"({frames / seconds:.1f} scene-steps/s, {agent_frames / seconds:.1f} agent-steps/s; collection alone "
           f"{agent_frames / max(collect_total, 1e-9):.0f} agent-steps/s)\n"
