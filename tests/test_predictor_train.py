@@ -15,6 +15,7 @@ import torch
 from mpp_env.data.random_scenario import random_scenario
 from mpp_env.data.store import write_store
 from mpp_env.predictor import MultiPathPP
+from mpp_env.predictor.config import DEFAULT_PRESET
 from mpp_env.predictor.evaluate import prediction_windows
 from train.predictor import MIN_DEFAULT_STEPS, Args, budget_fraction, lr_at, split_scenes, step_budget, train
 
@@ -31,6 +32,16 @@ def tiny_store(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("store") / "tiny"
     write_store(path, tiny_scenes())
     return path
+
+
+def test_the_default_preset_is_what_trains_builds_and_ships():
+    """`mpp predictor train` with no --config, `MultiPathPP()` and the shipped checkpoint are one architecture."""
+    from mpp_env.predictor.config import PredictorConfig
+
+    assert Args().config == DEFAULT_PRESET
+    assert MultiPathPP().cfg == PredictorConfig.preset(DEFAULT_PRESET)
+    shipped = MultiPathPP.from_pretrained("default").cfg
+    assert shipped.replace(name=DEFAULT_PRESET) == PredictorConfig.preset(DEFAULT_PRESET)
 
 
 def test_sliding_windows_cover_long_logs():
@@ -95,7 +106,7 @@ def test_two_process_ddp_on_cpu(tiny_store, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads([line for line in proc.stdout.splitlines() if line.startswith("{")][-1])
     assert summary["world_size"] == 2 and summary["steps"] == 3
-    assert MultiPathPP.from_pretrained(out).cfg.name == "small"
+    assert MultiPathPP.from_pretrained(out).cfg.name == DEFAULT_PRESET  # no --config: the default preset
 
 
 def test_training_records_input_ranges_and_init_widens_them_to_the_new_data(tiny_store, tmp_path):

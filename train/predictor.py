@@ -47,7 +47,7 @@ class Args:
                                                             "help": "scenario store folders (or `default`)"})
     out: str = field(default="predictor.pt", metadata={"required": True, "metavar": "CKPT",
                                                        "help": "checkpoint to write (training state: CKPT.state.pt)"})
-    config: str = "small"  # predictor preset: small, paper or a small-<ablation> (PredictorConfig.presets())
+    config: str = "small-e1-l6"  # predictor preset (PredictorConfig.presets()); default: DEFAULT_PRESET, what ships
     max_steps: int | None = None  # stop after this many optimizer steps
     max_minutes: float | None = None  # stop after this much wall-clock time
     epochs: float | None = None  # stop after this many epochs (no budget flag at all: 10 epochs, at least 2,000 steps)

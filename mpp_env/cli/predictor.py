@@ -61,7 +61,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="score this many future steps (default: the checkpoint's horizon, for a baseline the "
                     "default checkpoint's, so both score the same steps; at most the log's future)")
     ev.add_argument("--stride", type=int, default=None, help="also evaluate later steps every N steps")
-    ev.add_argument("--config", default="small", help="feature config for a baseline (a preset name)")
+    ev.add_argument("--config", default=None,
+                    help="feature config for a baseline (a preset name; default: the default preset's)")
     ev.add_argument("--device", default="cpu")
     ev.add_argument("--json", action="store_true", help="print exactly one JSON object")
     ev.set_defaults(func=run_eval)
@@ -87,7 +88,7 @@ def run_train(args: argparse.Namespace) -> int:
 
 def evaluate_predictor(
     data: str, checkpoint: str | None = None, baseline: str | None = None, horizon_steps: int | None = None,
-    stride: int | None = None, config: str = "small", device: str = "cpu",
+    stride: int | None = None, config: str | None = None, device: str = "cpu",
 ) -> dict[str, Any]:
     """The metrics dict of `mpp predictor eval` (also used by benchmarks)."""
     import torch
@@ -95,6 +96,7 @@ def evaluate_predictor(
     from mpp_env.data.store import ScenarioStore
     from mpp_env.predictor import MultiPathPP, PredictorConfig
     from mpp_env.predictor.baselines import ConstantVelocity
+    from mpp_env.predictor.config import DEFAULT_PRESET
     from mpp_env.predictor.evaluate import evaluate
 
     scenes = list(ScenarioStore(data))
@@ -104,7 +106,7 @@ def evaluate_predictor(
     if horizon_steps is not None and horizon_steps < 1:
         raise ValueError(f"--horizon-steps must be >= 1, got {horizon_steps}")
     if baseline is not None:
-        cfg = PredictorConfig.preset(config)
+        cfg = PredictorConfig.preset(config or DEFAULT_PRESET)
         # The default checkpoint's horizon: a baseline and `--checkpoint default` score the same steps.
         horizon = horizon_steps or min(MultiPathPP.from_pretrained("default").cfg.horizon, available)
         forward: Any = ConstantVelocity(horizon, dt=scenes[0].dt).eval()

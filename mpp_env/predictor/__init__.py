@@ -3,7 +3,7 @@ kernels (the closest road segments, the mixture aggregation).
 
     from mpp_env.predictor import FastPredictor, MultiPathPP, PredictorConfig, PredictorOutput
     from mpp_env.predictor.features import build_features, future_targets
-    cfg = PredictorConfig.preset("small")
+    cfg = PredictorConfig.preset("small-e1-l6")   # DEFAULT_PRESET: what ships
     batch = build_features(scenarios, agents, steps, cfg.features)
     model = MultiPathPP(cfg)                 # or MultiPathPP.from_pretrained("default")
     out = model(batch)                       # the modules (training, gradients)

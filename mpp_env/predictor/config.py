@@ -204,3 +204,9 @@ PRESETS = {
     "small-traj-control": _ablation(trajectory="control"),
     "small-traj-poly": _ablation(trajectory="poly"),
 }
+
+# What `MultiPathPP()` builds, `mpp predictor train` trains and the shipped checkpoint is: `small` with one head
+# of 6 anchors and no aggregation. Trained 22 min on the same 192 scenes and scored on the default store it is
+# the more accurate (minFDE6 0.514 m against `small`'s 0.612) and its forecasting step costs 0.78-0.80x
+# (docs/BENCHMARKS.md, "What a cheaper predictor would buy").
+DEFAULT_PRESET = "small-e1-l6"

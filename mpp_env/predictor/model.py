@@ -19,7 +19,7 @@ from torch import nn
 
 from mpp_env.checkpoint_io import load_checkpoint
 from mpp_env.predictor.aggregation import aggregate_gmm
-from mpp_env.predictor.config import PredictorConfig
+from mpp_env.predictor.config import DEFAULT_PRESET, PredictorConfig
 from mpp_env.predictor.decoder import AnchorDecoder
 from mpp_env.predictor.encoders import HistoryEncoder, InteractionEncoder, RoadEncoder
 from mpp_env.predictor.features import (
@@ -61,7 +61,7 @@ class MultiPathPP(nn.Module):
     def __init__(self, cfg: PredictorConfig | str | None = None):
         super().__init__()
         if cfg is None or isinstance(cfg, str):
-            cfg = PredictorConfig.preset(cfg or "small")
+            cfg = PredictorConfig.preset(cfg or DEFAULT_PRESET)
         self.cfg = cfg
         self.history_encoder = HistoryEncoder(cfg)
         state_dim = self.history_encoder.out_dim
