@@ -155,8 +155,9 @@ def _small() -> PredictorConfig:
     # Tuned for CPU throughput at 16 scenes x 8 agents on 2 cores (benchmarks/predictor_throughput.py): one
     # MLP over each neighbour's history instead of B*K LSTM runs, single-Linear MLPs without LayerNorm,
     # 1-2 block MCGs, 2 heads x 12 anchors aggregated to 6 with 1 EM iteration (each costs ~4 ms per 128 agents;
-    # on the embedded default 1 vs 2 iterations: minFDE6 1.2035 vs 1.2021, minADE6 0.4644 vs 0.4626, mAP 0.236
-    # vs 0.199). Kinematic controls: they start from constant speed and learned far faster than raw positions.
+    # on the embedded default with the checkpoint shipped then, 1 vs 2 iterations: minFDE6 1.2035 vs 1.2021,
+    # minADE6 0.4644 vs 0.4626, mAP 0.236 vs 0.199). Kinematic controls: they start from constant speed and learned
+    # far faster than raw positions. What ships is DEFAULT_PRESET (below), this with one head of 6 anchors.
     return PredictorConfig(
         name="small",
         trajectory="control",
