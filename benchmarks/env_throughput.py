@@ -477,13 +477,12 @@ def aware_blind(rounds: int, scenarios: int, sim_agents: str = "log") -> None:
 
 
 # Cheaper variants of the shipped predictor's config (changes to it; "features": changes to its FeatureConfig),
-# timed with random weights (cost does not depend on the weights; the EM aggregation's iterations are fixed): what a
-# retrained, cheaper default would cost per step.
-_E1_L6 = dict(num_heads=1, num_anchors=6, aggregation="none")
+# timed with random weights (cost does not depend on the weights): what a retrained, cheaper default would cost per
+# step. Since session 11 the shipped config is small-e1-l6 (session 10 timed that one here as a variant: 0.78-0.80x).
 CONFIG_VARIANTS = {
-    "1 head, 6 anchors, no aggregation (small-e1-l6)": _E1_L6,
-    "small-e1-l6, 1-block neighbour and road MCGs": dict(_E1_L6, neighbor_blocks=1, road_blocks=1),
-    "small-e1-l6, 8 neighbours, 32 road segments": dict(_E1_L6, features=dict(num_neighbors=8, num_road_segments=32)),
+    "1-block neighbour and road MCGs": dict(neighbor_blocks=1, road_blocks=1),
+    "8 neighbours, 32 road segments": dict(features=dict(num_neighbors=8, num_road_segments=32)),
+    "history LSTM width 16": dict(lstm_width=16),
 }
 
 
