@@ -34,11 +34,11 @@ def tiny_store(tmp_path_factory) -> Path:
     return path
 
 
-def test_the_default_preset_is_what_trains_builds_and_ships():
-    """`mpp predictor train` with no --config, `MultiPathPP()` and the shipped checkpoint are one architecture."""
+def test_the_default_preset_is_what_builds_and_ships():
+    """`MultiPathPP()` and the shipped checkpoint are one architecture, DEFAULT_PRESET (which `mpp predictor train`
+    trains without --config: test_two_process_ddp_on_cpu)."""
     from mpp_env.predictor.config import PredictorConfig
 
-    assert Args().config == DEFAULT_PRESET
     assert MultiPathPP().cfg == PredictorConfig.preset(DEFAULT_PRESET)
     shipped = MultiPathPP.from_pretrained("default").cfg
     assert shipped.replace(name=DEFAULT_PRESET) == PredictorConfig.preset(DEFAULT_PRESET)

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from mpp_env.checkpoint_io import load_checkpoint
+from mpp_env.predictor.config import DEFAULT_PRESET
 from train.config import add_config_arguments, config_from_namespace, parse_config
 
 if TYPE_CHECKING:  # torch and the model load lazily, so `mpp --help` stays fast
@@ -47,7 +48,7 @@ class Args:
                                                             "help": "scenario store folders (or `default`)"})
     out: str = field(default="predictor.pt", metadata={"required": True, "metavar": "CKPT",
                                                        "help": "checkpoint to write (training state: CKPT.state.pt)"})
-    config: str = "small-e1-l6"  # predictor preset (PredictorConfig.presets()); default: DEFAULT_PRESET, what ships
+    config: str = DEFAULT_PRESET  # predictor preset (PredictorConfig.presets()); the default is what ships
     max_steps: int | None = None  # stop after this many optimizer steps
     max_minutes: float | None = None  # stop after this much wall-clock time
     epochs: float | None = None  # stop after this many epochs (no budget flag at all: 10 epochs, at least 2,000 steps)

@@ -62,7 +62,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "default checkpoint's, so both score the same steps; at most the log's future)")
     ev.add_argument("--stride", type=int, default=None, help="also evaluate later steps every N steps")
     ev.add_argument("--config", default=None,
-                    help="feature config for a baseline (a preset name; default: the default preset's)")
+                    help="feature config for a baseline (a preset name; default: the shipped checkpoint's)")
     ev.add_argument("--device", default="cpu")
     ev.add_argument("--json", action="store_true", help="print exactly one JSON object")
     ev.set_defaults(func=run_eval)
@@ -96,7 +96,6 @@ def evaluate_predictor(
     from mpp_env.data.store import ScenarioStore
     from mpp_env.predictor import MultiPathPP, PredictorConfig
     from mpp_env.predictor.baselines import ConstantVelocity
-    from mpp_env.predictor.config import DEFAULT_PRESET
     from mpp_env.predictor.evaluate import evaluate
 
     scenes = list(ScenarioStore(data))
@@ -106,9 +105,11 @@ def evaluate_predictor(
     if horizon_steps is not None and horizon_steps < 1:
         raise ValueError(f"--horizon-steps must be >= 1, got {horizon_steps}")
     if baseline is not None:
-        cfg = PredictorConfig.preset(config or DEFAULT_PRESET)
-        # The default checkpoint's horizon: a baseline and `--checkpoint default` score the same steps.
-        horizon = horizon_steps or min(MultiPathPP.from_pretrained("default").cfg.horizon, available)
+        # The default checkpoint's features and horizon: a baseline and `--checkpoint default` score the same agents
+        # and steps.
+        shipped = MultiPathPP.from_pretrained("default").cfg
+        cfg = PredictorConfig.preset(config) if config else shipped
+        horizon = horizon_steps or min(shipped.horizon, available)
         forward: Any = ConstantVelocity(horizon, dt=scenes[0].dt).eval()
         name = baseline
     else:
