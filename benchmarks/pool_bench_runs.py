@@ -1,0 +1,51 @@
+"""Pool `mpp bench agents --out DIR` runs of one recipe's training seeds (one run per seed, e.g. on separate cores)
+into the aware / blind / paired table over [training seeds, scenes], with the hierarchical intervals of
+`mpp_env.bench.stats`: what `--agents policy=A0,A1,A2 policy_blind=B0,B1,B2` reports in one process.
+
+    python benchmarks/pool_bench_runs.py DIR0 DIR1 DIR2 [--aware policy --blind policy_blind]
+
+Each DIR's per_scenario.json holds every metric per scene and seed; the runs must cover the same scenes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from mpp_env.bench.stats import hierarchical_ci, paired_difference
+
+METRICS = ("collision_rate", "offroad_rate", "progress_ratio", "goal_rate", "return")
+
+
+def pooled(runs: list[dict], agent: str, metric: str) -> np.ndarray:
+    """[training seeds, scenes]: each run's per-scene value of `metric`, averaged over its seeds."""
+    return np.array([np.mean(r["agents"][agent][metric], -1) for r in runs], np.float64)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("dirs", nargs="+", help="`mpp bench agents --out` folders, one per training seed")
+    parser.add_argument("--aware", default="policy")
+    parser.add_argument("--blind", default="policy_blind")
+    args = parser.parse_args()
+    runs = [json.loads((Path(d) / "per_scenario.json").read_text()) for d in args.dirs]
+    ids = runs[0]["scenario_ids"]
+    for d, r in zip(args.dirs, runs):
+        if r["scenario_ids"] != ids:
+            raise SystemExit(f"{d}: its scenes differ from {args.dirs[0]}'s")
+    print(f"{len(runs)} training seeds x {len(ids)} scenes")
+    print("| metric | aware | blind | aware - blind | per training seed |\n|---|---|---|---|---|")
+    for m in METRICS:
+        a, b = pooled(runs, args.aware, m), pooled(runs, args.blind, m)
+        (ma, la, ha), (mb, lb, hb), d = hierarchical_ci(a), hierarchical_ci(b), paired_difference(a, b)
+        seeds = (f"aware {' / '.join(f'{x:.3f}' for x in a.mean(1))}, "
+                 f"blind {' / '.join(f'{x:.3f}' for x in b.mean(1))}")
+        print(f"| {m} | {ma:.3f} [{la:.3f}, {ha:.3f}] | {mb:.3f} [{lb:.3f}, {hb:.3f}] | "
+              f"{d['mean']:+.3f} [{d['ci'][0]:+.3f}, {d['ci'][1]:+.3f}] | {seeds} |")
+
+
+if __name__ == "__main__":
+    main()
