@@ -15,6 +15,7 @@ with scenes overlapping the validation period dropped).
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
@@ -469,6 +470,11 @@ def train(args: Args) -> dict[str, Any]:
         writer.close()
     if d.world > 1:
         dist.barrier()
+        # DDP's reducer holds the process group: free both (and gloo's worker threads) now, while the interpreter is
+        # alive. Left to the interpreter's final garbage collection, a rank could abort at exit ("terminate called
+        # without an active exception", SIGABRT: seen once in CI in test_two_process_ddp_on_cpu).
+        del net
+        gc.collect()
         dist.destroy_process_group()
     if d.main:
         print(json.dumps(summary), flush=True)
