@@ -19,7 +19,7 @@ from tensordict import TensorDict
 
 import mpp_env
 from mpp_env.visualization import mp4_available, write_video
-from policies import deterministic, load_policy
+from policies import deterministic, load_policy, trained_env_options
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "policies" / "checkpoints"
 
@@ -46,8 +46,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
 
-    actor, _critic, _extra = load_policy(CHECKPOINTS / "set_aware.pt")  # one actor: shared parameters
-    env = mpp_env.parallel_env(max_controlled=4 if args.quick else args.max_controlled, render_mode="rgb_array")
+    actor, _critic, extra = load_policy(CHECKPOINTS / "set_aware.pt")  # one actor: shared parameters
+    env = mpp_env.parallel_env(max_controlled=4 if args.quick else args.max_controlled, render_mode="rgb_array",
+                               **trained_env_options(extra))  # forecasts as fresh as in its training
     observations, infos = env.reset(seed=args.seed)
     first = infos[env.agents[0]]
     print(f"scenario index {first['scenario_index']}: {len(env.agents)} vehicles controlled "

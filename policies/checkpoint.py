@@ -36,6 +36,16 @@ def _what_it_holds(payload: Any) -> str:
     return f"a dict with keys {keys[:6]}{' ...' if len(keys) > 6 else ''}"
 
 
+def trained_env_options(extra: Any) -> dict[str, Any]:
+    """The env options that change what a policy observes, as its training run set them (`extra["config"]` of its
+    checkpoint): the forecast refresh interval. An env serving the policy is made with them, so that it reads
+    forecasts as fresh as in training; {} for a checkpoint whose config does not say."""
+    cfg = extra.get("config") if isinstance(extra, dict) else None
+    if isinstance(cfg, dict) and isinstance(cfg.get("forecast_every"), int) and cfg["forecast_every"] >= 1:
+        return {"forecast_every": int(cfg["forecast_every"])}
+    return {}
+
+
 def save_policy(
     path: str | os.PathLike[str],
     actor: ProbabilisticActor,

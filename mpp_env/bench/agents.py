@@ -145,17 +145,11 @@ def build_agent(spec: AgentSpec, device: str = "cpu") -> LoadedAgent:
             raise
         actor.eval()
         config = actor.policy_config
-        options = _policy_env_options(extra)
+        from policies.checkpoint import trained_env_options
+
+        options = trained_env_options(extra)
         return LoadedAgent(spec, PolicyController(actor, device), bool(config.use_prediction), options)
     raise ValueError(f"agent {spec.name!r}: unknown kind {spec.kind!r}")
-
-
-def _policy_env_options(extra: dict[str, Any]) -> dict[str, Any]:
-    """Env options a policy was trained with that change its observation (forecast refresh interval)."""
-    cfg = extra.get("config") if isinstance(extra, dict) else None
-    if isinstance(cfg, dict) and isinstance(cfg.get("forecast_every"), int):
-        return {"forecast_every": int(cfg["forecast_every"])}
-    return {}
 
 
 # ---- controllers ------------------------------------------------------------------------------

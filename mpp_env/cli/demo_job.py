@@ -149,15 +149,17 @@ def pick_scenario(store: ScenarioStore, scenario: str | None) -> Scenario:
     raise KeyError(f"{store.path}: no scenario {scenario!r} (ids: {shown})")
 
 
-def make_env(data: str = "default", use_prediction: bool = True) -> tuple[Any | None, str]:
-    """MPPReplay-v0 with rgb_array rendering (forecasts off for a prediction-blind policy), or None and why not."""
+def make_env(data: str = "default", use_prediction: bool = True, options: dict[str, Any] | None = None
+             ) -> tuple[Any | None, str]:
+    """MPPReplay-v0 with rgb_array rendering (forecasts off for a prediction-blind policy; `options`, such as the
+    policy's trained forecast_every, passed on), or None and why not."""
     try:
         import gymnasium
 
         import mpp_env.envs  # noqa: F401  (registers MPPReplay-v0)
     except Exception as e:  # not written yet, or broken: the demo replays the log and says why
         return None, f"environment not available ({type(e).__name__}: {e})"
-    kwargs: dict[str, Any] = {"render_mode": "rgb_array"}
+    kwargs: dict[str, Any] = {"render_mode": "rgb_array", **(options or {})}
     if data != "default":
         kwargs["data"] = data
     if not use_prediction:
@@ -338,7 +340,7 @@ def _run_env_part(result: dict[str, Any], frames: list[np.ndarray], timings: dic
         print(f"{described}: driving the logged expert action instead")
     use_prediction = actor is None or bool(getattr(actor.policy_config, "use_prediction", True))
     wait_for_kernel_warmup(helper)
-    env, why = make_env(data) if use_prediction else make_env(data, use_prediction=False)
+    env, why = make_env(data, use_prediction, getattr(actor, "env_options", None))
     if env is None:
         print(f"{why}: replaying the log instead")
     else:
