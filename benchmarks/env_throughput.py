@@ -13,6 +13,7 @@ predictor's alone (features + forward) on the same rows, and each env's memory.
     python benchmarks/env_throughput.py --profile-off 8     # only: where a no-prediction step's CPU goes
     python benchmarks/env_throughput.py --aware-blind 3     # only: aware vs blind benchmark episode cost
     python benchmarks/env_throughput.py --aware-blind 3 --sim-agents idm   # the same under issue 12's idm agents
+    python benchmarks/env_throughput.py --aware-blind 3 --agents policy a2=runs/a2/policy.pt policy_blind  # others
     python benchmarks/env_throughput.py --config-rounds 8   # only: cheaper predictor configs' cost per step
 
 `--thread-rounds N` measures instead `mpp_env.make_vec(16)` exactly as the README shows (default data and
@@ -445,17 +446,23 @@ def profile_off(seconds: float, warmup: float) -> None:
           f"{1e3 * (cpu - top) / steps:6.3f} ms")
 
 
-def aware_blind(rounds: int, scenarios: int, sim_agents: str = "log") -> None:
-    """The closed-loop benchmark's episodes of the shipped aware policy and its blind twin (`mpp bench agents
-    --agents policy policy_blind`: default data, `scenarios` held-out scenarios, seed 0, `sim_agents` the other
-    agents: `log` is the bench's default, `idm` issue 12's protocol), each `evaluate_agent` timed in alternating
-    rounds in one process after one warm-up run of each; wall and process CPU."""
+def aware_blind(rounds: int, scenarios: int, sim_agents: str = "log",
+                specs: tuple[str, ...] = ("policy", "policy_blind")) -> None:
+    """The closed-loop benchmark's episodes of the agents `specs` (`mpp bench agents --agents` specs; by default the
+    shipped aware policy and its blind twin; the last is the baseline the others are divided by): default data,
+    `scenarios` held-out scenarios, seed 0, `sim_agents` the other agents (`log` is the bench's default, `idm` issue
+    12's protocol), each `evaluate_agent` timed in alternating rounds in one process after one warm-up run of each;
+    wall and process CPU. Each policy is evaluated as the bench evaluates it: with the forecast refresh it was
+    trained with."""
     from mpp_env.bench.agents import build_agent, parse_agent
     from mpp_env.bench.runner import BenchConfig, benchmark_scenarios, evaluate_agent
 
     cfg = BenchConfig(data="default", scenarios=scenarios, seeds=1, sim_agents=sim_agents)
     scenes = benchmark_scenarios(cfg, lambda text: None)
-    agents = {name: build_agent(parse_agent(name)) for name in ("policy", "policy_blind")}
+    agents = {}
+    for text in specs:
+        spec = parse_agent(text)
+        agents[spec.name] = build_agent(spec)
     for agent in agents.values():  # imports, the predictor's load, first compiles
         evaluate_agent(cfg, agent, scenes)
     wall: dict[str, list[float]] = {n: [] for n in agents}
@@ -468,12 +475,15 @@ def aware_blind(rounds: int, scenarios: int, sim_agents: str = "log") -> None:
             cpu[name].append(time.process_time() - c0)
         print(f"round {r}: " + "; ".join(f"{n} {wall[n][-1]:.2f} s wall, {cpu[n][-1]:.2f} s CPU" for n in agents)
               + f"; load {os.getloadavg()[0]:.2f}", flush=True)
-    rel_wall = [a / b for a, b in zip(wall["policy"], wall["policy_blind"])]
-    rel_cpu = [a / b for a, b in zip(cpu["policy"], cpu["policy_blind"])]
-    wall_text = f"{np.median(rel_wall):.2f}x ({min(rel_wall):.2f}-{max(rel_wall):.2f})"
-    cpu_text = f"{np.median(rel_cpu):.2f}x ({min(rel_cpu):.2f}-{max(rel_cpu):.2f})"
-    print(f"aware / blind episode cost ({scenarios} scenarios, {sim_agents} sim agents, median of {rounds} rounds): "
-          f"wall {wall_text}, CPU {cpu_text}; target (issue 16) <= 1.5x")
+    base = list(agents)[-1]
+    for name in list(agents)[:-1]:
+        every = (agents[name].env_options or {}).get("forecast_every", 1)
+        rel_wall = [a / b for a, b in zip(wall[name], wall[base])]
+        rel_cpu = [a / b for a, b in zip(cpu[name], cpu[base])]
+        wall_text = f"{np.median(rel_wall):.2f}x ({min(rel_wall):.2f}-{max(rel_wall):.2f})"
+        cpu_text = f"{np.median(rel_cpu):.2f}x ({min(rel_cpu):.2f}-{max(rel_cpu):.2f})"
+        print(f"{name} (forecast_every {every}) / {base} episode cost ({scenarios} scenarios, {sim_agents} sim agents, "
+              f"median of {rounds} rounds): wall {wall_text}, CPU {cpu_text}; target (issue 16) <= 1.5x")
 
 
 # Cheaper variants of the shipped predictor's config (changes to it; "features": changes to its FeatureConfig),
@@ -549,6 +559,9 @@ def main() -> None:
                         help="only: where a no-prediction step's CPU goes (16 scenes, default data), this many seconds")
     parser.add_argument("--aware-blind", type=int, default=0, metavar="ROUNDS",
                         help="only: the aware and blind policies' benchmark episode cost, this many rounds")
+    parser.add_argument("--agents", nargs="+", default=["policy", "policy_blind"], metavar="SPEC",
+                        help="--aware-blind's agents (mpp bench agents specs, NAME=PATH for a checkpoint); the last is "
+                             "the baseline")
     parser.add_argument("--sim-agents", default="log", choices=("log", "idm"),
                         help="the other agents for --aware-blind (log: the bench default; idm: issue 12's protocol)")
     parser.add_argument("--thread-rounds", type=int, default=0,
@@ -568,7 +581,7 @@ def main() -> None:
         profile_off(args.profile_off, max(args.warmup, 4.0))
         return
     if args.aware_blind:
-        aware_blind(args.aware_blind, 20, args.sim_agents)
+        aware_blind(args.aware_blind, 20, args.sim_agents, tuple(args.agents))
         return
     if args.profile:
         for terminate in (False, True):
