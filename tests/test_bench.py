@@ -298,3 +298,33 @@ def test_a_one_scenario_store_is_benchmarked_and_says_why(tmp_path, capsys) -> N
     captured = capsys.readouterr()
     assert json.loads(captured.out)["scenarios"] == 1
     assert "single scenario" in captured.err and "--holdout-fraction 0" in captured.err
+
+
+def test_policy_agents_drive_the_torchrl_actors_deterministic_action():
+    """The bench drives a policy through its InferenceActor: on the env's observation, the actions of the TorchRL
+    actor under `deterministic()` (what it drove before), exactly, for the shipped aware and blind twins."""
+    import torch
+    from tensordict import TensorDict
+
+    from mpp_env.envs.vector import make_vec
+    from policies import deterministic, load_policy
+
+    for name in ("policy", "policy_blind"):
+        agent = build_agent(parse_agent(name))
+        env = make_vec(3, predictor="default" if agent.uses_prediction else None,
+                       observation={"prediction": agent.uses_prediction}, **agent.env_options)
+        obs, info = env.reset(seed=1)
+        actor = load_policy(agent.spec.path)[0].eval()
+        def convert(value):  # what the bench's controller converted before: float64 to float32, the rest kept
+            if isinstance(value, dict):
+                return {k: convert(v) for k, v in value.items()}
+            t = torch.as_tensor(np.asarray(value))
+            return t.to(torch.float32) if t.dtype == torch.float64 else t
+
+        for _ in range(3):
+            td = TensorDict(convert(obs), batch_size=[3])
+            with deterministic():
+                want = actor(td)["action"].numpy()
+            got = agent.controller(env, obs, info)
+            assert got.dtype == np.float32 and np.array_equal(got, want), name
+            obs, _, _, _, info = env.step(got)

@@ -134,21 +134,17 @@ def build_agent(spec: AgentSpec, device: str = "cpu") -> LoadedAgent:
         return LoadedAgent(spec, IDMController())
     if spec.kind == "policy":
         check_available(spec)
-        from policies import load_policy
+        from policies import load_inference_actor
 
         try:
-            actor, _, extra = load_policy(spec.path, map_location=device)
+            actor = load_inference_actor(spec.path, map_location=device)
         except ValueError as e:
             if spec.path is not None and spec.path.parent in SHIPPED_POLICY_DIRS:
                 # A shipped checkpoint for another observation layout: not available, like a missing one.
                 raise CheckpointMissingError(f"agent {spec.name!r}: {e}") from e
             raise
-        actor.eval()
-        config = actor.policy_config
-        from policies.checkpoint import trained_env_options
-
-        options = trained_env_options(extra)
-        return LoadedAgent(spec, PolicyController(actor, device), bool(config.use_prediction), options)
+        return LoadedAgent(spec, PolicyController(actor.to(device), device), bool(actor.policy_config.use_prediction),
+                           dict(actor.env_options))
     raise ValueError(f"agent {spec.name!r}: unknown kind {spec.kind!r}")
 
 
@@ -249,23 +245,21 @@ class IDMController:
 
 
 class PolicyController:
-    """A policies/ actor, evaluated deterministically (tanh of the mean) on the env's observation."""
+    """A policy checkpoint's deterministic action (tanh of the mean) on the env's observation, through
+    `policies.InferenceActor`: the TorchRL actor's action under `deterministic()`, bit for bit
+    (tests/test_policies_inference.py), without TensorDict's per-call cost (~1.1-1.8 ms a step at 20 scenes)."""
 
     def __init__(self, actor: Any, device: str = "cpu"):
         self.actor, self.device = actor, device
 
     def __call__(self, env: Any, obs: dict[str, Any], info: dict[str, Any]) -> np.ndarray:
         import torch
-        from tensordict import TensorDict
-
-        from policies import deterministic
 
         def convert(value: Any) -> Any:
             if isinstance(value, dict):
                 return {k: convert(v) for k, v in value.items()}
             t = torch.as_tensor(np.asarray(value))
-            return t.to(torch.float32) if t.dtype == torch.float64 else t
+            return (t.to(torch.float32) if t.dtype == torch.float64 else t).to(self.device)
 
-        td = TensorDict(convert(obs), batch_size=[env.num_envs]).to(self.device)
-        with deterministic():
-            return self.actor(td)["action"].cpu().numpy().astype(np.float32)
+        with torch.inference_mode():
+            return self.actor(convert(obs)).cpu().numpy().astype(np.float32)
