@@ -182,3 +182,38 @@ def overlap_in_log(sc: Scenario, i: int, j: int) -> bool:
     size = np.array([LENGTH, WIDTH])
     return bool(boxes_overlap(sc.xy[i], sc.heading[i], np.broadcast_to(size, (T, 2)), sc.xy[j], sc.heading[j],
                               np.broadcast_to(size, (T, 2))).any())
+
+
+def test_the_leader_search_kernels_give_the_numpy_passes_bit_for_bit():
+    """idm_leaders (projection and conflict kernels) and path_position (bisection on ordered arc lengths) against the
+    whole-array numpy passes they replaced (tests/idm_reference.py): the default data under idm agents, random
+    controls, and random paths with NaN, unordered and exactly-hit arc lengths."""
+    import idm_reference
+
+    import mpp_env
+
+    env = mpp_env.make_vec(6, predictor=None, observation={"prediction": False}, sim_agents="idm")
+    env.reset(seed=3)
+    rng = np.random.default_rng(3)
+    followers = 0
+    for _ in range(25):
+        e = env.engine
+        args = (e.state, e.paths, e.idm.path_position)
+        want, got = idm_reference.idm_leaders(*args), agents.idm_leaders(*args)
+        assert all(np.array_equal(w, g) for w, g in zip(want, got))
+        followers += int(np.isfinite(got[0]).any(-1).sum())
+        env.step(rng.uniform(-0.3, 0.3, env.action_space.shape).astype(np.float32))
+    assert followers > 50  # constrained IDM agents were compared, not only free roads
+    for trial in range(60):
+        b, n, t = 2, 4, int(rng.integers(1, 25))
+        seg = np.abs(rng.normal(size=(b, n, t))) * (rng.random((b, n, t)) < 0.8)
+        s = np.cumsum(seg, -1) - seg[..., :1]
+        if trial % 3 == 1:
+            s[0, 1, t // 2] = np.nan
+        if trial % 3 == 2:
+            s[1, 2] = rng.normal(size=t)
+        paths = agents.LoggedPaths(rng.normal(size=(b, n, t, 2)) * 10, s, np.full((b, n), t), np.ones((b, n)))
+        query = rng.normal(size=(b, n, 6)) * max(float(np.nanmax(s)), 1.0)
+        query[0, 0, 0] = s[0, 0, min(3, t - 1)]  # on a path point exactly
+        for w, g in zip(idm_reference.path_position(paths, query), agents.path_position(paths, query)):
+            assert np.array_equal(w, g, equal_nan=True)

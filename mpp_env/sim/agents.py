@@ -113,16 +113,33 @@ def path_position(paths: LoggedPaths, s: np.ndarray) -> tuple[np.ndarray, np.nda
 @njit(cache=True)
 def path_position_into(path_xy: np.ndarray, path_s: np.ndarray, s: np.ndarray, out_xy: np.ndarray,
                    out_heading: np.ndarray) -> None:
-    """path_position's loop: the path piece holding each s, the point on it (or straight on past the end)."""
+    """path_position's loop: the path piece holding each s, the point on it (or straight on past the end). The
+    piece is found from the count of path points at or before s: by bisection on a path whose arc lengths are in
+    order (as logged_paths builds them), by counting them all otherwise (NaN, or unordered arc lengths)."""
     t = path_s.shape[-1]
     for b in range(s.shape[0]):
         for n in range(s.shape[1]):
+            ordered = True
+            for m in range(t - 1):
+                if not path_s[b, n, m] <= path_s[b, n, m + 1]:
+                    ordered = False
+                    break
             for k in range(s.shape[2]):
                 sk = s[b, n, k]
-                count = 0
-                for m in range(t):
-                    if path_s[b, n, m] <= sk:
-                        count += 1
+                if ordered:  # the first point after sk: every point before it is at or before sk
+                    lo, hi = 0, t
+                    while lo < hi:
+                        mid = (lo + hi) // 2
+                        if path_s[b, n, mid] <= sk:
+                            lo = mid + 1
+                        else:
+                            hi = mid
+                    count = lo
+                else:
+                    count = 0
+                    for m in range(t):
+                        if path_s[b, n, m] <= sk:
+                            count += 1
                 i = min(max(count - 1, 0), max(t - 2, 0))
                 j = min(i + 1, t - 1)
                 s0, s1 = path_s[b, n, i], path_s[b, n, j]
@@ -205,6 +222,78 @@ def _idm_accel(p: IDMParams, speed: np.ndarray, v0: np.ndarray, gap: np.ndarray,
     return p.max_accel * (free - np.where(has, ratio**2, 0.0))
 
 
+@njit(cache=True)
+def project_on_paths(f_path: np.ndarray, c_xy: np.ndarray, d: np.ndarray, out_k: np.ndarray, out_lat: np.ndarray,
+                     out_along: np.ndarray) -> None:
+    """Each candidate's centre c_xy [F,M,2] projected onto its follower's path pieces ahead f_path [F,K+1,2] (points
+    at distances d [K+1]): the nearest piece k (first of equals; the first piece only where the centre is not
+    behind its start), the lateral distance to it and the distance along the path -> out_k, out_lat, out_along."""
+    pieces = f_path.shape[1] - 1
+    step = d[1] - d[0]
+    for f in range(f_path.shape[0]):
+        for m in range(c_xy.shape[1]):
+            best, best_k, best_t = np.inf, 0, 0.0  # every piece at inf (or NaN): argmin's first, piece 0
+            for j in range(pieces):
+                ax, ay = f_path[f, j, 0], f_path[f, j, 1]
+                abx, aby = f_path[f, j + 1, 0] - ax, f_path[f, j + 1, 1] - ay
+                rx, ry = c_xy[f, m, 0] - ax, c_xy[f, m, 1] - ay
+                t_raw = (rx * abx + ry * aby) / max(abx * abx + aby * aby, 1e-12)
+                t = min(max(t_raw, 0.0), 1.0)
+                ex, ey = rx - t * abx, ry - t * aby
+                lateral = math.sqrt(ex * ex + ey * ey)
+                if j == 0:
+                    best_t = t
+                    if t_raw < 0:  # behind the follower
+                        lateral = np.inf
+                if lateral < best:
+                    best, best_k, best_t = lateral, j, t
+            out_k[f, m] = best_k
+            out_lat[f, m] = best
+            out_along[f, m] = d[best_k] + best_t * step
+
+
+@njit(cache=True)
+def first_conflicts(path32: np.ndarray, fb: np.ndarray, fi: np.ndarray, cand: np.ndarray, reach2: np.ndarray,
+                    d: np.ndarray, half_len: np.ndarray, cand_ok: np.ndarray, out_k: np.ndarray, out_l: np.ndarray,
+                    out_hit: np.ndarray, out_hit_now: np.ndarray) -> None:
+    """Each (follower f, candidate m)'s first conflict: the follower's path point k (of K+1, its position now
+    first) and the candidate's path point l (1..K, its position now excluded) closer than sqrt(reach2[f, m]),
+    float32 squared distances, in row-major (k, l) order over the points k ahead of the follower's front
+    (d[k] > half_len[f]) of valid candidates (cand_ok) -> out_k, out_l, out_hit. out_hit_now: any l within reach
+    of the follower's position now (k = 0, whatever its front and the candidate's validity). Paths path32
+    [B,N,K+1,2]; follower rows (fb, fi) [F]; candidates cand [F,M] (track indices in scene fb)."""
+    big_k = path32.shape[2]
+    for f in range(fb.shape[0]):
+        b, i = fb[f], fi[f]
+        for m in range(cand.shape[1]):
+            c = cand[f, m]
+            r2 = reach2[f, m]
+            now = False
+            for l in range(1, big_k):
+                dx = path32[b, i, 0, 0] - path32[b, c, l, 0]
+                dy = path32[b, i, 0, 1] - path32[b, c, l, 1]
+                if dx * dx + dy * dy < r2:
+                    now = True
+                    break
+            out_hit_now[f, m] = now
+            if not cand_ok[f, m]:
+                continue
+            found = False
+            for k in range(big_k):
+                if not d[k] > half_len[f]:
+                    continue
+                for l in range(1, big_k):
+                    dx = path32[b, i, k, 0] - path32[b, c, l, 0]
+                    dy = path32[b, i, k, 1] - path32[b, c, l, 1]
+                    if dx * dx + dy * dy < r2:
+                        out_k[f, m], out_l[f, m] = k, l
+                        found = True
+                        break
+                if found:
+                    break
+            out_hit[f, m] = found
+
+
 def idm_leaders(state: SimState, paths: LoggedPaths, s: np.ndarray, params: IDMParams | None = None
                 ) -> tuple[np.ndarray, np.ndarray]:
     """The constraints on every IDM agent: (gap [B,N,M] m, lead speed [B,N,M] m/s), one per candidate.
@@ -243,41 +332,28 @@ def idm_leaders(state: SimState, paths: LoggedPaths, s: np.ndarray, params: IDMP
     half_len = 0.5 * length[fb, fi][:, None]  # [F,1]
     f_speed = speed_now[fb, fi][:, None]
 
-    # Leaders: the candidate's centre projected onto the follower's path pieces ahead.
-    a, b = f_path[:, None, :-1], f_path[:, None, 1:]  # [F,1,K,2]
-    ab = b - a
-    rel = c_xy[:, :, None] - a  # [F,M,K,2]
-    t_raw = (rel * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12)
-    t = np.clip(t_raw, 0.0, 1.0)
-    lateral = np.linalg.norm(rel - t[..., None] * ab, axis=-1)
-    lateral = np.where((np.arange(p.samples) == 0) & (t_raw < 0), np.inf, lateral)  # behind the follower
-    k = np.argmin(lateral, -1)  # [F,M]
-    lat = np.take_along_axis(lateral, k[..., None], -1)[..., 0]
-    along = d[k] + np.take_along_axis(t, k[..., None], -1)[..., 0] * (d[1] - d[0])
+    # Leaders: the candidate's centre projected onto the follower's path pieces ahead (one kernel).
+    k, lat, along = np.empty(cand.shape, np.int64), np.empty(cand.shape), np.empty(cand.shape)
+    project_on_paths(f_path, c_xy, d, k, lat, along)
     rel_heading = c_heading - np.take_along_axis(f_heading, k, -1)
     cos, sin = np.abs(np.cos(rel_heading)), np.abs(np.sin(rel_heading))
     on_path = cand_ok & (lat < p.lane_half_width + 0.5 * (c_len * sin + c_wid * cos)) & (along > 0)
     gap = np.where(on_path, along - half_len - 0.5 * (c_len * cos + c_wid * sin), np.inf)
     lead = np.where(on_path, c_speed * np.cos(rel_heading), 0.0)
 
-    # Conflicts: the first point of the follower's path within reach of the candidate's path ahead
-    # (float32 squared distances: this [F,M,K+1,K] test is the search's bulk).
+    # Conflicts: the first point of the follower's path within reach of the candidate's path ahead (float32
+    # squared distances; this [F,M,K+1,K] search is the bulk of the work: one kernel, stopping at the first hit).
     path32 = ahead_xy.astype(np.float32)
-    c_path = path32[cb, cand][:, :, 1:]  # [F,M,K,2]
-    diff = path32[fb, fi][:, None, :, None] - c_path[:, :, None]
-    dist2 = np.einsum("...d,...d->...", diff, diff)  # [F,M,K+1,K]
     reach = (p.lane_half_width + 0.5 * c_wid).astype(np.float32)
-    hit = dist2 < (reach * reach)[..., None, None]
+    ki, li = np.zeros(cand.shape, np.int64), np.ones(cand.shape, np.int64)
+    any_hit, hit_now = np.zeros(cand.shape, bool), np.zeros(cand.shape, bool)
+    first_conflicts(path32, fb, fi, np.ascontiguousarray(cand), reach * reach, d, half_len[:, 0], cand_ok,
+                    ki, li, any_hit, hit_now)
     # A candidate coming up behind the follower (its path ahead runs through the follower's position now)
     # is not yielded to: the follower keeps going, out of its way.
     f_xy, f_dir = xy_now[fb, fi][:, None], heading_now[fb, fi][:, None]
     in_back = ((c_xy - f_xy) * np.stack([np.cos(f_dir), np.sin(f_dir)], -1)).sum(-1) < 0
-    behind = hit[:, :, 0].any(-1) & in_back
-    hit &= (d[:, None] > half_len[..., None, None]) & cand_ok[..., None, None]  # ahead of the follower's front
-    flat = hit.reshape(hit.shape[:2] + (-1,))
-    first = np.argmax(flat, -1)  # row-major: the follower's nearest conflict, then the candidate's
-    any_hit = flat.any(-1)
-    ki, li = first // p.samples, first % p.samples + 1
+    behind = hit_now & in_back
     conflict_heading = ahead_heading[cb, cand, li] - np.take_along_axis(f_heading, ki, -1)
     t_follower = _arrival_time(d[ki], f_speed, p)
     t_in = _arrival_time(d[li], c_speed, p)
