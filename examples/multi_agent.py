@@ -19,7 +19,7 @@ from tensordict import TensorDict
 
 import mpp_env
 from mpp_env.visualization import mp4_available, write_video
-from policies import deterministic, load_policy, trained_env_options
+from policies import deterministic, load_policy, serving_env_options
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "policies" / "checkpoints"
 
@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     actor, _critic, extra = load_policy(CHECKPOINTS / "set_aware.pt")  # one actor: shared parameters
     env = mpp_env.parallel_env(max_controlled=4 if args.quick else args.max_controlled, render_mode="rgb_array",
-                               **trained_env_options(extra))  # forecasts as fresh as in its training
+                               **serving_env_options(extra))  # forecasts refreshed as the policy is served
     observations, infos = env.reset(seed=args.seed)
     first = infos[env.agents[0]]
     print(f"scenario index {first['scenario_index']}: {len(env.agents)} vehicles controlled "

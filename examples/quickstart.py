@@ -20,7 +20,7 @@ from tensordict import TensorDict
 
 import mpp_env  # noqa: F401  (registers MPPReplay-v0)
 from mpp_env.visualization import mp4_available, write_video
-from policies import deterministic, load_policy, trained_env_options
+from policies import deterministic, load_policy, serving_env_options
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "policies" / "checkpoints"
 
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     # 2. The env: the default synthetic data, the shipped MultiPath++ predictor (or none for the blind twin), and
     #    the env options the policy was trained with (how often forecasts refresh).
-    env_kwargs: dict[str, Any] = {"render_mode": "rgb_array", **trained_env_options(extra)}
+    env_kwargs: dict[str, Any] = {"render_mode": "rgb_array", **serving_env_options(extra)}
     if not aware:
         env_kwargs.update(predictor=None, observation={"prediction": False})
     env = gymnasium.make("MPPReplay-v0", **env_kwargs)

@@ -25,7 +25,7 @@ _EXPORTS = {
     "make_actor_critic": "factory",
     "qvalue_network": "qvalue",
     "save_policy": "checkpoint",
-    "trained_env_options": "checkpoint",
+    "serving_env_options": "checkpoint",
 }
 
 __all__ = sorted(_EXPORTS)

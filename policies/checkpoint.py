@@ -36,13 +36,15 @@ def _what_it_holds(payload: Any) -> str:
     return f"a dict with keys {keys[:6]}{' ...' if len(keys) > 6 else ''}"
 
 
-def trained_env_options(extra: Any) -> dict[str, Any]:
-    """The env options that change what a policy observes, as its training run set them (`extra["config"]` of its
-    checkpoint): the forecast refresh interval. An env serving the policy is made with them, so that it reads
-    forecasts as fresh as in training; {} for a checkpoint whose config does not say."""
-    cfg = extra.get("config") if isinstance(extra, dict) else None
-    if isinstance(cfg, dict) and isinstance(cfg.get("forecast_every"), int) and cfg["forecast_every"] >= 1:
-        return {"forecast_every": int(cfg["forecast_every"])}
+def serving_env_options(extra: Any) -> dict[str, Any]:
+    """The env options that change what a policy observes (the forecast refresh interval), as an env serving it
+    should be made: the checkpoint's own `extra["env_options"]` where it records a serving choice (measured against
+    its training's), else what its training run set (`extra["config"]`); {} where neither says."""
+    if not isinstance(extra, dict):
+        return {}
+    for source in (extra.get("env_options"), extra.get("config")):
+        if isinstance(source, dict) and isinstance(source.get("forecast_every"), int) and source["forecast_every"] >= 1:
+            return {"forecast_every": int(source["forecast_every"])}
     return {}
 
 

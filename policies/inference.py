@@ -12,7 +12,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from policies.checkpoint import LOAD_ERRORS, read_policy_payload, trained_env_options, weights_error
+from policies.checkpoint import LOAD_ERRORS, read_policy_payload, serving_env_options, weights_error
 from policies.factory import PolicyConfig, make_encoder
 from policies.networks import GaussianParams, Logits
 from policies.observation import Key
@@ -37,7 +37,7 @@ class InferenceActor(nn.Module):
     def __init__(self, config: PolicyConfig):
         super().__init__()
         self.policy_config = config
-        self.env_options: dict[str, Any] = {}  # what its training run's env set that changes its observation
+        self.env_options: dict[str, Any] = {}  # env options it is served with (forecast refresh)
         encoder = make_encoder(config)
         self.in_keys = list(encoder.in_keys)
         a = config.action
@@ -70,7 +70,7 @@ class InferenceActor(nn.Module):
 
 def load_inference_actor(path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> InferenceActor:
     """`save_policy`'s actor as an InferenceActor (errors as `load_policy`'s); its `env_options` are the env options
-    it was trained with (`trained_env_options`)."""
+    it is served with (`serving_env_options`)."""
     payload = read_policy_payload(path, map_location)
     try:
         actor = InferenceActor(PolicyConfig.from_dict(payload["config"]))
@@ -78,5 +78,5 @@ def load_inference_actor(path: str | os.PathLike[str], map_location: str | torch
         actor.head.load_state_dict(weights)
     except LOAD_ERRORS as e:
         raise weights_error(path, e) from e
-    actor.env_options = trained_env_options(payload.get("extra"))
+    actor.env_options = serving_env_options(payload.get("extra"))
     return actor.eval()

@@ -80,12 +80,12 @@ def test_loading_the_inference_actor_imports_neither_torchrl_nor_tensordict():
     assert modules_loaded_after(code, ("torchrl", "tensordict")) == [True, True]
 
 
-def test_a_policy_is_served_the_forecast_refresh_it_was_trained_with(tmp_path):
-    """`trained_env_options`: the training config's forecast_every, carried by the inference actor, the benchmark's
-    agent and the demo's env (an env serving the policy refreshes forecasts as its training env did)."""
+def test_a_policy_is_served_the_forecast_refresh_its_checkpoint_names(tmp_path):
+    """`serving_env_options`: the checkpoint's serving choice (`extra["env_options"]`), else its training config's
+    forecast_every, carried by the inference actor, the benchmark's agent and the demo's env."""
     from mpp_env.bench.agents import build_agent, parse_agent
     from mpp_env.cli.demo_job import make_env
-    from policies import trained_env_options
+    from policies import serving_env_options
 
     torch.manual_seed(0)
     actor, critic = make_actor_critic(observation_space(), ACTION_SPACE, kind="set")
@@ -93,8 +93,11 @@ def test_a_policy_is_served_the_forecast_refresh_it_was_trained_with(tmp_path):
     plain = save_policy(tmp_path / "plain.pt", actor, critic, extra={"steps": 10})
     assert load_inference_actor(every3).env_options == {"forecast_every": 3}
     assert load_inference_actor(plain).env_options == {}
-    assert trained_env_options(load_policy(every3)[2]) == {"forecast_every": 3}
-    assert trained_env_options({"config": {"forecast_every": 0}}) == {} == trained_env_options(None)
+    assert serving_env_options(load_policy(every3)[2]) == {"forecast_every": 3}
+    assert serving_env_options({"config": {"forecast_every": 0}}) == {} == serving_env_options(None)
+    served = {"config": {"forecast_every": 1}, "env_options": {"forecast_every": 2}}
+    assert serving_env_options(served) == {"forecast_every": 2}
+    assert serving_env_options({"config": {"forecast_every": 3}, "env_options": {}}) == {"forecast_every": 3}
     assert build_agent(parse_agent(f"a={every3}")).env_options == {"forecast_every": 3}
     env, why = make_env("default", True, load_inference_actor(every3).env_options)
     assert env is not None, why
