@@ -201,6 +201,9 @@ def test_the_leader_search_kernels_give_the_numpy_passes_bit_for_bit():
         args = (e.state, e.paths, e.idm.path_position)
         want, got = idm_reference.idm_leaders(*args), agents.idm_leaders(*args)
         assert all(np.array_equal(w, g) for w, g in zip(want, got))
+        ahead = e.idm.path_position[..., None] + np.linspace(0.0, 40.0, 13)  # the paths ahead _path_ahead looks up
+        for w, g in zip(idm_reference.path_position(e.paths, ahead), agents.path_position(e.paths, ahead)):
+            assert np.array_equal(w, g)
         followers += int(np.isfinite(got[0]).any(-1).sum())
         env.step(rng.uniform(-0.3, 0.3, env.action_space.shape).astype(np.float32))
     assert followers > 50  # constrained IDM agents were compared, not only free roads

@@ -14,6 +14,7 @@ caller keeps those of the agents it simulates.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -294,7 +295,28 @@ def first_conflicts(path32: np.ndarray, fb: np.ndarray, fi: np.ndarray, cand: np
             out_hit[f, m] = found
 
 
-def idm_leaders(state: SimState, paths: LoggedPaths, s: np.ndarray, params: IDMParams | None = None
+def kernel_projection(f_path: np.ndarray, c_xy: np.ndarray, d: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(k, lateral, along) [F,M] of `project_on_paths`."""
+    shape = c_xy.shape[:2]
+    k, lat, along = np.empty(shape, np.int64), np.empty(shape), np.empty(shape)
+    project_on_paths(f_path, c_xy, d, k, lat, along)
+    return k, lat, along
+
+
+def kernel_conflicts(path32: np.ndarray, fb: np.ndarray, fi: np.ndarray, cand: np.ndarray, reach2: np.ndarray,
+                     d: np.ndarray, half_len: np.ndarray, cand_ok: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(k, l, hit, hit_now) [F,M] of `first_conflicts` (k = 0, l = 1 where nothing is hit)."""
+    ki, li = np.zeros(cand.shape, np.int64), np.ones(cand.shape, np.int64)
+    any_hit, hit_now = np.zeros(cand.shape, bool), np.zeros(cand.shape, bool)
+    first_conflicts(path32, fb, fi, np.ascontiguousarray(cand), reach2, d, half_len, cand_ok, ki, li, any_hit,
+                    hit_now)
+    return ki, li, any_hit, hit_now
+
+
+def idm_leaders(state: SimState, paths: LoggedPaths, s: np.ndarray, params: IDMParams | None = None,
+                projection: Callable = kernel_projection, conflicts: Callable = kernel_conflicts
                 ) -> tuple[np.ndarray, np.ndarray]:
     """The constraints on every IDM agent: (gap [B,N,M] m, lead speed [B,N,M] m/s), one per candidate.
 
@@ -306,6 +328,8 @@ def idm_leaders(state: SimState, paths: LoggedPaths, s: np.ndarray, params: IDMP
     the follower then treats the conflict point as a leader moving at the other's speed along its
     path (zero for crossing traffic). Unconstrained pairs, and agents that are not IDM agents, have
     an infinite gap. The work runs on the valid IDM agents alone (padding and replayed rows skipped).
+    `projection` and `conflicts` are its two searches (`kernel_projection`, `kernel_conflicts`; the numpy passes
+    they replaced are in tests/idm_reference.py).
     """
     p = params or IDMParams()
     n = state.num_agents
@@ -333,8 +357,7 @@ def idm_leaders(state: SimState, paths: LoggedPaths, s: np.ndarray, params: IDMP
     f_speed = speed_now[fb, fi][:, None]
 
     # Leaders: the candidate's centre projected onto the follower's path pieces ahead (one kernel).
-    k, lat, along = np.empty(cand.shape, np.int64), np.empty(cand.shape), np.empty(cand.shape)
-    project_on_paths(f_path, c_xy, d, k, lat, along)
+    k, lat, along = projection(f_path, c_xy, d)
     rel_heading = c_heading - np.take_along_axis(f_heading, k, -1)
     cos, sin = np.abs(np.cos(rel_heading)), np.abs(np.sin(rel_heading))
     on_path = cand_ok & (lat < p.lane_half_width + 0.5 * (c_len * sin + c_wid * cos)) & (along > 0)
@@ -345,10 +368,7 @@ def idm_leaders(state: SimState, paths: LoggedPaths, s: np.ndarray, params: IDMP
     # squared distances; this [F,M,K+1,K] search is the bulk of the work: one kernel, stopping at the first hit).
     path32 = ahead_xy.astype(np.float32)
     reach = (p.lane_half_width + 0.5 * c_wid).astype(np.float32)
-    ki, li = np.zeros(cand.shape, np.int64), np.ones(cand.shape, np.int64)
-    any_hit, hit_now = np.zeros(cand.shape, bool), np.zeros(cand.shape, bool)
-    first_conflicts(path32, fb, fi, np.ascontiguousarray(cand), reach * reach, d, half_len[:, 0], cand_ok,
-                    ki, li, any_hit, hit_now)
+    ki, li, any_hit, hit_now = conflicts(path32, fb, fi, cand, reach * reach, d, half_len[:, 0], cand_ok)
     # A candidate coming up behind the follower (its path ahead runs through the follower's position now)
     # is not yielded to: the follower keeps going, out of its way.
     f_xy, f_dir = xy_now[fb, fi][:, None], heading_now[fb, fi][:, None]
