@@ -4,7 +4,6 @@ whole-array passes over [F,M,K] and [F,M,K+1,K], and the path lookup counting ev
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -52,11 +51,7 @@ def idm_leaders(*args: Any) -> tuple[np.ndarray, np.ndarray]:
 
 def path_position(paths: LoggedPaths, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """agents.path_position through the linear-count kernel below."""
-    s = np.broadcast_to(np.asarray(s, np.float64), paths.s.shape[:2] + np.shape(s)[-1:])
-    xy = np.empty(s.shape + (2,))
-    heading = np.empty(s.shape)
-    path_position_into(paths.xy, paths.s, s, xy, heading)
-    return xy, heading
+    return agents.path_position(paths, s, lookup=path_position_into)
 
 
 @njit(cache=True)
@@ -72,20 +67,4 @@ def path_position_into(path_xy: np.ndarray, path_s: np.ndarray, s: np.ndarray, o
                 for m in range(t):
                     if path_s[b, n, m] <= sk:
                         count += 1
-                i = min(max(count - 1, 0), max(t - 2, 0))
-                j = min(i + 1, t - 1)
-                s0, s1 = path_s[b, n, i], path_s[b, n, j]
-                ax, ay = path_xy[b, n, i, 0], path_xy[b, n, i, 1]
-                dx, dy = path_xy[b, n, j, 0] - ax, path_xy[b, n, j, 1] - ay
-                norm = math.sqrt(dx * dx + dy * dy)
-                if norm > 1e-6:
-                    safe = max(norm, 1e-6)
-                    ux, uy = dx / safe, dy / safe
-                else:
-                    ux, uy = 0.0, 0.0
-                frac = (sk - s0) / max(s1 - s0, 1e-6) if s1 - s0 > 1e-6 else 0.0
-                frac = min(max(frac, 0.0), 1.0)
-                over = max(sk - s1, 0.0)  # past the path's end: straight on along the last piece
-                out_xy[b, n, k, 0] = ax + frac * dx + over * ux
-                out_xy[b, n, k, 1] = ay + frac * dy + over * uy
-                out_heading[b, n, k] = math.atan2(uy, ux)
+                agents.point_on_path(path_xy, path_s, b, n, k, sk, count, out_xy, out_heading)

@@ -102,13 +102,40 @@ def logged_paths(state: SimState) -> LoggedPaths:
     return LoggedPaths(xy, s, count, desired)
 
 
-def path_position(paths: LoggedPaths, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Positions [B,N,K,2] and tangent headings [B,N,K] at arc lengths `s [B,N,K]` (straight on past the end)."""
+def path_position(paths: LoggedPaths, s: np.ndarray, lookup: Callable | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Positions [B,N,K,2] and tangent headings [B,N,K] at arc lengths `s [B,N,K]` (straight on past the end);
+    `lookup` is the kernel filling them (`path_position_into`; tests/idm_reference.py holds the one it replaced)."""
     s = np.broadcast_to(np.asarray(s, np.float64), paths.s.shape[:2] + np.shape(s)[-1:])
     xy = np.empty(s.shape + (2,))
     heading = np.empty(s.shape)
-    path_position_into(paths.xy, paths.s, s, xy, heading)
+    (lookup or path_position_into)(paths.xy, paths.s, s, xy, heading)
     return xy, heading
+
+
+@njit(cache=True)
+def point_on_path(path_xy: np.ndarray, path_s: np.ndarray, b: int, n: int, k: int, sk: float, count: int,
+                  out_xy: np.ndarray, out_heading: np.ndarray) -> None:
+    """out_xy[b, n, k], out_heading[b, n, k]: the point at arc length sk of path (b, n), on the piece after its
+    `count`-th point (the count of points at or before sk), or straight on past the end along the last piece."""
+    t = path_s.shape[-1]
+    i = min(max(count - 1, 0), max(t - 2, 0))
+    j = min(i + 1, t - 1)
+    s0, s1 = path_s[b, n, i], path_s[b, n, j]
+    ax, ay = path_xy[b, n, i, 0], path_xy[b, n, i, 1]
+    dx, dy = path_xy[b, n, j, 0] - ax, path_xy[b, n, j, 1] - ay
+    norm = math.sqrt(dx * dx + dy * dy)
+    if norm > 1e-6:
+        safe = max(norm, 1e-6)
+        ux, uy = dx / safe, dy / safe
+    else:
+        ux, uy = 0.0, 0.0
+    frac = (sk - s0) / max(s1 - s0, 1e-6) if s1 - s0 > 1e-6 else 0.0
+    frac = min(max(frac, 0.0), 1.0)
+    over = max(sk - s1, 0.0)  # past the path's end: straight on along the last piece
+    out_xy[b, n, k, 0] = ax + frac * dx + over * ux
+    out_xy[b, n, k, 1] = ay + frac * dy + over * uy
+    out_heading[b, n, k] = math.atan2(uy, ux)
 
 
 @njit(cache=True)
@@ -141,23 +168,7 @@ def path_position_into(path_xy: np.ndarray, path_s: np.ndarray, s: np.ndarray, o
                     for m in range(t):
                         if path_s[b, n, m] <= sk:
                             count += 1
-                i = min(max(count - 1, 0), max(t - 2, 0))
-                j = min(i + 1, t - 1)
-                s0, s1 = path_s[b, n, i], path_s[b, n, j]
-                ax, ay = path_xy[b, n, i, 0], path_xy[b, n, i, 1]
-                dx, dy = path_xy[b, n, j, 0] - ax, path_xy[b, n, j, 1] - ay
-                norm = math.sqrt(dx * dx + dy * dy)
-                if norm > 1e-6:
-                    safe = max(norm, 1e-6)
-                    ux, uy = dx / safe, dy / safe
-                else:
-                    ux, uy = 0.0, 0.0
-                frac = (sk - s0) / max(s1 - s0, 1e-6) if s1 - s0 > 1e-6 else 0.0
-                frac = min(max(frac, 0.0), 1.0)
-                over = max(sk - s1, 0.0)  # past the path's end: straight on along the last piece
-                out_xy[b, n, k, 0] = ax + frac * dx + over * ux
-                out_xy[b, n, k, 1] = ay + frac * dy + over * uy
-                out_heading[b, n, k] = math.atan2(uy, ux)
+                point_on_path(path_xy, path_s, b, n, k, sk, count, out_xy, out_heading)
 
 
 def idm_start(state: SimState, paths: LoggedPaths) -> tuple[np.ndarray, np.ndarray]:
