@@ -324,7 +324,7 @@ def test_demo_runs_an_env_episode_when_available(small_store, tmp_path, monkeypa
     from mpp_env.cli import demo_job as demo
 
     fake = FakeReplayEnv()
-    monkeypatch.setattr(demo, "make_env", lambda data: (fake, ""))
+    monkeypatch.setattr(demo, "make_env", lambda data, *options: (fake, ""))
     result = demo.run_demo(tmp_path / "d", scenario="random-1", data=str(small_store.path), controller="expert")
     assert result["mode"] == "MPPReplay-v0 episode" and result["frames"] == 5
     assert fake.reset_options == {"scenario": "random-1"}
@@ -337,13 +337,17 @@ def test_demo_runs_an_env_episode_when_available(small_store, tmp_path, monkeypa
         assert im.n_frames == 5 and im.size == (32, 32)
 
 
-def test_demo_drives_with_the_shipped_policy_on_the_real_env(small_store, tmp_path, capsys) -> None:
+def test_demo_drives_with_the_shipped_policy_on_the_real_env(small_store, tmp_path, capsys, monkeypatch) -> None:
     from mpp_env.cli import demo_job as demo
 
+    made = []
+    real_make_env = demo.make_env
+    monkeypatch.setattr(demo, "make_env", lambda *args: made.append(args) or real_make_env(*args))
     result = demo.run_demo(tmp_path / "d", scenario="random-0", data=str(small_store.path), size=64)
     printed = capsys.readouterr().out
     episode = result["episode"]
     assert result["mode"] == "MPPReplay-v0 episode" and episode["controller"] == "policy (set_aware.pt)"
+    assert made == [(str(small_store.path), True, {"forecast_every": 2})]  # served as its checkpoint says
     assert episode["prediction"] and "policy_error" not in episode and episode["steps"] > 0
     assert "episode metrics: collision=" in printed and "progress=" in printed
     assert result["picture"].suffix == ".png" and result["video"].is_file()
@@ -365,7 +369,7 @@ def test_demo_falls_back_to_the_expert_when_the_policy_cannot_be_loaded(
     actor, why = demo.load_controller("policy")
     assert actor is None and "missing.pt cannot be loaded" in why
     fake = FakeReplayEnv()
-    monkeypatch.setattr(demo, "make_env", lambda data: (fake, ""))
+    monkeypatch.setattr(demo, "make_env", lambda data, *options: (fake, ""))
     result = demo.run_demo(tmp_path / "d", scenario="random-1", data=str(small_store.path))
     assert "driving the logged expert action instead" in capsys.readouterr().out
     assert result["episode"]["controller"] == "expert_action" and all(np.allclose(a, 0.5) for a in fake.actions)
@@ -377,7 +381,7 @@ def test_demo_falls_back_to_the_expert_when_the_policy_cannot_read_the_env(small
     from mpp_env.cli import demo_job as demo
 
     fake = FakeReplayEnv()  # an observation layout the shipped policy was not built for
-    monkeypatch.setattr(demo, "make_env", lambda data: (fake, ""))
+    monkeypatch.setattr(demo, "make_env", lambda data, *options: (fake, ""))
     result = demo.run_demo(tmp_path / "d", scenario="random-1", data=str(small_store.path))
     assert result["episode"]["controller"].startswith("expert_action (the policy failed")
     assert all(np.allclose(a, 0.5) for a in fake.actions) and len(fake.actions) == 4
