@@ -33,7 +33,11 @@ def load_seed(group: str) -> dict:
     dirs = [d for d in group.split(",") if d]
     if not dirs:
         raise SystemExit(f"{group!r}: no run folder")
-    runs = [json.loads((Path(d) / "per_scenario.json").read_text()) for d in dirs]
+    files = [Path(d) / "per_scenario.json" for d in dirs]
+    missing = [str(f) for f in files if not f.is_file()]
+    if missing:
+        raise SystemExit(f"{', '.join(missing)}: no such file (an `mpp bench agents --out DIR` run writes it)")
+    runs = [json.loads(f.read_text()) for f in files]
     merged = {**runs[0], "agents": dict(runs[0]["agents"])}
     for d, r in zip(dirs[1:], runs[1:]):
         if r["scenario_ids"] != merged["scenario_ids"]:

@@ -46,3 +46,10 @@ def test_runs_of_a_seed_on_other_scenes_are_refused(tmp_path):
     one, two = _run(tmp_path / "one", {"policy": 0.1}), _run(tmp_path / "two", {"policy_blind": 0.2}, ("a", "c"))
     with pytest.raises(SystemExit, match="scenes differ"):
         pool.load_seed(f"{one},{two}")
+
+
+def test_a_run_folder_without_its_results_is_named(tmp_path):
+    pool = _module()
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SystemExit, match="per_scenario.json: no such file"):
+        pool.load_seed(str(tmp_path / "empty"))
