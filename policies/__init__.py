@@ -2,7 +2,8 @@
 
 `make_actor_critic(space_or_spec, action_spec, kind="set"|"mlp", use_prediction=True)` builds them;
 `save_policy`/`load_policy` store them with their config; `deterministic()` evaluates without sampling;
-`load_inference_actor` runs a checkpoint's deterministic actor as plain PyTorch (no TorchRL import).
+`load_inference_actor` runs a checkpoint's deterministic actor as plain PyTorch (no TorchRL import);
+`serving_env_options(extra)` is how an env serving a checkpoint should refresh its forecasts.
 Imports neither `mpp_env.envs` nor `train` (the layering rule).
 """
 
