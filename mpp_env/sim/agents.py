@@ -244,7 +244,9 @@ def project_on_paths(f_path: np.ndarray, c_xy: np.ndarray, d: np.ndarray, out_k:
     step = d[1] - d[0]
     for f in range(f_path.shape[0]):
         for m in range(c_xy.shape[1]):
-            best, best_k, best_t = np.inf, 0, 0.0  # every piece at inf (or NaN): argmin's first, piece 0
+            # Every piece at inf: argmin's first, piece 0. A NaN distance (a candidate without a position, which
+            # idm_leaders masks with cand_ok) is skipped here where argmin would return it.
+            best, best_k, best_t = np.inf, 0, 0.0
             for j in range(pieces):
                 ax, ay = f_path[f, j, 0], f_path[f, j, 1]
                 abx, aby = f_path[f, j + 1, 0] - ax, f_path[f, j + 1, 1] - ay
