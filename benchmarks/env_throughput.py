@@ -452,8 +452,8 @@ def aware_blind(rounds: int, scenarios: int, sim_agents: str = "log",
     shipped aware policy and its blind twin; the last is the baseline the others are divided by): default data,
     `scenarios` held-out scenarios, seed 0, `sim_agents` the other agents (`log` is the bench's default, `idm` issue
     12's protocol), each `evaluate_agent` timed in alternating rounds in one process after one warm-up run of each;
-    wall and process CPU. Each policy is evaluated as the bench evaluates it: with the forecast refresh it was
-    trained with."""
+    wall and process CPU. Each policy is evaluated as the bench evaluates it: with the forecast refresh its
+    checkpoint says it is served with (`policies.serving_env_options`)."""
     from mpp_env.bench.agents import build_agent, parse_agent
     from mpp_env.bench.runner import BenchConfig, benchmark_scenarios, evaluate_agent
 

@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     aware = actor.policy_config.use_prediction
 
     # 2. The env: the default synthetic data, the shipped MultiPath++ predictor (or none for the blind twin), and
-    #    the env options the policy was trained with (how often forecasts refresh).
+    #    the env options its checkpoint says it is served with (how often forecasts refresh).
     env_kwargs: dict[str, Any] = {"render_mode": "rgb_array", **serving_env_options(extra)}
     if not aware:
         env_kwargs.update(predictor=None, observation={"prediction": False})

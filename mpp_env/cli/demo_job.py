@@ -152,7 +152,7 @@ def pick_scenario(store: ScenarioStore, scenario: str | None) -> Scenario:
 def make_env(data: str = "default", use_prediction: bool = True, options: dict[str, Any] | None = None
              ) -> tuple[Any | None, str]:
     """MPPReplay-v0 with rgb_array rendering (forecasts off for a prediction-blind policy; `options`, such as the
-    policy's trained forecast_every, passed on), or None and why not."""
+    forecast_every the policy is served with, passed on), or None and why not."""
     try:
         import gymnasium
 
