@@ -296,8 +296,8 @@ def _refresh_all(engine: SceneBatch, counts: np.ndarray) -> tuple[np.ndarray, ..
     reach = np.full_like(e.candidates.reach, -1.0)
     fields = tuple(np.zeros_like(f) for f in e.candidates.segment_fields)
     p = min(e.cfg.max_road_segments, e.map.size)
-    road = e.map.kernel_arrays()._replace(block_count=counts)
-    out = kernels.CandidateArrays(outs[0], outs[1], outs[2], reach, *outs[3:], fields)
+    road = tuple(kernels.MapArrays(*e.map.kernel_arrays())._replace(block_count=counts))
+    out = tuple(kernels.CandidateArrays(outs[0], outs[1], outs[2], reach, *outs[3:], fields))
     kernels.refresh_candidates(xy, e.ctrl_mask, np.ones_like(e.ctrl_mask), road, IS_LANE, IS_ROAD_EDGE, p, out)
     return (*outs, reach, *fields)
 

@@ -145,10 +145,11 @@ class RoadCandidates:
         sg = self.segments
         return sg.ax, sg.ay, sg.abx, sg.aby, sg.ab2
 
-    def kernel_arrays(self) -> kernels.CandidateArrays:
-        """The arrays as the kernels take them (the same arrays: kernels write them in place)."""
-        return kernels.CandidateArrays(self.index, self.mask, self.center, self.reach, self.a, self.b, self.type,
-                                       self.lane, self.edge, self.segment_fields)
+    def kernel_arrays(self) -> tuple:
+        """The arrays as the kernels take them: a plain tuple in kernels.CandidateArrays' order (the same arrays:
+        kernels write them in place)."""
+        return (self.index, self.mask, self.center, self.reach, self.a, self.b, self.type, self.lane, self.edge,
+                self.segment_fields)
 
 
 @dataclass
@@ -178,10 +179,10 @@ class MapAtlas:
                         np.zeros(capacity, np.int64), np.zeros((k, 4)), np.zeros(k, np.int64), np.zeros(b, np.int64),
                         np.zeros(b, np.int64))
 
-    def kernel_arrays(self) -> kernels.MapArrays:
-        """The arrays as the kernels take them."""
-        return kernels.MapArrays(self.table, self.a, self.b, self.type, self.block_box, self.block_count,
-                                 self.offset, self.length, self.size)
+    def kernel_arrays(self) -> tuple:
+        """The arrays as the kernels take them: a plain tuple in kernels.MapArrays' order."""
+        return (self.table, self.a, self.b, self.type, self.block_box, self.block_count, self.offset, self.length,
+                self.size)
 
     def place(self, key: str, m: SceneMap) -> tuple[int, int]:
         """(offset, length) of map `m` (named `key`) in the atlas, added (with its blocks' boxes) if not there."""
@@ -718,7 +719,7 @@ class SceneBatch:
             raise ValueError(f"expert target must be 'time' or 'track', got {target!r}")
         if isinstance(self.dynamics, BicycleModel):  # one kernel call (what expert_action does, bit for bit)
             out = np.empty((self.B, self.A, 2), np.float32)
-            bicycle_expert_rows(PoseArrays(xy, heading, speed), c.log_xy, (c.next_valid, c.last_valid), st.step,
+            bicycle_expert_rows((xy, heading, speed), c.log_xy, (c.next_valid, c.last_valid), st.step,
                                 self.active, self.dynamics.limits, _EXPERT_LOOKAHEAD, out)
             return out
         pose = AgentPose(xy[..., 0], xy[..., 1], heading, speed)
@@ -755,20 +756,20 @@ class SceneBatch:
             actions = np.nan_to_num(actions)
         cx, ch, cs = self.ctrl_pose()
         if isinstance(self.dynamics, BicycleModel):  # one kernel call (what BicycleModel.step does, bit for bit)
-            nxt = PoseArrays(np.empty_like(cx), np.empty_like(ch), np.empty_like(cs))
-            bicycle_step_rows(PoseArrays(cx, ch, cs), np.ascontiguousarray(actions), self.dynamics.limits, nxt)
+            nxt = (np.empty_like(cx), np.empty_like(ch), np.empty_like(cs))  # PoseArrays' layouts, plain tuples
+            bicycle_step_rows((cx, ch, cs), np.ascontiguousarray(actions), tuple(self.dynamics.limits), nxt)
             new_xy, new_heading, new_speed = nxt
         else:
             new = self.dynamics.step(AgentPose(cx[..., 0], cx[..., 1], ch, cs), actions)
             new_xy, new_heading, new_speed = np.stack([new.x, new.y], -1), new.heading, new.speed
-        moves = kernels.ControlledMoves(self.ctrl, self.ctrl_mask, self.active, new_xy, new_heading, new_speed)
-        sim = kernels.Tracks(st.xy, st.heading, st.speed, st.valid)
+        moves = tuple(kernels.ControlledMoves(self.ctrl, self.ctrl_mask, self.active, new_xy, new_heading, new_speed))
+        sim = tuple(kernels.Tracks(st.xy, st.heading, st.speed, st.valid))
         if self.cfg.sim_agents == "log":
-            log = kernels.Tracks(st.log_xy, st.log_heading, st.log_speed, st.log_valid)
+            log = tuple(kernels.Tracks(st.log_xy, st.log_heading, st.log_speed, st.log_valid))
             kernels.advance_log(sim, log, st.agent_mask, st.step, st.last_step, scenes, moves)
         else:
-            kernels.advance_to(sim, kernels.Tracks(*self._sim_agents_next()), st.agent_mask, st.step, st.last_step,
-                               scenes, moves)
+            kernels.advance_to(sim, tuple(self._sim_agents_next()), st.agent_mask, st.step, st.last_step, scenes,
+                               moves)
         prev_xy = cx
         self.tick += 1
         self._now = {}
@@ -791,11 +792,11 @@ class SceneBatch:
         values, flags = np.empty((6, b, a)), np.empty((5, b, a), bool)
         lim = _KINEMATIC_LIMITS
         kernels.step_measures(
-            kernels.StepInputs(xy, prev_xy, active, prog, collided, off),
-            kernels.SimTracks(st.xy, st.heading, st.speed, st.step, st.dt), self.ctrl_track,
-            kernels.Episode(c.log_xy, c.log_valid, self.goal_xy, self.goal_given, self.progress, self.route_s0),
-            kernels.MeasureLimits(float(cfg.goal_radius), float(lim.max_accel * lim.slack),
-                                  float(lim.max_curvature * lim.slack), float(lim.min_distance)),
+            tuple(kernels.StepInputs(xy, prev_xy, active, prog, collided, off)),
+            tuple(kernels.SimTracks(st.xy, st.heading, st.speed, st.step, st.dt)), self.ctrl_track,
+            tuple(kernels.Episode(c.log_xy, c.log_valid, self.goal_xy, self.goal_given, self.progress, self.route_s0)),
+            tuple(kernels.MeasureLimits(float(cfg.goal_radius), float(lim.max_accel * lim.slack),
+                                        float(lim.max_curvature * lim.slack), float(lim.min_distance))),
             values, flags)
         near = self._near_collision(xy, heading, speed, collided) if self._reward_weights["ttc"] else None
         term_rows, reward = np.empty((len(REWARD_TERMS), b, a)), np.empty((b, a))

@@ -6,6 +6,10 @@ of operations per step) was the step's cost. Each kernel performs the same float
 in the same order as the numpy formulas it replaced (no fastmath, no FMA contraction; libm's sin, cos,
 atan2, hypot and sqrt agree bit for bit with numpy's on this platform), so results are bit-identical;
 tests/test_env_equivalence.py pins them. Compiled once per machine (`cache=True`).
+
+The NamedTuples below name the layouts of the kernels' grouped arguments; the step passes them as plain tuples
+(`tuple(layout)`), which the kernels unpack by position: numba dispatches a plain tuple of arrays in ~0.1 us per
+member, a NamedTuple in ~0.4 us (4.2 against 1.2 us for ten arrays), and a step passes ~130 arrays grouped so.
 """
 
 from __future__ import annotations
@@ -125,7 +129,7 @@ def agent_rows(pose: ControlledPose, idx: np.ndarray, mask: np.ndarray, agents: 
                out: np.ndarray) -> None:
     """The `agents` observation rows [B,A,K,9+num_types+1] of the agents idx/mask [B,A,K], in each controlled
     frame."""
-    xy, heading = pose.xy, pose.heading
+    xy, heading, _ = pose
     all_xy, all_heading, all_speed, all_size, object_type, controlled = agents
     out[:] = 0.0
     for b in range(idx.shape[0]):
@@ -249,8 +253,9 @@ def road_rows(pose: ControlledPose, cands: CandidateArrays, active: np.ndarray, 
     """The `road` observation rows [B,A,P,7+num_types] (and mask [B,A,P]): the P closest candidate segments
     (distance `dist`, closest point's fraction `frac` [B,A,C]), nearest first, in each controlled frame; none
     for agents not `active`. `order` (RoadOrder): the last step's picks, the search's start, rewritten."""
-    xy, heading = pose.xy, pose.heading
-    cand, cand_a, cand_b, cand_type, cand_mask = cands.index, cands.a, cands.b, cands.type, cands.mask
+    xy, heading, _ = pose
+    cand, cand_mask, _, _, cand_a, cand_b, cand_type, _, _, _ = cands
+    order_index, order_count = order
     out[:] = 0.0
     out_mask[:] = 0
     p = out.shape[2]
@@ -266,13 +271,13 @@ def road_rows(pose: ControlledPose, cands: CandidateArrays, active: np.ndarray, 
                 live = cand_mask[b, a, i] and active[b, a]
                 keys[i] = dist[b, a, i] + TIE_BREAK * cand[b, a, i] if live else np.inf
             picked = -1
-            if order.count[b, a] == p and p <= c_count:
-                picked = _smallest_from(keys, p, order.index[b, a], ordered, flags, pick)
+            if order_count[b, a] == p and p <= c_count:
+                picked = _smallest_from(keys, p, order_index[b, a], ordered, flags, pick)
             if picked < 0:
                 picked = _smallest(keys, p, scratch, pick)
-            order.count[b, a] = picked
+            order_count[b, a] = picked
             for j in range(picked):
-                order.index[b, a, j] = pick[j]
+                order_index[b, a, j] = pick[j]
             if picked == 0:
                 continue
             ox, oy, h = xy[b, a, 0], xy[b, a, 1], heading[b, a]
@@ -305,7 +310,7 @@ def traffic_light_rows(pose: ControlledPose, signal_xy: np.ndarray, signal_group
     at each scene's step (signal_group / signal_valid [B,T,G], the step clipped to T - 1), nearest first (ties:
     lower index), in each controlled frame: x, y, distance, state one-hot (4), 1; zero rows where none or not
     `active` (observation._traffic_lights' numpy formula before this kernel, value for value)."""
-    xy, heading = pose.xy, pose.heading
+    xy, heading, _ = pose
     out[:] = 0.0
     g_count = signal_xy.shape[1]
     z = min(out.shape[2], g_count)
@@ -351,7 +356,7 @@ def served_forecasts(means: np.ndarray, covs: np.ndarray, idx: np.ndarray, mask:
     the agents idx [B,A,K] where `mask`, made age [B] steps ago (step h shows stored step min(age + h, S - 1)),
     in each controlled agent's frame; zero elsewhere. Forecaster.observe's numpy formulas (to_frame,
     rotate_covariance, the sqrt / clip, finite_observation) value for value."""
-    xy, heading = pose.xy, pose.heading
+    xy, heading, _ = pose
     m_count, h_count = out_means.shape[3], out_means.shape[4]
     last = means.shape[3] - 1
     out_means[:] = 0.0
@@ -607,7 +612,7 @@ def offroad(xy: np.ndarray, prev_xy: np.ndarray, dist: np.ndarray, cands: Candid
             max_lane_distance: float, edge_lane_distance: float) -> tuple[np.ndarray, np.ndarray]:
     """closed_loop.offroad on the candidate segments (distances `dist` [B,A,C]) of the step prev_xy -> xy:
     (offroad [B,A], distance to the nearest lane centre [B,A], 0 where no lane is near)."""
-    cand_a, cand_b, cand_mask, cand_lane, cand_edge = cands.a, cands.b, cands.mask, cands.lane, cands.edge
+    _, cand_mask, _, _, cand_a, cand_b, _, cand_lane, cand_edge, _ = cands
     b_count, a_count, c_count = cand_mask.shape
     off = np.zeros((b_count, a_count), np.bool_)
     lane_out = np.zeros((b_count, a_count))

@@ -103,7 +103,7 @@ def build_observation(engine: SceneBatch, with_prediction: bool) -> dict[str, An
     """The observation dict of every controlled agent: arrays [B,A,...] (see the module docstring)."""
     cfg, st = engine.cfg, engine.state
     xy, heading, speed = engine.ctrl_pose()
-    pose = kernels.ControlledPose(xy, heading, speed)
+    pose = tuple(kernels.ControlledPose(xy, heading, speed))  # plain tuples: see kernels' docstring
     active = engine.active
     obs: dict[str, Any] = {}
     need_agents = cfg.part("agents") or with_prediction
@@ -113,16 +113,17 @@ def build_observation(engine: SceneBatch, with_prediction: bool) -> dict[str, An
         c = engine.ctrl_log
         lane = engine.step_metrics.get("lane_distance")
         obs["ego"] = np.empty(active.shape + (ego_dim(cfg),), np.float32)
-        history = kernels.SimHistory(st.speed, st.heading, st.valid, st.step, st.start_step, st.last_step, st.dt)
+        history = tuple(kernels.SimHistory(st.speed, st.heading, st.valid, st.step, st.start_step, st.last_step,
+                                           st.dt))
         kernels.ego_rows(pose, history, engine.ctrl_track,
                          bool(engine.kinematics_from_history), c.size,
-                         kernels.Episode(c.log_xy, c.log_valid, engine.goal_xy, engine.goal_given,
-                                         engine.progress, engine.route_s0),
+                         tuple(kernels.Episode(c.log_xy, c.log_valid, engine.goal_xy, engine.goal_given,
+                                               engine.progress, engine.route_s0)),
                          engine.route_len, np.zeros_like(speed) if lane is None else lane, active, obs["ego"])
     if cfg.part("agents"):
         feats = np.empty(idx.shape + (AGENT_DIM,), np.float32)
-        agents = kernels.AgentsNow(engine.now("xy"), engine.now("heading"), engine.now("speed"), st.size,
-                                   st.object_type, st.controlled)
+        agents = tuple(kernels.AgentsNow(engine.now("xy"), engine.now("heading"), engine.now("speed"), st.size,
+                                         st.object_type, st.controlled))
         kernels.agent_rows(pose, idx, mask, agents, len(ObjectType), feats)
         obs["agents"] = feats
         obs["agents_mask"] = mask.astype(np.int8)
@@ -135,7 +136,7 @@ def build_observation(engine: SceneBatch, with_prediction: bool) -> dict[str, An
         if order is None or order.index.shape != feats.shape[:3]:
             order = cands.order = kernels.RoadOrder(np.zeros(feats.shape[:3], np.int64),
                                                     np.zeros(feats.shape[:2], np.int64))
-        kernels.road_rows(pose, cands.kernel_arrays(), active, d, t, NUM_POLYLINE_TYPES, order, feats, rmask)
+        kernels.road_rows(pose, cands.kernel_arrays(), active, d, t, NUM_POLYLINE_TYPES, tuple(order), feats, rmask)
         obs["road"] = feats
         obs["road_mask"] = rmask
     if cfg.part("route"):

@@ -449,8 +449,7 @@ class Forecaster:
         covs = np.empty(idx.shape + (m, h, 3), np.float32)
         # One kernel: the stored steps still ahead (the last held), into each controlled frame, as (sigma_x, sigma_y,
         # rho); zero where no forecast is shown.
-        kernels.served_forecasts(self.means, self.covs, idx, pmask, age, kernels.ControlledPose(xy, heading, speed),
-                                 means, covs)
+        kernels.served_forecasts(self.means, self.covs, idx, pmask, age, (xy, heading, speed), means, covs)
         emb = take(self.embedding, engine.ctrl)
         emb_ok = take(self.has[..., None], engine.ctrl)[..., 0] & engine.active
         return {
