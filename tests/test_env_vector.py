@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -80,6 +81,18 @@ def test_autoreset_same_step_and_seeding(scenes):
         for k in oa:
             assert np.array_equal(ra[0][k], rb[0][k])
         assert np.array_equal(ra[1], rb[1])
+
+
+def test_scenario_draws_follow_the_seeded_generator(scenes):
+    # One scene drawn (the usual autoreset) takes the generator's scalar path: the same stream as the batched
+    # draw of a seeded numpy generator, so that seeds keep meaning what they meant.
+    vec = mpp_env.make_vec(3, data=scenes, predictor=None)
+    vec.reset(seed=11)
+    ref = copy.deepcopy(vec._rng)
+    for count in (1, 1, 2, 1, 3, 1):
+        drawn = [sc.scenario_id for sc in vec._draw(count)]
+        assert drawn == [scenes[int(i)].scenario_id for i in ref.integers(len(scenes), size=count)]
+    assert vec._rng.random() == ref.random()
 
 
 def test_autoreset_disabled_resets_by_mask(scenes):

@@ -99,7 +99,12 @@ class MPPVectorEnv(VectorEnv):
         self.scenario_cache_bytes = SCENARIO_CACHE_BYTES
 
     def _draw(self, count: int) -> list:
-        return [self._scenario(int(i)) for i in self._rng.integers(len(self.source), size=count)]
+        """`count` scenarios drawn uniformly. One (the usual autoreset) is a scalar draw: the generator's stream is
+        the same as integers(n, size=1)'s, at a third of the cost (3 against 11 us)."""
+        n = len(self.source)
+        if count == 1:
+            return [self._scenario(int(self._rng.integers(n)))]
+        return [self._scenario(int(i)) for i in self._rng.integers(n, size=count)]
 
     def _scenario(self, i: int) -> Any:
         """Scenario i of the data source, kept once read (SCENARIO_CACHE_BYTES; a list source's are references)."""

@@ -19,7 +19,7 @@ from mpp_env.data.scenario import Scenario
 from mpp_env.sim.dynamics import pose_from_log
 
 TRAJECTORY_FIELDS = ("xy", "heading", "speed", "valid")
-LOG_FIELDS = ("log_xy", "log_heading", "log_velocity", "log_speed", "log_valid")
+LOG_FIELDS = ("log_xy", "log_heading", "log_speed", "log_valid")
 TIME_FIELDS = TRAJECTORY_FIELDS + LOG_FIELDS
 
 
@@ -33,7 +33,6 @@ class SimState:
     valid: np.ndarray  # [B,N,T] bool
     log_xy: np.ndarray  # [B,N,T,2] float64
     log_heading: np.ndarray  # [B,N,T]
-    log_velocity: np.ndarray  # [B,N,T,2]
     log_speed: np.ndarray  # [B,N,T]
     log_valid: np.ndarray  # [B,N,T] bool
     size: np.ndarray  # [B,N,2] length, width (m), from the first valid step
@@ -114,7 +113,6 @@ def single_scene(sc: Scenario, controlled: np.ndarray, simulated: np.ndarray) ->
         "valid": log_valid & hist,
         "log_xy": sc.xy.astype(np.float64),
         "log_heading": sc.heading.astype(np.float64),
-        "log_velocity": sc.velocity.astype(np.float64),
         "log_speed": log_pose.speed,
         "log_valid": log_valid,
         "size": _track_size(sc),
