@@ -275,6 +275,20 @@ def test_image_load_equals_a_full_load(sim_agents):
         np.testing.assert_array_equal(got[1], want[1])
 
 
+def test_an_image_keeps_only_the_tracks_history_unless_their_future_is_not_zero():
+    scenes = [random_scenario(i, num_tracks=6, num_steps=30, num_map_points=150, num_polylines=8) for i in range(2)]
+    engine = SceneBatch(EnvConfig(data=scenes, predictor=None), 2)
+    engine.load([0, 1], scenes, [np.array([0]), np.array([1])])
+    layout = engine._slot_bytes()
+    t_count = engine.state.num_steps
+    per_step = np.array([tr.shape[2] // t_count for tr in layout[3]])
+    _, widths = engine._packed_image(layout, 1)
+    np.testing.assert_array_equal(widths, (engine.state.start_step[1] + 1) * per_step)
+    engine.state.speed[1, 2, -1] = 3.0  # a track column past the start that is not zero: the image keeps them all
+    _, widths = engine._packed_image(layout, 1)
+    np.testing.assert_array_equal(widths, t_count * per_step)
+
+
 def test_vector_env_runs_with_kernels_on_every_dynamics():
     for dynamics in ("bicycle", "delta"):
         data = [random_scenario(i, num_tracks=12, num_map_points=400, num_polylines=20) for i in range(2)]

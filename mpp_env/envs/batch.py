@@ -38,7 +38,11 @@ from mpp_env.sim.state import SimState, put_scene, remove_late_entrants, single_
 # a WOMD-sized map is ~1.5 MB.
 _MAP_CACHE_SIZE = 256
 _PREPARED_CACHE_SIZE = 256
-_IMAGE_CACHE_BYTES = 256 * 2**20  # loaded-slot images (~0.5 MB each on the default data)
+_IMAGE_CACHE_BYTES = 256 * 2**20  # loaded-slot images (~0.25 MB each on the default data)
+# SimState's simulated tracks (its first fields: xy, heading, speed, valid): at a load they hold the log up to the
+# episode's start and zeros after it, so an image keeps only those first columns (a tenth of the tracks' bytes on
+# the default data) and a load from it zeroes the rest.
+_TRACK_FIELDS = 4
 # The maps' atlas (MapAtlas) is rebuilt with the loaded and the most recently cached maps (half of it) past this
 # (~81 B a segment: the default data's 240 maps ~47 MB, a WOMD-sized map ~2.4 MB).
 _ATLAS_BYTES = 256 * 2**20
@@ -327,8 +331,9 @@ class SceneBatch:
         self._maps: dict[str, SceneMap] = {}
         self._prepared: dict[tuple, tuple] = {}
         self._starts: dict[tuple, tuple] = {}  # first-step road candidates and route start per prepared key
-        # Per prepared key: (the slot arrays' shapes, the slot's rows of them right after its load, bytes).
-        self._images: dict[tuple, tuple[tuple, list[np.ndarray], int]] = {}
+        # Per prepared key: (the slot arrays' shapes, the slot's rows of them right after its load, bytes, and for a
+        # packed image the bytes per agent of each simulated track it holds).
+        self._images: dict[tuple, tuple[tuple, Any, int, np.ndarray | None]] = {}
         self._image_bytes = 0
         self._bytes: tuple[list[np.ndarray], tuple] | None = None  # _slot_bytes' layout and the arrays it is of
         b, a = num_scenes, num_controlled
@@ -508,37 +513,54 @@ class SceneBatch:
                 self.active, self.goal_xy, self.goal_given,
                 *self.ctrl_log.arrays(), *self._start_arrays(), self.route_len, self.progress]
 
-    def _slot_bytes(self) -> tuple[tuple, tuple[np.ndarray, ...], np.ndarray] | None:
-        """(shapes, byte views [B, row bytes] of every slot array, each array's byte offset within an image) of the
-        current slot arrays (kept until an array is replaced), or None when one is not C-contiguous."""
+    def _slot_bytes(self) -> tuple[tuple, tuple[np.ndarray, ...], np.ndarray, tuple[np.ndarray, ...]] | None:
+        """(shapes, byte views [B, row bytes] of every slot array but the simulated tracks, each one's byte offset
+        within an image's rows, byte views [B, N, bytes per agent] of the tracks) of the current slot arrays (kept
+        until an array is replaced), or None when one is not C-contiguous."""
         arrays = self._slot_arrays()
         hit = self._bytes
         if hit is not None and len(hit[0]) == len(arrays) and all(map(operator.is_, hit[0], arrays)):
             return hit[1]
         if not all(arr.flags.c_contiguous for arr in arrays):
             return None
-        views = tuple(arr.reshape(self.B, -1).view(np.uint8) for arr in arrays)
+        tracks = tuple(arr.reshape(self.B, arr.shape[1], -1).view(np.uint8) for arr in arrays[:_TRACK_FIELDS])
+        views = tuple(arr.reshape(self.B, -1).view(np.uint8) for arr in arrays[_TRACK_FIELDS:])
         offsets = np.cumsum([0] + [v.shape[1] for v in views], dtype=np.int64)
-        layout = (tuple(arr.shape for arr in arrays), views, offsets)
+        layout = (tuple(arr.shape for arr in arrays), views, offsets, tracks)
         self._bytes = (arrays, layout)
         return layout
 
+    def _packed_image(self, layout: tuple, b: int) -> tuple[np.ndarray, np.ndarray]:
+        """(slot b's image, the bytes per agent it holds of each simulated track): the tracks' columns up to the
+        episode's start, then every other slot array's row. All columns where one after the start is not zero."""
+        t_count = self.state.num_steps
+        tracks = layout[3]
+        steps = int(self.state.start_step[b]) + 1
+        widths = np.array([steps * (tr.shape[2] // t_count) for tr in tracks], np.int64)
+        if any(tr[b, :, w:].any() for tr, w in zip(tracks, widths)):
+            widths = np.array([tr.shape[2] for tr in tracks], np.int64)
+        parts = [tr[b, :, :w].reshape(-1) for tr, w in zip(tracks, widths)] + [v[b] for v in layout[1]]
+        return np.concatenate(parts), widths
+
     def _keep_images(self, rows: np.ndarray, keys: list[tuple]) -> None:
         """Remember the just-loaded rows of every slot array (at the current padding) per prepared key, packed into
-        one byte buffer per image (the slot arrays' rows in _slot_arrays order)."""
+        one byte buffer per image (_packed_image) where every array is C-contiguous, else as row copies."""
         layout = self._slot_bytes()
         arrays = self._slot_arrays()
         shapes = (tuple(arr.shape for arr in arrays), self.map.size)
         for b, key in zip(rows, keys):
-            image: np.ndarray | list[np.ndarray] = (np.concatenate([v[b] for v in layout[1]]) if layout is not None
-                                                    else [arr[b].copy() for arr in arrays])
-            size = image.nbytes if layout is not None else sum(x.nbytes for x in image)
+            if layout is not None:
+                image, widths = self._packed_image(layout, int(b))
+                size = image.nbytes
+            else:
+                image, widths = [arr[b].copy() for arr in arrays], None
+                size = sum(x.nbytes for x in image)
             old = self._images.pop(key, None)
             if old is not None:
                 self._image_bytes -= old[2]
             while self._images and self._image_bytes + size > _IMAGE_CACHE_BYTES:
                 self._image_bytes -= self._images.pop(next(iter(self._images)))[2]
-            self._images[key] = (shapes, image, size)
+            self._images[key] = (shapes, image, size, widths)
             self._image_bytes += size
 
     def _load_images(self, slots: list[int], scenarios: list[Scenario], controlled: list[np.ndarray]) -> bool:
@@ -553,11 +575,11 @@ class SceneBatch:
         shapes = (layout[0] if layout is not None else tuple(arr.shape for arr in self._slot_arrays()), self.map.size)
         if any(h[0] != shapes or (layout is None and isinstance(h[1], np.ndarray)) for h in hits):
             return False
-        for b, sc, (_, image, _) in zip(slots, scenarios, hits):
+        for b, sc, (_, image, _, widths) in zip(slots, scenarios, hits):
             self.scenarios[b] = sc
             self._use_map(b, sc)
             if isinstance(image, np.ndarray):
-                kernels.copy_rows(layout[1], b, image, layout[2])
+                kernels.copy_rows(layout[3], widths, layout[1], b, image, layout[2])
             else:
                 for arr, row in zip(self._slot_arrays(), image):
                     arr[b] = row

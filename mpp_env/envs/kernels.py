@@ -1061,11 +1061,28 @@ def _copy_bytes(dst: np.ndarray, src: np.ndarray) -> None:
 
 
 @njit(cache=True)
-def copy_rows(rows: tuple[np.ndarray, ...], b: int, image: np.ndarray, offsets: np.ndarray) -> None:
-    """Row b of every byte view rows[k] ([B, row bytes] uint8) from image[offsets[k]:offsets[k + 1]]: a loaded
-    slot's every array from its packed image (SceneBatch._load_images) in one call."""
+def _zero_bytes(dst: np.ndarray) -> None:
+    for j in range(dst.shape[0]):
+        dst[j] = 0
+
+
+@njit(cache=True)
+def copy_rows(tracks: tuple[np.ndarray, ...], widths: np.ndarray, rows: tuple[np.ndarray, ...], b: int,
+              image: np.ndarray, offsets: np.ndarray) -> None:
+    """A loaded slot's every array from its packed image (SceneBatch._load_images) in one call: of each track view
+    tracks[k] ([B, N, bytes per agent] uint8) the first widths[k] bytes of every agent from the image's start,
+    one agent after another, and the rest of each agent's bytes zero; then row b of every byte view rows[k]
+    ([B, row bytes] uint8) from the image's rest, at offsets[k]:offsets[k + 1] past the tracks' bytes."""
+    at = 0
+    for k in range(len(tracks)):
+        dst = tracks[k][b]
+        w = widths[k]
+        for i in range(dst.shape[0]):
+            _copy_bytes(dst[i, :w], image[at:at + w])
+            _zero_bytes(dst[i, w:])
+            at += w
     for k in range(len(rows)):
-        _copy_bytes(rows[k][b], image[offsets[k]:offsets[k + 1]])
+        _copy_bytes(rows[k][b], image[at + offsets[k]:at + offsets[k + 1]])
 
 
 # These kernels inline / call jitted helpers from mpp_env.sim.agents and mpp_env.sim.arrays: re-key their cache.
