@@ -35,22 +35,22 @@ ROOT = Path(__file__).resolve().parents[1]
 PREDICTION = {"off": {"predictor": None}, "every": {}, "every5": {"forecast_every": 5}}
 
 
-def worktree(ref: str) -> Path:
-    """A detached worktree of `ref` under the temp dir (made once per commit, reused after)."""
+def worktree(ref: str, parent: Path | None = None) -> Path:
+    """A detached worktree of `ref` in `parent` (default: the temp dir), made once per commit and reused after."""
     sha = subprocess.run(["git", "rev-parse", "--short", ref], cwd=ROOT, check=True, capture_output=True,
                          text=True).stdout.strip()
-    path = Path(tempfile.gettempdir()) / f"mpp_ab_{sha}"
+    path = Path(parent or tempfile.gettempdir()) / f"mpp_ab_{sha}"
     if not (path / "mpp_env").is_dir():
         subprocess.run(["git", "worktree", "add", "--detach", "--force", str(path), sha], cwd=ROOT, check=True,
                        capture_output=True)
     return path
 
 
-def reference_package(ref: str) -> tuple[str, str]:
+def reference_package(ref: str, parent: Path | None = None) -> tuple[str, str]:
     """The package of `ref`, importable beside this checkout's: its worktree's `mpp_env` copied as `mpp_ref_<sha>`
     with every `mpp_env` name in its sources renamed (two trees under one module name would share numba's type
     identities). Returns the package's name and the folder to import it from."""
-    tree = worktree(ref)
+    tree = worktree(ref, parent)
     name = f"mpp_ref_{tree.name.rsplit('_', 1)[1]}"
     dest = tree.parent / f"{tree.name}_pkg" / name
     if not dest.is_dir():
