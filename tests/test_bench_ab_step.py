@@ -2,23 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
 
-SCRIPT = Path(__file__).resolve().parent.parent / "benchmarks" / "ab_step.py"
-
-
-def _module():
-    spec = importlib.util.spec_from_file_location("ab_step", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from benchmark_scripts import load
 
 
 def test_the_reference_package_imports_alone_under_its_own_name(tmp_path):
-    ab = _module()
+    ab = load("ab_step")
     name, folder = ab.reference_package("HEAD", tmp_path)
     try:
         assert name.startswith("mpp_ref_") and (Path(folder) / name / "envs" / "batch.py").is_file()

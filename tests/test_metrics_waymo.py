@@ -5,11 +5,11 @@ motion_metrics_test.cc run through `motion_metrics`, and the rules one by one.""
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pytest
+from benchmark_scripts import load
 
 from mpp_env.metrics import waymo as wm
 
@@ -17,15 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = sorted((ROOT / "tests" / "fixtures" / "waymo_metrics").glob("*.npz"))
 
 
-def _parity_module():
-    path = ROOT / "benchmarks" / "waymo_metrics_parity.py"
-    spec = importlib.util.spec_from_file_location("waymo_metrics_parity", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-PARITY = _parity_module()
+PARITY = load("waymo_metrics_parity")
 
 
 # ---- the official op's outputs on synthetic scenes -----------------------------------------
