@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+from types import ModuleType
+
 import numpy as np
 
 from mpp_env.data import ObjectType, Scenario, wrap_angle
@@ -329,3 +333,12 @@ def modules_loaded_after(code: str, modules: tuple[str, ...]) -> list[bool]:
     probe = f"{code}\nimport sys\nprint(*[m in sys.modules for m in {list(modules)!r}])"
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout.split()
     return [word == "True" for word in out]
+
+
+def load_benchmark(name: str) -> ModuleType:
+    """benchmarks/<name>.py as a module of that name (the scripts are not a package), for tests of their parts."""
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

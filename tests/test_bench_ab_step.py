@@ -6,11 +6,11 @@ import subprocess
 import sys
 from pathlib import Path
 
-from benchmark_scripts import load
+from helpers import load_benchmark
 
 
 def test_the_reference_package_imports_alone_under_its_own_name(tmp_path):
-    ab = load("ab_step")
+    ab = load_benchmark("ab_step")
     name, folder = ab.reference_package("HEAD", tmp_path)
     try:
         assert name.startswith("mpp_ref_") and (Path(folder) / name / "envs" / "batch.py").is_file()

@@ -6,11 +6,11 @@ import json
 from pathlib import Path
 
 import pytest
-from benchmark_scripts import load
+from helpers import load_benchmark
 
 
 def _module():
-    return load("pool_bench_runs")
+    return load_benchmark("pool_bench_runs")
 
 
 def _run(path: Path, agents: dict[str, float], ids: tuple[str, ...] = ("a", "b")) -> str:

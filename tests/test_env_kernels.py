@@ -13,6 +13,7 @@ from mpp_env.data.scenario import wrap_angle
 from mpp_env.envs import kernels
 from mpp_env.envs.batch import SceneBatch
 from mpp_env.envs.config import EnvConfig
+from mpp_env.envs.rendering import render_scene
 from mpp_env.metrics import closed_loop as cl
 from mpp_env.sim.agents import LoggedPaths, path_position
 from mpp_env.sim.arrays import float_mod, wrap_angle_value
@@ -273,6 +274,11 @@ def test_image_load_equals_a_full_load(sim_agents):
     cold.load([0, 2], [scenes[0], scenes[2]], [ctrl[0], ctrl[2]])  # same padding as `warm`
     for got, want in zip(warm._slot_arrays(), cold._slot_arrays()):
         np.testing.assert_array_equal(got[1], want[1])
+    # What reads the controlled agent's path (the frame's route, the bench's IDM ego) reads the loaded scene's,
+    # also under log replay, where an image leaves the other agents' paths out.
+    for name in ("xy", "s", "count", "desired_speed"):
+        np.testing.assert_array_equal(getattr(warm.controlled_paths, name)[1], getattr(cold.controlled_paths, name)[1])
+    np.testing.assert_array_equal(render_scene(warm, 1, 96, 96), render_scene(cold, 1, 96, 96))
 
 
 def test_an_image_keeps_only_the_tracks_history_unless_their_future_is_not_zero():

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from benchmark_scripts import load
+from helpers import load_benchmark
 
 from mpp_env.metrics import waymo as wm
 
@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = sorted((ROOT / "tests" / "fixtures" / "waymo_metrics").glob("*.npz"))
 
 
-PARITY = load("waymo_metrics_parity")
+PARITY = load_benchmark("waymo_metrics_parity")
 
 
 # ---- the official op's outputs on synthetic scenes -----------------------------------------

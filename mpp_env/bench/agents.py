@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from mpp_env.sim.agents import IDMParams, LoggedPaths, path_position
+from mpp_env.sim.agents import IDMParams, path_position
 from mpp_env.sim.dynamics import pure_pursuit_curvature
 
 Controller = Callable[[Any, dict[str, Any], dict[str, Any]], np.ndarray]
@@ -195,9 +195,7 @@ class IDMController:
         dyn = _require_bicycle(env, "idm")
         e, p = env.engine, self.params
         xy, heading, speed = e.ctrl_pose()  # [B,A]
-        paths = e.paths
-        path = LoggedPaths(take(paths.xy, e.ctrl), take(paths.s, e.ctrl), take(paths.count, e.ctrl),
-                           take(paths.desired_speed, e.ctrl))
+        path = e.controlled_paths  # [B,A,...]: each controlled agent's logged path and desired speed
         s_now = route_progress(xy, path.xy, path.s, path.count)  # [B,A]
         v = np.maximum(speed, 0.0)
         # Lateral: pure pursuit of the path point one lookahead distance ahead.

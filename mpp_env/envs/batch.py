@@ -357,6 +357,10 @@ class SceneBatch:
         self.map = MapAtlas.empty(b)
         self._slot_maps: list[tuple[str, SceneMap] | None] = [None] * b  # each slot's map (key, map)
         self.signals = Signals.empty(b)
+        # Every agent's logged path [B,N,T] for IDM sim agents. Only with sim_agents="idm" does every load keep all of
+        # them current; under other sim agents a slot loaded from an episode image keeps the last full load's
+        # xy and s (an image leaves them out: a third of its bytes). The controlled agents' paths are
+        # `controlled_paths`, current after every load.
         self.paths: sim_agents.LoggedPaths | None = None
         self.idm: IdmState | None = None  # with sim_agents="idm"; [B,N] at the state's padding
         self._now: dict[str, np.ndarray] = {}
@@ -504,11 +508,13 @@ class SceneBatch:
     def _slot_arrays(self) -> list[np.ndarray]:
         """Every [B,...] array a load writes one row of (the state, paths, signals, controlled agents' constants,
         first-step candidates, route start): a loaded slot's rows of these (with its map's place in the atlas) are
-        its whole episode start."""
+        its whole episode start. Every agent's path points and arc lengths only with IDM sim agents, the only
+        readers of the paths of agents not controlled (see `paths`)."""
         st = self.state
         p = self.paths
         sg = self.signals
-        return [*_STATE_ARRAYS(st), p.xy, p.s, p.count, p.desired_speed,
+        every_path = (p.xy, p.s) if self.cfg.sim_agents == "idm" else ()
+        return [*_STATE_ARRAYS(st), *every_path, p.count, p.desired_speed,
                 self.idm.path_position, self.idm.speed, sg.xy, sg.group, sg.valid, self.ctrl, self.ctrl_mask,
                 self.active, self.goal_xy, self.goal_given,
                 *self.ctrl_log.arrays(), *self._start_arrays(), self.route_len, self.progress]

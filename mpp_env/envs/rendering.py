@@ -26,7 +26,10 @@ def render_scene(engine: SceneBatch, b: int, width: int = 512, height: int = 512
             forecasts = {k: v[f["mask"]] for k, v in f.items() if k != "mask"}
             if not len(forecasts["means"]):
                 forecasts = None
-    route = engine.paths.xy[b, ctrl[0], : max(int(engine.paths.count[b, ctrl[0]]), 1)] if ctrl.size else None
+    route = None
+    if ctrl.size:  # the first controlled slot's logged path
+        a, paths = int(np.argmax(engine.ctrl_mask[b])), engine.controlled_paths
+        route = paths.xy[b, a, : max(int(paths.count[b, a]), 1)]
     return render_frame(sc, min(t, sc.num_steps - 1), xy=st.xy[b, :n, t].astype(np.float32),
                         heading=st.heading[b, :n, t].astype(np.float32), valid=st.valid[b, :n, t],
                         controlled=ctrl, simulated=st.simulated[b, :n], forecasts=forecasts,
