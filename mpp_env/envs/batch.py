@@ -38,9 +38,9 @@ from mpp_env.sim.state import SimState, put_scene, remove_late_entrants, single_
 # a WOMD-sized map is ~1.5 MB.
 _MAP_CACHE_SIZE = 256
 _PREPARED_CACHE_SIZE = 256
-_IMAGE_CACHE_BYTES = 256 * 2**20  # loaded-slot images (~0.25 MB each on the default data)
+_IMAGE_CACHE_BYTES = 256 * 2**20  # loaded-slot images (~0.16 MB each on the default data)
 # SimState's simulated tracks (its first fields: xy, heading, speed, valid): at a load they hold the log up to the
-# episode's start and zeros after it, so an image keeps only those first columns (a tenth of the tracks' bytes on
+# episode's start and zeros after it, so an image keeps only those first columns (an eighth of the tracks' bytes on
 # the default data) and a load from it zeroes the rest.
 _TRACK_FIELDS = 4
 # The maps' atlas (MapAtlas) is rebuilt with the loaded and the most recently cached maps (half of it) past this
