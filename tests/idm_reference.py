@@ -5,6 +5,7 @@ whole-array passes over [F,M,K] and [F,M,K+1,K], and the path lookup counting ev
 from __future__ import annotations
 
 from typing import Any
+from unittest import mock
 
 import numpy as np
 from numba import njit
@@ -45,13 +46,16 @@ def conflicts(path32: np.ndarray, fb: np.ndarray, fi: np.ndarray, cand: np.ndarr
 
 
 def idm_leaders(*args: Any) -> tuple[np.ndarray, np.ndarray]:
-    """agents.idm_leaders through the numpy passes."""
-    return agents.idm_leaders(*args, projection=projection, conflicts=conflicts)
+    """agents.idm_leaders with its two searches swapped for the numpy passes (the rest of its body as it is)."""
+    with mock.patch.object(agents, "kernel_projection", projection), mock.patch.object(agents, "kernel_conflicts",
+                                                                                         conflicts):
+        return agents.idm_leaders(*args)
 
 
 def path_position(paths: LoggedPaths, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """agents.path_position through the linear-count kernel below."""
-    return agents.path_position(paths, s, lookup=path_position_into)
+    """agents.path_position with its lookup swapped for the linear-count kernel below."""
+    with mock.patch.object(agents, "path_position_into", path_position_into):
+        return agents.path_position(paths, s)
 
 
 @njit(cache=True)

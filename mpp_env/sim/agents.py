@@ -14,7 +14,6 @@ caller keeps those of the agents it simulates.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -102,14 +101,12 @@ def logged_paths(state: SimState) -> LoggedPaths:
     return LoggedPaths(xy, s, count, desired)
 
 
-def path_position(paths: LoggedPaths, s: np.ndarray, lookup: Callable | None = None
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Positions [B,N,K,2] and tangent headings [B,N,K] at arc lengths `s [B,N,K]` (straight on past the end);
-    `lookup` is the kernel filling them (`path_position_into`; tests/idm_reference.py holds the one it replaced)."""
+def path_position(paths: LoggedPaths, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions [B,N,K,2] and tangent headings [B,N,K] at arc lengths `s [B,N,K]` (straight on past the end)."""
     s = np.broadcast_to(np.asarray(s, np.float64), paths.s.shape[:2] + np.shape(s)[-1:])
     xy = np.empty(s.shape + (2,))
     heading = np.empty(s.shape)
-    (lookup or path_position_into)(paths.xy, paths.s, s, xy, heading)
+    path_position_into(paths.xy, paths.s, s, xy, heading)
     return xy, heading
 
 
@@ -328,8 +325,7 @@ def kernel_conflicts(path32: np.ndarray, fb: np.ndarray, fi: np.ndarray, cand: n
     return ki, li, any_hit, hit_now
 
 
-def idm_leaders(state: SimState, paths: LoggedPaths, s: np.ndarray, params: IDMParams | None = None,
-                projection: Callable = kernel_projection, conflicts: Callable = kernel_conflicts
+def idm_leaders(state: SimState, paths: LoggedPaths, s: np.ndarray, params: IDMParams | None = None
                 ) -> tuple[np.ndarray, np.ndarray]:
     """The constraints on every IDM agent: (gap [B,N,M] m, lead speed [B,N,M] m/s), one per candidate.
 
@@ -341,8 +337,8 @@ def idm_leaders(state: SimState, paths: LoggedPaths, s: np.ndarray, params: IDMP
     the follower then treats the conflict point as a leader moving at the other's speed along its
     path (zero for crossing traffic). Unconstrained pairs, and agents that are not IDM agents, have
     an infinite gap. The work runs on the valid IDM agents alone (padding and replayed rows skipped).
-    `projection` and `conflicts` are its two searches (`kernel_projection`, `kernel_conflicts`; the numpy passes
-    they replaced are in tests/idm_reference.py).
+    Its two searches are `kernel_projection` and `kernel_conflicts` (the numpy passes they replaced are in
+    tests/idm_reference.py).
     """
     p = params or IDMParams()
     n = state.num_agents
@@ -370,7 +366,7 @@ def idm_leaders(state: SimState, paths: LoggedPaths, s: np.ndarray, params: IDMP
     f_speed = speed_now[fb, fi][:, None]
 
     # Leaders: the candidate's centre projected onto the follower's path pieces ahead (one kernel).
-    k, lat, along = projection(f_path, c_xy, d)
+    k, lat, along = kernel_projection(f_path, c_xy, d)
     rel_heading = c_heading - np.take_along_axis(f_heading, k, -1)
     cos, sin = np.abs(np.cos(rel_heading)), np.abs(np.sin(rel_heading))
     on_path = cand_ok & (lat < p.lane_half_width + 0.5 * (c_len * sin + c_wid * cos)) & (along > 0)
@@ -381,7 +377,7 @@ def idm_leaders(state: SimState, paths: LoggedPaths, s: np.ndarray, params: IDMP
     # squared distances; this [F,M,K+1,K] search is the bulk of the work: one kernel, stopping at the first hit).
     path32 = ahead_xy.astype(np.float32)
     reach = (p.lane_half_width + 0.5 * c_wid).astype(np.float32)
-    ki, li, any_hit, hit_now = conflicts(path32, fb, fi, cand, reach * reach, d, half_len[:, 0], cand_ok)
+    ki, li, any_hit, hit_now = kernel_conflicts(path32, fb, fi, cand, reach * reach, d, half_len[:, 0], cand_ok)
     # A candidate coming up behind the follower (its path ahead runs through the follower's position now)
     # is not yielded to: the follower keeps going, out of its way.
     f_xy, f_dir = xy_now[fb, fi][:, None], heading_now[fb, fi][:, None]
